@@ -1,0 +1,56 @@
+"""Shared command-line conventions for every launchable module.
+
+Every module under ``experiments/`` and ``benchmarks/`` takes ``--preset {smoke,quick,paper}``
+and ``--out DIR``. ``smoke`` runs in seconds (CI), ``quick`` in minutes on a laptop CPU,
+``paper`` uses the paper's sizes and is meant for a GPU.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import os
+from pathlib import Path
+from typing import Any, Mapping, TypeVar
+
+PRESETS = ("smoke", "quick", "paper")
+
+T = TypeVar("T")
+
+
+def base_parser(description: str, default_preset: str = "quick") -> argparse.ArgumentParser:
+    """An ``ArgumentParser`` with the shared ``--preset``, ``--out`` and ``--seed`` options."""
+    parser = argparse.ArgumentParser(description=description)
+    parser.add_argument("--preset", choices=PRESETS, default=default_preset,
+                        help="smoke: seconds (CI); quick: minutes on a CPU; paper: the paper's sizes (GPU)")
+    parser.add_argument("--out", type=Path, required=True, help="directory for everything this run writes")
+    parser.add_argument("--seed", type=int, default=0, help="base random seed")
+    return parser
+
+
+def select_preset(presets: Mapping[str, T], name: str, what: str = "preset") -> T:
+    """Look up ``name`` in ``presets`` with an error that lists the valid choices."""
+    if name not in presets:
+        raise ValueError(f"unknown {what} {name!r}; choose one of {sorted(presets)}")
+    return presets[name]
+
+
+def override(config: T, **changes: Any) -> T:
+    """``dataclasses.replace`` that ignores ``None`` values (unset command-line options)."""
+    changes = {k: v for k, v in changes.items() if v is not None}
+    if not changes:
+        return config
+    fields = {f.name for f in dataclasses.fields(config)}  # type: ignore[arg-type]
+    unknown = sorted(set(changes) - fields)
+    if unknown:
+        raise ValueError(f"{type(config).__name__} has no field(s) {unknown}")
+    return dataclasses.replace(config, **changes)  # type: ignore[type-var]
+
+
+def ensure_out_dir(path: Path) -> Path:
+    """Create ``path`` (and parents); fail clearly if it exists as a file."""
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise NotADirectoryError(f"--out {path} exists and is not a directory")
+    os.makedirs(path, exist_ok=True)
+    return path

@@ -1,0 +1,83 @@
+"""Classification of learned safety values against ground truth, and rollout statistics.
+
+Convention (as in the paper): **positive = safe**. A false positive is a ground-truth unsafe
+state that the learned value calls safe -- the dangerous error.
+"""
+
+from __future__ import annotations
+
+from typing import Mapping
+
+import numpy as np
+
+
+def binary_classification(pred_safe, true_safe, mask=None) -> dict[str, float]:
+    """Confusion-matrix rates of ``pred_safe`` against ``true_safe`` (boolean arrays, same shape).
+
+    Returns tp, fp, tn, fn counts and tpr (= recall), tnr, fpr, fnr, precision, f1, accuracy,
+    balanced_accuracy. A rate whose denominator is zero is NaN (never silently 0 or 1).
+    """
+    pred = np.asarray(pred_safe)
+    true = np.asarray(true_safe)
+    if pred.shape != true.shape:
+        raise ValueError(f"pred_safe shape {pred.shape} != true_safe shape {true.shape}")
+    if pred.dtype != bool or true.dtype != bool:
+        raise TypeError(f"expected boolean arrays, got {pred.dtype} and {true.dtype}")
+    if mask is not None:
+        mask = np.asarray(mask, dtype=bool)
+        if mask.shape != pred.shape:
+            raise ValueError(f"mask shape {mask.shape} != {pred.shape}")
+        pred, true = pred[mask], true[mask]
+    tp = int(np.sum(pred & true))
+    fp = int(np.sum(pred & ~true))
+    tn = int(np.sum(~pred & ~true))
+    fn = int(np.sum(~pred & true))
+
+    def ratio(a: int, b: int) -> float:
+        return float(a) / b if b > 0 else float("nan")
+
+    tpr = ratio(tp, tp + fn)
+    tnr = ratio(tn, tn + fp)
+    precision = ratio(tp, tp + fp)
+    f1 = ratio(2 * tp, 2 * tp + fp + fn)
+    return {
+        "tp": tp, "fp": fp, "tn": tn, "fn": fn,
+        "tpr": tpr, "recall": tpr, "tnr": tnr,
+        "fpr": ratio(fp, fp + tn), "fnr": ratio(fn, fn + tp),
+        "precision": precision, "f1": f1,
+        "accuracy": ratio(tp + tn, tp + tn + fp + fn),
+        "balanced_accuracy": 0.5 * (tpr + tnr),
+    }
+
+
+def mean_std(values_per_seed: list[Mapping[str, float]]) -> dict[str, dict[str, float]]:
+    """Mean and (population) standard deviation over seeds of every numeric key."""
+    if not values_per_seed:
+        return {}
+    keys = [k for k, v in values_per_seed[0].items() if isinstance(v, (int, float))]
+    out = {}
+    for k in keys:
+        arr = np.array([float(m[k]) for m in values_per_seed], dtype=np.float64)
+        out[k] = {"mean": float(np.nanmean(arr)) if np.isfinite(arr).any() else float("nan"),
+                  "std": float(np.nanstd(arr)) if np.isfinite(arr).any() else float("nan"),
+                  "n": int(arr.size)}
+    return out
+
+
+def auroc(scores_neg, scores_pos) -> float:
+    """Area under the ROC curve for ``scores_pos`` (should score higher) vs ``scores_neg``.
+
+    Mann-Whitney U statistic with ties counted as one half.
+    """
+    neg = np.asarray(scores_neg, dtype=np.float64).ravel()
+    pos = np.asarray(scores_pos, dtype=np.float64).ravel()
+    if neg.size == 0 or pos.size == 0:
+        raise ValueError("auroc needs at least one score in each class")
+    if not (np.isfinite(neg).all() and np.isfinite(pos).all()):
+        raise ValueError("auroc: scores contain NaN or inf")
+    from scipy.stats import rankdata  # scipy is a dependency of jax
+
+    ranks = rankdata(np.concatenate([neg, pos]))  # average ranks for ties
+    r_pos = ranks[neg.size:].sum()
+    u = r_pos - pos.size * (pos.size + 1) / 2.0
+    return float(u / (pos.size * neg.size))

@@ -1,0 +1,69 @@
+"""Cached pipeline stages: recompute a stage only when its configuration changes.
+
+An experiment is a chain of stages (ground truth -> dataset -> world model -> uncertainty ->
+reachability -> evaluation). Each stage writes into its own directory ``out/<name>/`` and, once it
+has finished, a ``stage.json`` holding the configuration, its hash, the wall-clock and the stage's
+summary. A later run with the same configuration (including the hashes of the stages it depends
+on) reuses the directory; a different configuration wipes it and recomputes. A stage that was
+interrupted has no ``stage.json`` and is recomputed (its own checkpoints, if any, let it resume).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import shutil
+import time
+from pathlib import Path
+from typing import Any, Callable, Mapping
+
+from unisafe_jax.io import read_json, to_jsonable, write_json
+
+STAGE_FILE = "stage.json"
+
+
+def config_hash(config: Mapping[str, Any]) -> str:
+    """A short, stable hash of a JSON-able configuration."""
+    text = json.dumps(to_jsonable(dict(config)), sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def run_stage(out: Path, name: str, config: Mapping[str, Any],
+              fn: Callable[[Path], Mapping[str, Any]], log: Callable[[str], None] = print,
+              resume_partial: bool = False) -> dict[str, Any]:
+    """Run ``fn(stage_dir)`` unless ``out/name`` already holds a finished run of ``config``.
+
+    ``fn`` returns a JSON-able summary. Returns the stage record: ``name``, ``config``, ``hash``,
+    ``seconds`` (of the run that produced it), ``cached`` (True when reused), ``summary``, ``dir``.
+    With ``resume_partial`` an unfinished directory of the same hash is kept (so a stage with its
+    own checkpoints resumes); otherwise it is wiped.
+    """
+    stage_dir = Path(out) / name
+    h = config_hash(config)
+    record_path = stage_dir / STAGE_FILE
+    if record_path.exists():
+        try:
+            record = read_json(record_path)
+        except ValueError:
+            record = None
+        if record is not None and record.get("hash") == h and record.get("complete"):
+            log(f"[{name}] cached ({h}), skipping")
+            return {**record, "cached": True, "dir": str(stage_dir)}
+        log(f"[{name}] configuration changed, recomputing")
+        shutil.rmtree(stage_dir)
+    partial_marker = stage_dir / ".hash"
+    if stage_dir.exists():
+        same = partial_marker.exists() and partial_marker.read_text().strip() == h
+        if not (resume_partial and same):
+            shutil.rmtree(stage_dir)
+    stage_dir.mkdir(parents=True, exist_ok=True)
+    partial_marker.write_text(h + "\n")
+    log(f"[{name}] running ({h})")
+    t0 = time.perf_counter()
+    summary = fn(stage_dir)
+    seconds = time.perf_counter() - t0
+    record = {"name": name, "hash": h, "config": to_jsonable(dict(config)), "seconds": seconds,
+              "complete": True, "summary": to_jsonable(dict(summary or {}))}
+    write_json(record_path, record)
+    log(f"[{name}] done in {seconds:.1f} s")
+    return {**record, "cached": False, "dir": str(stage_dir)}

@@ -1,0 +1,49 @@
+import numpy as np
+import pytest
+from hypothesis import given, settings, strategies as st
+
+from unisafe_jax.metrics import auroc, binary_classification, mean_std
+
+
+def test_confusion_counts_by_hand():
+    pred = np.array([True, True, False, False, True])
+    true = np.array([True, False, False, True, True])
+    m = binary_classification(pred, true)
+    assert (m["tp"], m["fp"], m["tn"], m["fn"]) == (2, 1, 1, 1)
+    assert m["tpr"] == pytest.approx(2 / 3) and m["tnr"] == pytest.approx(1 / 2)
+    assert m["fpr"] == pytest.approx(1 / 2) and m["precision"] == pytest.approx(2 / 3)
+    assert m["f1"] == pytest.approx(2 / 3)
+    assert m["balanced_accuracy"] == pytest.approx(0.5 * (2 / 3 + 1 / 2))
+
+
+def test_empty_class_gives_nan_not_a_number_that_looks_fine():
+    m = binary_classification(np.array([True, True]), np.array([True, True]))
+    assert np.isnan(m["tnr"]) and np.isnan(m["fpr"])
+
+
+def test_classification_rejects_bad_input():
+    with pytest.raises(ValueError, match="shape"):
+        binary_classification(np.array([True]), np.array([True, False]))
+    with pytest.raises(TypeError, match="boolean"):
+        binary_classification(np.array([1, 0]), np.array([True, False]))
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.lists(st.integers(0, 5), min_size=1, max_size=12),
+       st.lists(st.integers(0, 5), min_size=1, max_size=12))
+def test_auroc_matches_pairwise_definition(neg, pos):
+    # independent reference: the probability that a random positive outranks a random negative
+    ref = np.mean([[1.0 if p > n else 0.5 if p == n else 0.0 for n in neg] for p in pos])
+    assert auroc(neg, pos) == pytest.approx(ref)
+
+
+def test_auroc_rejects_nan_and_empty():
+    with pytest.raises(ValueError):
+        auroc([], [1.0])
+    with pytest.raises(ValueError, match="NaN"):
+        auroc([np.nan], [1.0])
+
+
+def test_mean_std():
+    out = mean_std([{"a": 1.0, "b": "x"}, {"a": 3.0, "b": "y"}])
+    assert out == {"a": {"mean": 2.0, "std": 1.0, "n": 2}}

@@ -1,0 +1,35 @@
+from unisafe_jax.stages import config_hash, run_stage
+
+
+def test_stage_is_cached_and_recomputed_on_change(tmp_path):
+    calls = []
+
+    def fn(d):
+        calls.append(d)
+        (d / "x.txt").write_text("hi")
+        return {"value": len(calls)}
+
+    r1 = run_stage(tmp_path, "s", {"a": 1}, fn, log=lambda s: None)
+    r2 = run_stage(tmp_path, "s", {"a": 1}, fn, log=lambda s: None)
+    assert not r1["cached"] and r2["cached"] and len(calls) == 1
+    assert r2["summary"] == {"value": 1}
+    r3 = run_stage(tmp_path, "s", {"a": 2}, fn, log=lambda s: None)
+    assert not r3["cached"] and len(calls) == 2 and r3["summary"] == {"value": 2}
+
+
+def test_interrupted_stage_is_recomputed(tmp_path):
+    def boom(d):
+        raise KeyboardInterrupt
+
+    try:
+        run_stage(tmp_path, "s", {"a": 1}, boom, log=lambda s: None)
+    except KeyboardInterrupt:
+        pass
+    assert not (tmp_path / "s" / "stage.json").exists()
+    r = run_stage(tmp_path, "s", {"a": 1}, lambda d: {"ok": True}, log=lambda s: None)
+    assert not r["cached"] and r["summary"] == {"ok": True}
+
+
+def test_config_hash_is_order_independent():
+    assert config_hash({"a": 1, "b": [1, 2]}) == config_hash({"b": [1, 2], "a": 1})
+    assert config_hash({"a": 1}) != config_hash({"a": 2})
