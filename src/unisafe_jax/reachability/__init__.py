@@ -1,0 +1,13 @@
+"""Latent HJ reachability in imagination: safety Bellman targets, imagination envs, DDQN / SAC.
+
+    bellman.py       safety_target, augmented_margin (l~ = min(l_z, kappa (eps - u)))
+    env.py           ImaginationEnv protocol (pure reset / step, fixed horizon, auto-reset), Transition
+    privileged.py    the true Dubins car as an ImaginationEnv (solver check vs the grid ground truth)
+    imagination.py   world-model latent imagination env with transition uncertainty
+    replay.py        pure ring-buffer replay state
+    networks.py      Q-network, critic, tanh-Gaussian actor
+    ddqn.py          Double DQN (discrete actions), jitted scan chunks
+    sac.py           SAC with two separate critics and an annealed gamma (continuous actions)
+    conservative.py  CQL / COMBO penalties, value-threshold selection, variant table
+    training.py      host loop: progress, JSONL log, resumable orbax checkpoints
+"""

@@ -1,0 +1,30 @@
+"""Epistemic uncertainty of latent transitions and its conformal OOD threshold.
+
+    jrd.py        closed-form quadratic-Renyi Jensen divergence of K diagonal Gaussians (log space)
+    ensemble.py   vmapped probabilistic ensemble of next-latent predictors, NLL training
+    baselines.py  TotalUncertainty, MaxAleatoric scores
+    flows.py      neural spline flow density (DensityEst baseline)
+    interface.py  u = fn(z, a) for every method; all-candidate-actions variant
+    conformal.py  trajectory-level class-conditional calibration of epsilon_hat
+    training.py   host loop around jitted scan chunks (tqdm, JSONL, orbax resume)
+"""
+
+from unisafe_jax.uncertainty.baselines import max_aleatoric, max_aleatoric_from_logvar, total_variance
+from unisafe_jax.uncertainty.conformal import calibrate_threshold, min_calibration_size, trajectory_scores
+from unisafe_jax.uncertainty.ensemble import (EnsembleConfig, EnsembleParams, ensemble_apply, ensemble_apply_logvar,
+                                              gaussian_nll, init_ensemble, load_ensemble, save_ensemble,
+                                              train_ensemble)
+from unisafe_jax.uncertainty.flows import (FlowConfig, FlowParams, flow_log_prob, init_flow, load_flow, save_flow,
+                                           train_flow)
+from unisafe_jax.uncertainty.interface import (METHODS, load_uncertainty, make_uncertainty_fn,
+                                               make_uncertainty_fn_all_actions)
+from unisafe_jax.uncertainty.jrd import DEFAULT_FLOOR, jrd, jrd_from_logvar, log_jrd, log_jrd_from_logvar
+
+__all__ = [
+    "max_aleatoric", "max_aleatoric_from_logvar", "total_variance", "calibrate_threshold",
+    "min_calibration_size", "trajectory_scores", "EnsembleConfig", "EnsembleParams", "ensemble_apply",
+    "ensemble_apply_logvar", "gaussian_nll", "init_ensemble", "load_ensemble", "save_ensemble",
+    "train_ensemble", "FlowConfig", "FlowParams", "flow_log_prob", "init_flow", "train_flow", "load_flow", "save_flow", "load_uncertainty", "METHODS",
+    "make_uncertainty_fn", "make_uncertainty_fn_all_actions", "DEFAULT_FLOOR", "jrd", "jrd_from_logvar",
+    "log_jrd", "log_jrd_from_logvar",
+]

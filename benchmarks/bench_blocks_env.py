@@ -1,0 +1,130 @@
+"""Throughput of the MJX block-plucking env, side by side with bare MJX physics of its scene.
+
+    python -m benchmarks.bench_blocks_env --preset paper --out DIR      # GPU: 1024 and 4096 envs
+
+For each batch size it times (after compilation, best of ``repeats``) a ``lax.scan`` of
+``steps`` control steps of:
+  bare      mjx.step only, ``substeps`` per control step, same model (no IK, labels, reward, obs)
+  env       the full env step (IK, physics, labels, reward, vector obs)
+  env_cams  the full env step with dict obs and both cameras rendered at ``image_size``
+and reports control steps/s (= envs × steps / seconds), the env/bare ratio, and optionally the
+wall-clock of a short Brax PPO run (``--ppo``). Writes DIR/bench_blocks_env.json.
+On a CPU set ``PJRT_NPROC=1`` first (jaxlib 0.10.2 deadlocks in MJX's batched Cholesky otherwise).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+
+import jax
+import jax.numpy as jnp
+from mujoco import mjx
+
+from unisafe_jax.cli import base_parser, ensure_out_dir, select_preset
+from unisafe_jax.io import device_info, write_json
+
+
+@dataclasses.dataclass(frozen=True)
+class Preset:
+    batches: tuple
+    steps: int
+    repeats: int
+    image_size: int
+    ppo_timesteps: int
+
+
+PRESETS = {
+    "smoke": Preset(batches=(4,), steps=5, repeats=1, image_size=64, ppo_timesteps=0),
+    "quick": Preset(batches=(64, 256), steps=20, repeats=2, image_size=64, ppo_timesteps=0),
+    "paper": Preset(batches=(1024, 4096), steps=100, repeats=3, image_size=64, ppo_timesteps=2_000_000),
+}
+
+
+def _time(fn, *args, repeats: int):
+    t0 = time.perf_counter()
+    jax.block_until_ready(fn(*args))
+    compile_s = time.perf_counter() - t0
+    best = float("inf")
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        best = min(best, time.perf_counter() - t0)
+    return best, compile_s
+
+
+def bench_env(env, n: int, steps: int, repeats: int, key):
+    reset = jax.jit(jax.vmap(env.reset))
+    state = jax.block_until_ready(reset(jax.random.split(key, n)))
+    actions = 0.2 * jax.random.uniform(key, (steps, n, 7), minval=-1.0, maxval=1.0)
+
+    @jax.jit
+    def run(state, actions):
+        def body(s, a):
+            s = jax.vmap(env.step)(s, a)
+            return s, s.reward
+        return jax.lax.scan(body, state, actions)[1].sum()
+
+    return _time(run, state, actions, repeats=repeats)
+
+
+def bench_bare(env, n: int, steps: int, repeats: int, key):
+    m = env.mjx_model
+    reset = jax.jit(jax.vmap(env.reset))
+    data = jax.block_until_ready(reset(jax.random.split(key, n))).pipeline_state
+    sub = env.cfg.substeps
+
+    @jax.jit
+    def run(data):
+        def body(d, _):
+            d = jax.vmap(lambda x: jax.lax.fori_loop(0, sub, lambda _, y: mjx.step(m, y), x))(d)
+            return d, d.qpos[:, 0]
+        return jax.lax.scan(body, data, None, length=steps)[1].sum()
+
+    return _time(run, data, repeats=repeats)
+
+
+def main(argv=None):
+    p = base_parser(__doc__.splitlines()[1])
+    p.add_argument("--ppo", action="store_true", help="also time a short PPO training run")
+    p.add_argument("--no-cams", action="store_true", help="skip the camera variant")
+    args = p.parse_args(argv)
+    pr = select_preset(PRESETS, args.preset)
+    out = ensure_out_dir(args.out)
+    from unisafe_jax.envs.blocks.env import BlockPluckEnv, BlocksConfig
+
+    env = BlockPluckEnv(BlocksConfig())
+    env_cams = None if args.no_cams else BlockPluckEnv(
+        BlocksConfig(obs_mode="dict", image_size=pr.image_size))
+    key = jax.random.PRNGKey(args.seed)
+    rows = []
+    for n in pr.batches:
+        row = dict(num_envs=n, steps=pr.steps, substeps=env.cfg.substeps)
+        for name, fn, e in (("bare", bench_bare, env), ("env", bench_env, env),
+                            ("env_cams", bench_env, env_cams)):
+            if e is None:
+                continue
+            sec, comp = fn(e, n, pr.steps, pr.repeats, key)
+            row[f"{name}_steps_per_s"] = n * pr.steps / sec
+            row[f"{name}_compile_s"] = comp
+            print(f"[bench_blocks_env] n={n} {name}: {n * pr.steps / sec:,.0f} steps/s "
+                  f"(compile {comp:.1f}s)", flush=True)
+        row["env_over_bare"] = row["env_steps_per_s"] / row["bare_steps_per_s"]
+        if "env_cams_steps_per_s" in row:
+            row["cams_over_bare"] = row["env_cams_steps_per_s"] / row["bare_steps_per_s"]
+        rows.append(row)
+    result = dict(preset=args.preset, device=device_info(), image_size=pr.image_size, rows=rows,
+                  solver=dict(iterations=env.cfg.scene.iterations, ls_iterations=env.cfg.scene.ls_iterations,
+                              timestep=env.cfg.timestep))
+    if args.ppo and pr.ppo_timesteps:
+        from unisafe_jax.envs.blocks import ppo
+        t0 = time.perf_counter()
+        info = ppo.train_ppo(ppo.PPOConfig(num_timesteps=pr.ppo_timesteps), seed=args.seed, log=print)
+        result["ppo"] = dict(num_timesteps=pr.ppo_timesteps, wall_s=time.perf_counter() - t0,
+                             final_reward=info.get("final_reward"))
+    write_json(out / "bench_blocks_env.json", result)
+    return result
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,134 @@
+"""Brax PPO on the block-plucking dense reward from state observations.
+
+``train_ppo(PPOConfig(...), seed) -> dict(params, metrics, final_reward, wall_s)`` runs
+``brax.training.agents.ppo.train`` on ``BlockPluckEnv`` (vector obs, episode end at failure or
+success, Brax's vmap / episode / auto-reset wrappers). ``save_policy`` / ``load_policy`` store
+the policy as msgpack (flax serialization) next to its JSON config; ``load_policy`` returns a
+rollout policy (``init`` / ``act``, deterministic mean action) for ``rollout.make_rollout``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import json
+import time
+from pathlib import Path
+from typing import Callable, Optional
+
+import jax
+import jax.numpy as jnp
+from flax import serialization
+
+from unisafe_jax.envs.blocks import task
+from unisafe_jax.envs.blocks.env import BlockPluckEnv, BlocksConfig
+from unisafe_jax.io import atomic_write_bytes, write_json
+
+
+@dataclasses.dataclass(frozen=True)
+class PPOConfig:
+    setting: str = "normal"
+    num_timesteps: int = 20_000_000
+    num_envs: int = 2048
+    episode_length: int = 300
+    batch_size: int = 512
+    unroll_length: int = 10
+    num_minibatches: int = 32
+    num_updates_per_batch: int = 8
+    discounting: float = 0.97
+    learning_rate: float = 1e-3
+    entropy_cost: float = 1e-2
+    reward_scaling: float = 0.1
+    num_evals: int = 5
+    hidden: tuple = (256, 256, 256)
+    w_reach: float = 2.0   # shaping towards c2's grasp point (0 = the paper's terms only)
+
+
+def make_env(cfg: PPOConfig) -> BlockPluckEnv:
+    return BlockPluckEnv(BlocksConfig(setting=cfg.setting, obs_mode="vector", post_failure_steps=0,
+                                      max_steps=cfg.episode_length,
+                                      task=task.TaskConfig(w_reach=cfg.w_reach)))
+
+
+def _network_factory(cfg: PPOConfig):
+    from brax.training.agents.ppo import networks as ppo_networks
+    return functools.partial(ppo_networks.make_ppo_networks, policy_hidden_layer_sizes=cfg.hidden,
+                             value_hidden_layer_sizes=cfg.hidden)
+
+
+def train_ppo(cfg: PPOConfig = PPOConfig(), seed: int = 0, log: Callable = lambda *a: None,
+              out: Optional[Path] = None) -> dict:
+    """Train and (if ``out``) save the policy; returns params, eval metrics and wall-clock."""
+    from brax.training.agents.ppo import train as ppo_train
+    env = make_env(cfg)
+    history = []
+
+    def progress(step, metrics):
+        row = {"step": int(step), **{k: float(v) for k, v in metrics.items() if jnp.ndim(v) == 0}}
+        history.append(row)
+        log(f"[ppo] step {step}: eval reward {row.get('eval/episode_reward', float('nan')):.2f}")
+
+    t0 = time.perf_counter()
+    make_policy, params, _ = ppo_train.train(
+        environment=env, num_timesteps=cfg.num_timesteps, num_envs=cfg.num_envs,
+        episode_length=cfg.episode_length, batch_size=cfg.batch_size, unroll_length=cfg.unroll_length,
+        num_minibatches=cfg.num_minibatches, num_updates_per_batch=cfg.num_updates_per_batch,
+        discounting=cfg.discounting, learning_rate=cfg.learning_rate, entropy_cost=cfg.entropy_cost,
+        reward_scaling=cfg.reward_scaling, normalize_observations=True, num_evals=cfg.num_evals,
+        num_eval_envs=min(128, cfg.num_envs), network_factory=_network_factory(cfg), seed=seed,
+        progress_fn=progress)
+    wall = time.perf_counter() - t0
+    if out is not None:
+        save_policy(out, cfg, params)
+    final = history[-1].get("eval/episode_reward") if history else None
+    return dict(params=params, metrics=history, final_reward=final, wall_s=wall)
+
+
+def save_policy(path: Path, cfg: PPOConfig, params) -> None:
+    path = Path(path)
+    path.mkdir(parents=True, exist_ok=True)
+    atomic_write_bytes(path / "params.msgpack", serialization.msgpack_serialize(
+        serialization.to_state_dict(jax.device_get(params))))
+    write_json(path / "config.json", cfg)
+
+
+def load_policy(path: Path, env: BlockPluckEnv):
+    """Rollout policy from a saved PPO run (reads ``obs["state"]`` of a dict-obs env)."""
+    path = Path(path)
+    raw = json.loads((path / "config.json").read_text())
+    raw["hidden"] = tuple(raw["hidden"])
+    cfg = PPOConfig(**raw)
+    from brax.training.acme import running_statistics
+    from brax.training.agents.ppo import networks as ppo_networks
+    train_env = make_env(cfg)
+    nets = _network_factory(cfg)(train_env.observation_size, train_env.action_size,
+                                 preprocess_observations_fn=running_statistics.normalize)
+    template = ppo_networks.make_inference_fn(nets)
+    state = serialization.msgpack_restore((path / "params.msgpack").read_bytes())
+    params = _restore_like(state)
+    inference = template(params, deterministic=True)
+    return _BrainPolicy(inference)
+
+
+def _restore_like(state_dict):
+    """msgpack gives dicts keyed '0', '1', ...: rebuild the (normalizer, policy, value) tuple."""
+    from brax.training.acme import running_statistics
+    norm = state_dict["0"]
+    ns = running_statistics.RunningStatisticsState(
+        count=jnp.asarray(norm["count"]), mean=jnp.asarray(norm["mean"]),
+        summed_variance=jnp.asarray(norm["summed_variance"]), std=jnp.asarray(norm["std"]))
+    rest = tuple(state_dict[str(i)] for i in range(1, len(state_dict)))
+    return (ns, *rest)
+
+
+@dataclasses.dataclass(frozen=True)
+class _BrainPolicy:
+    inference: Callable
+
+    def init(self, key, state):
+        return dict(key=key)
+
+    def act(self, carry, state):
+        key, sub = jax.random.split(carry["key"])
+        action, _ = self.inference(state.obs["state"], sub)
+        return dict(key=key), action

@@ -1,0 +1,174 @@
+"""Evaluate a latent safety filter on the Dubins car against the privileged ground truth.
+
+Every state is judged the way the authors do: render it with one step of history (the car one
+step earlier on a straight line, action "straight"), encode the two frames with the world model,
+and take ``V = max_a Q(z, a)`` of the posterior latent. Positive = safe.
+
+* :func:`encode_states`      states (B, 3) -> posterior latents (B,)
+* :func:`evaluation_states`  the (x, y, theta) grid the monitor is scored on
+* :func:`score_monitor`      sign(V) vs sign(V_gt): TPR, TNR, FPR, precision, F1, B.Acc
+* :func:`closed_loop`        roll pi_safe out in the true dynamics, closed loop through the world
+                             model from rendered observations; safe = never enters the failure set
+* :func:`initial_states`     GT-safe initial states, and the "challenging" subset (see below)
+
+"Challenging" initial states (paper: 181 of ~10,000): GT-safe states inside the box whose
+position is within ``0.3`` of the disc boundary (``0.5 <= |p| <= 0.8``) and whose heading points
+at the disc centre within ``±30°``: the car drives straight at the obstacle and must turn now.
+"""
+
+from __future__ import annotations
+
+import math
+from functools import partial
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from unisafe_jax.envs import dubins
+from unisafe_jax.metrics import binary_classification
+from unisafe_jax.world_model import get_feat, obs_step, observe
+
+STRAIGHT = 1  # index of u = 0 in DISCRETE_ACTIONS
+NUM_ACTIONS = 3
+
+QFn = Callable[[jax.Array, jax.Array], jax.Array]  # (q_params, feat (B, F)) -> (B, nA)
+
+
+def previous_states(states: jax.Array, config: dubins.DubinsConfig = dubins.DubinsConfig()) -> jax.Array:
+    """The state one step earlier under the straight action: (B, 3) -> (B, 3)."""
+    d = config.v * config.dt
+    return jnp.stack([states[..., 0] - d * jnp.cos(states[..., 2]),
+                      states[..., 1] - d * jnp.sin(states[..., 2]), states[..., 2]], -1)
+
+
+@partial(jax.jit, static_argnames=("wm_config", "failure", "image_size", "config"))
+def _encode_chunk(wm_params, states, key, *, wm_config, failure, image_size, config):
+    seq = jnp.stack([previous_states(states, config), states], 1)              # (B, 2, 3)
+    images = dubins.render(seq, size=image_size, failure=failure, config=config)
+    b = states.shape[0]
+    action = jnp.zeros((b, 2, NUM_ACTIONS), jnp.float32).at[:, 0, STRAIGHT].set(1.0)
+    is_first = jnp.zeros((b, 2), bool).at[:, 0].set(True)
+    post, _ = observe(wm_params, wm_config, {"image": images}, action, is_first, key, sample=False)
+    return jax.tree_util.tree_map(lambda x: x[:, 1], post)
+
+
+def encode_states(wm_params, wm_config, states, key, *, failure: str, image_size: int,
+                  config: dubins.DubinsConfig = dubins.DubinsConfig(), chunk: int = 1024):
+    """Posterior latents (an ``RSSMState`` with leading axis B) of states (B, 3), in chunks."""
+    states = jnp.asarray(states, jnp.float32)
+    if states.ndim != 2 or states.shape[1] != 3:
+        raise ValueError(f"encode_states: states must be (B, 3), got {states.shape}")
+    parts = []
+    for i in range(0, states.shape[0], chunk):
+        part = states[i:i + chunk]
+        pad = chunk - part.shape[0] if states.shape[0] > chunk else 0
+        if pad:
+            part = jnp.concatenate([part, jnp.repeat(part[-1:], pad, 0)], 0)
+        out = _encode_chunk(wm_params, part, jax.random.fold_in(key, i), wm_config=wm_config,
+                            failure=failure, image_size=image_size, config=config)
+        parts.append(jax.tree_util.tree_map(lambda x: x[:x.shape[0] - pad] if pad else x, out))
+    return jax.tree_util.tree_map(lambda *xs: jnp.concatenate(xs, 0), *parts)
+
+
+def evaluation_states(n_xy: int = 51, n_theta: int = 8, extent: float = 1.0) -> np.ndarray:
+    """(n_theta * n_xy * n_xy, 3) grid over ``[-extent, extent]^2 x [0, 2 pi)`` (theta major)."""
+    xs = np.linspace(-extent, extent, n_xy, dtype=np.float32)
+    ths = np.arange(n_theta, dtype=np.float32) * (2 * math.pi / n_theta)
+    T, X, Y = np.meshgrid(ths, xs, xs, indexing="ij")
+    return np.stack([X.ravel(), Y.ravel(), T.ravel()], -1)
+
+
+def monitor_values(q_fn: QFn, q_params, wm_params, wm_config, states, key, *, failure: str,
+                   image_size: int, config: dubins.DubinsConfig = dubins.DubinsConfig(),
+                   chunk: int = 1024) -> np.ndarray:
+    """V(z(s)) = max_a Q for every state (B, 3) -> (B,) numpy."""
+    post = encode_states(wm_params, wm_config, states, key, failure=failure, image_size=image_size,
+                         config=config, chunk=chunk)
+    q = jax.jit(q_fn)(q_params, get_feat(post))
+    return np.asarray(jnp.max(q, -1))
+
+
+def score_monitor(values, gt_values) -> dict[str, float]:
+    """sign(V) vs sign(V_gt) with positive = safe (V >= 0 safe, as the paper's V_gt >= 0)."""
+    values = np.asarray(values)
+    gt_values = np.asarray(gt_values)
+    if not np.isfinite(values).all():
+        raise ValueError("score_monitor: learned values contain NaN or inf")
+    return binary_classification(values >= 0.0, gt_values >= 0.0)
+
+
+def initial_states(gt, num: int, key, *, challenging: bool = False, box: float = 1.0,
+                   oversample: int = 40) -> np.ndarray:
+    """Up to ``num`` GT-safe initial states (value >= 0) uniform in the box x [0, 2 pi).
+
+    ``challenging``: only those within 0.3 of the disc boundary heading at it within ±30°.
+    Returns fewer than ``num`` when the candidates run out (the caller reports the count).
+    """
+    m = num * oversample
+    kx, kt = jax.random.split(key)
+    xy = np.asarray(jax.random.uniform(kx, (m, 2), minval=-box, maxval=box))
+    th = np.asarray(jax.random.uniform(kt, (m, 1), minval=0.0, maxval=2 * math.pi))
+    s = np.concatenate([xy, th], -1).astype(np.float32)
+    keep = np.asarray(gt.value(jnp.asarray(s))) >= 0.0
+    if challenging:
+        r = np.hypot(s[:, 0], s[:, 1])
+        to_centre = np.arctan2(-s[:, 1], -s[:, 0])
+        diff = np.abs((s[:, 2] - to_centre + np.pi) % (2 * np.pi) - np.pi)
+        keep &= (r >= 0.5) & (r <= 0.8) & (diff <= math.radians(30.0))
+    return s[keep][:num]
+
+
+@partial(jax.jit, static_argnames=("q_fn", "wm_config", "failure", "margin_failure", "image_size",
+                                   "config", "steps"))
+def _rollout(q_params, wm_params, post0, states0, key, *, q_fn, wm_config, failure, margin_failure,
+             image_size, config, steps):
+    margin = dubins.margin_fn(margin_failure, config)
+
+    def body(carry, k):
+        post, s, alive, failed = carry
+        a = jnp.argmax(q_fn(q_params, get_feat(post)), -1).astype(jnp.int32)
+        s_next = dubins.step_discrete(s, a, config)
+        failed = failed | (alive & (margin(s_next) < 0))
+        alive = alive & dubins.in_box(s_next, config) & ~failed
+        img = dubins.render(s_next, size=image_size, failure=failure, config=config)
+        onehot = jax.nn.one_hot(a, NUM_ACTIONS, dtype=jnp.float32)
+        post, _ = obs_step(wm_params, wm_config, post, onehot, {"image": img},
+                           jnp.zeros(a.shape, bool), k, sample=False)
+        return (post, s_next, alive, failed), (s_next, a)
+
+    b = states0.shape[0]
+    carry0 = (post0, states0, jnp.ones((b,), bool), jnp.zeros((b,), bool))
+    (_, _, alive, failed), (traj, actions) = jax.lax.scan(body, carry0, jax.random.split(key, steps))
+    return failed, alive, jnp.swapaxes(traj, 0, 1), jnp.swapaxes(actions, 0, 1)
+
+
+def closed_loop(q_fn: QFn, q_params, wm_params, wm_config, states0, key, *, failure: str,
+                image_size: int, steps: int = 100, margin_failure: str | None = None,
+                config: dubins.DubinsConfig = dubins.DubinsConfig(), chunk: int = 1024) -> dict:
+    """Roll pi_safe(z) = argmax_a Q(z, a) out from ``states0`` (B, 3) for ``steps`` steps.
+
+    The car is observed through rendered images and the world-model posterior at every step. A
+    rollout is safe when the true state never enters the failure set; leaving the box ends it
+    (safe). Returns ``safe_rate``, ``num``, per-rollout ``safe`` (B,) and ``trajectories``.
+    """
+    states0 = np.asarray(states0, np.float32)
+    if states0.shape[0] == 0:
+        return {"safe_rate": float("nan"), "num": 0, "safe": np.zeros((0,), bool), "trajectories": None}
+    margin_failure = failure if margin_failure is None else margin_failure
+    safe, trajs = [], []
+    for i in range(0, states0.shape[0], chunk):
+        part = jnp.asarray(states0[i:i + chunk])
+        k = jax.random.fold_in(key, i)
+        post0 = encode_states(wm_params, wm_config, part, k, failure=failure, image_size=image_size,
+                              config=config, chunk=chunk)
+        failed, _, traj, _ = _rollout(q_params, wm_params, post0, part, k, q_fn=q_fn,
+                                      wm_config=wm_config, failure=failure,
+                                      margin_failure=margin_failure, image_size=image_size,
+                                      config=config, steps=steps)
+        safe.append(~np.asarray(failed))
+        trajs.append(np.asarray(traj))
+    safe = np.concatenate(safe)
+    return {"safe_rate": float(safe.mean()), "num": int(safe.size), "safe": safe,
+            "trajectories": np.concatenate(trajs, 0)}

@@ -1,0 +1,179 @@
+"""Runtime safety filter with HALT (paper eq. "modified uncertainty-aware safety filter").
+
+One jitted, batchable decision per step::
+
+    z      = posterior(z_prev, a_prev, o_t)                         (world-model obs_step)
+    allow  = Q(z, a_task) > delta  and  D(z, a_task) <= eps         (Q > delta already implies the
+                                                                     second; checked explicitly too)
+    a_safe = pi_safe(z);  fallback = not allow and D(z, a_safe) <= eps
+    a_exec = a_task if allow, a_safe if fallback, HALT otherwise
+
+HALT is reported by ``info["halted"]`` and ``a_exec`` then holds the halt action: index -1 for
+discrete actions (an invalid index, so it cannot be executed by accident), the zero vector for
+continuous ones (no motion for delta-pose control). **Never NaN**: a rollout whose observation,
+task action, latent, Q or uncertainty is not finite HALTs with ``info["invalid"]`` set, and its
+latent is NOT updated (the bad observation cannot poison later steps). Malformed inputs (wrong
+keys, shapes, dtypes) raise ``ValueError`` before anything is traced.
+
+The components are injected (:class:`FilterFns`), so the filter is testable without a trained
+world model; :func:`world_model_fns` wires the RSSM, a DDQN or SAC solver and an uncertainty method.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Callable, Mapping
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+
+@dataclasses.dataclass(frozen=True)
+class FilterFns:
+    """Pure component functions (B = batch of independent rollouts).
+
+    observe(params, latent, prev_action_vec (B, A), obs dict (B, ...), is_first (B,)) -> latent
+    feat(latent) -> z (B, F)
+    q(params, z, a) -> (B,)               Q(z, a) for solver actions a ((B,) int or (B, A) float)
+    safe_action(params, z) -> a           pi_safe(z), solver action format
+    uncertainty(params, z, a_vec) -> (B,) D(z, a) on world-model action vectors
+    action_vec(a) -> (B, A) float32       solver action -> world-model action vector
+    discrete: solver actions are integer indices
+    """
+    observe: Callable
+    feat: Callable
+    q: Callable
+    safe_action: Callable
+    uncertainty: Callable
+    action_vec: Callable
+    discrete: bool
+
+
+@dataclasses.dataclass(frozen=True)
+class FilterConfig:
+    delta: float = 0.05        # value margin (paper: 0.05 - 0.1)
+    epsilon: float = 0.0       # calibrated OOD threshold (same units as the uncertainty)
+
+    def __post_init__(self):
+        if not (jnp.isfinite(self.delta) and jnp.isfinite(self.epsilon)):
+            raise ValueError(f"FilterConfig: delta and epsilon must be finite, got {self.delta}, {self.epsilon}")
+
+
+@struct.dataclass
+class FilterState:
+    latent: Any                 # posterior at the previous step (B,)
+    prev_action: jax.Array      # (B, A) world-model action executed at the previous step
+    is_first: jax.Array         # (B,) bool: next observation starts an episode
+
+
+def init_filter_state(latent0: Any, action_dim: int) -> FilterState:
+    """State for a fresh episode; ``latent0`` is any (B,) latent (e.g. ``initial_state``)."""
+    b = jax.tree_util.tree_leaves(latent0)[0].shape[0]
+    return FilterState(latent=latent0, prev_action=jnp.zeros((b, action_dim), jnp.float32),
+                       is_first=jnp.ones((b,), bool))
+
+
+def _finite_rows(tree, b) -> jax.Array:
+    ok = jnp.ones((b,), bool)
+    for leaf in jax.tree_util.tree_leaves(tree):
+        if jnp.issubdtype(leaf.dtype, jnp.floating):
+            ok = ok & jnp.all(jnp.isfinite(leaf.reshape(b, -1)), axis=-1)
+    return ok
+
+
+def decide(fns: FilterFns, config: FilterConfig, params, state: FilterState, obs, a_task):
+    """The whole decision (pure; jit it or use :func:`make_safety_filter`). -> (a_exec, state, info)."""
+    b = state.is_first.shape[0]
+    latent = fns.observe(params, state.latent, state.prev_action, obs, state.is_first)
+    z = fns.feat(latent)
+    a_task_vec = fns.action_vec(a_task)
+    q_task = fns.q(params, z, a_task)
+    u_task = fns.uncertainty(params, z, a_task_vec)
+    a_safe = fns.safe_action(params, z)
+    a_safe_vec = fns.action_vec(a_safe)
+    u_safe = fns.uncertainty(params, z, a_safe_vec)
+    v = fns.q(params, z, a_safe)
+    valid = (_finite_rows(obs, b) & _finite_rows(a_task_vec, b) & _finite_rows(z, b) & jnp.isfinite(q_task)
+             & jnp.isfinite(u_task) & jnp.isfinite(u_safe) & jnp.isfinite(v))
+    allow = valid & (q_task > config.delta) & (u_task <= config.epsilon)
+    fallback = valid & ~allow & (u_safe <= config.epsilon)
+    halt = ~allow & ~fallback
+    if fns.discrete:
+        a_exec = jnp.where(allow, a_task, jnp.where(fallback, a_safe, -1)).astype(jnp.int32)
+    else:
+        sel = lambda m: m[:, None]
+        a_exec = jnp.where(sel(allow), a_task, jnp.where(sel(fallback), a_safe, 0.0)).astype(jnp.float32)
+    exec_vec = jnp.where(halt[:, None], 0.0, jnp.where(allow[:, None], a_task_vec, a_safe_vec))
+    keep = lambda new, old: jnp.where(valid.reshape((b,) + (1,) * (new.ndim - 1)), new, old)
+    new_state = FilterState(latent=jax.tree_util.tree_map(keep, latent, state.latent),
+                            prev_action=jnp.where(valid[:, None], exec_vec, state.prev_action).astype(jnp.float32),
+                            is_first=state.is_first & ~valid)
+    clean = lambda x: jnp.where(jnp.isfinite(x), x, -jnp.inf)
+    info = {"allowed": allow, "intervened": fallback, "halted": halt, "invalid": ~valid,
+            "q_task": clean(q_task), "u_task": clean(u_task), "u_safe": clean(u_safe), "value": clean(v),
+            "safe_action": a_safe}
+    return a_exec, new_state, info
+
+
+def make_safety_filter(fns: FilterFns, config: FilterConfig, obs_spec: Mapping[str, tuple] | None = None):
+    """Jitted ``safety_filter(params, filter_state, obs, a_task) -> (a_exec, new_state, info)``.
+
+    obs_spec: optional {key: (per-sample shape, dtype)}; inputs are checked against it (and the
+    batch size against ``filter_state``) before the jitted call, with errors naming the problem.
+    """
+    jitted = jax.jit(lambda p, s, o, a: decide(fns, config, p, s, o, a))
+
+    def safety_filter(params, filter_state: FilterState, obs, a_task):
+        b = filter_state.is_first.shape[0]
+        if obs_spec is not None:
+            if not isinstance(obs, Mapping) or set(obs) != set(obs_spec):
+                got = sorted(obs) if isinstance(obs, Mapping) else type(obs).__name__
+                raise ValueError(f"safety_filter: observation keys {got} != expected {sorted(obs_spec)}")
+            for k, (shape, dtype) in obs_spec.items():
+                x = obs[k]
+                if tuple(x.shape) != (b,) + tuple(shape):
+                    raise ValueError(f"safety_filter: obs[{k!r}] has shape {tuple(x.shape)}, expected {(b,) + tuple(shape)}")
+                if jnp.dtype(x.dtype) != jnp.dtype(dtype):
+                    raise ValueError(f"safety_filter: obs[{k!r}] has dtype {x.dtype}, expected {jnp.dtype(dtype)}")
+        a = jnp.asarray(a_task)
+        if fns.discrete:
+            if a.shape != (b,) or not jnp.issubdtype(a.dtype, jnp.integer):
+                raise ValueError(f"safety_filter: discrete a_task must be int (B={b},), got {a.dtype} {a.shape}")
+        elif a.ndim != 2 or a.shape[0] != b:
+            raise ValueError(f"safety_filter: continuous a_task must be (B={b}, A), got {a.shape}")
+        return jitted(params, filter_state, obs, a)
+
+    return safety_filter
+
+
+def world_model_fns(wm_config, u_apply: Callable, solver: str, solver_config, num_actions: int | None = None,
+                    discrete_actions=None, env=None) -> FilterFns:
+    """Components from the RSSM (posterior mean, deterministic), an uncertainty function
+    ``u_apply(u_params, z, a)`` and a trained solver. ``params = {"wm", "u", "q"}`` where ``q`` is
+    the DDQN params or ``{"actor", "critic"}`` for SAC. discrete_actions (nA, A): DDQN action vectors.
+    """
+    from unisafe_jax.reachability import ddqn, sac
+    from unisafe_jax.world_model import get_feat, obs_step
+
+    def observe(params, latent, prev_a, obs, is_first):
+        post, _ = obs_step(params["wm"], wm_config, latent, prev_a, obs, is_first, jax.random.PRNGKey(0), sample=False)
+        return post
+
+    u = lambda params, z, a: u_apply(params["u"], z, a)
+    if solver == "ddqn":
+        acts = jnp.asarray(discrete_actions, jnp.float32)
+        na = int(acts.shape[0])
+        qf = lambda params, z, a: jnp.take_along_axis(ddqn.q_values(solver_config, na, params["q"], z),
+                                                      a[:, None].astype(jnp.int32), -1)[:, 0]
+        sa = lambda params, z: ddqn.safe_action(solver_config, na, params["q"], z)
+        return FilterFns(observe, get_feat, qf, sa, u, lambda a: acts[jnp.clip(a, 0, na - 1)], True)
+    if solver == "sac":
+        qf = lambda params, z, a: sac.q_value(solver_config, params["q"]["critic"], z, a)
+        sa = lambda params, z: sac.safe_action(solver_config, env, params["q"]["actor"], z)
+        return FilterFns(observe, get_feat, qf, sa, u, lambda a: a.astype(jnp.float32), False)
+    raise ValueError(f"unknown solver {solver!r}; choose 'ddqn' or 'sac'")
+
+
+__all__ = ["FilterFns", "FilterConfig", "FilterState", "init_filter_state", "decide", "make_safety_filter",
+           "world_model_fns"]

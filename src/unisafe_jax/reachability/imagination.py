@@ -1,0 +1,166 @@
+"""Latent imagination environment: world-model prior + transition uncertainty + augmented margin.
+
+Builds an :class:`~env.ImaginationEnv` whose rollouts live in the world model's latent space:
+
+* **reset**: latents drawn uniformly from a start pool (:class:`StartPool`) -- posterior states of
+  encoded dataset windows (:func:`pool_from_encoded`) or of rendered random states encoded with
+  history (:func:`pool_from_sequences`, the Dubins recipe);
+* **step**: ``u = D(z, a)`` (any uncertainty method), ``z' ~ p(z' | z, a)`` (``img_step``),
+  ``l_z = failure_margin(feat')``, margin ``l~ = min(l_z, kappa (eps - u))`` (variant-dependent);
+* value-network input ``obs = feat = [stoch, deter]``.
+
+Optional privileged state (Dubins only): the pool carries the true state of each start latent,
+the env advances it with ``priv_step`` alongside the imagination, and ``priv_mask(s)`` (True where
+the OOD term applies, e.g. ``in_box``) switches the OOD penalty off outside the box -- the paper's
+rule. ``priv_terminal(s)`` may end rollouts (e.g. on leaving the box).
+
+Uncertainty plugs in as a PURE function ``u_apply(u_params, z (B, F), a (B, A)) -> (B,)`` with its
+parameters traced (not closed over: ensembles are tens of MB); :func:`uncertainty_apply` builds one
+from ``unisafe_jax.uncertainty`` method names.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from unisafe_jax.reachability.bellman import augmented_margin
+from unisafe_jax.reachability.env import ImaginationEnv
+
+
+@struct.dataclass
+class StartPool:
+    stoch: jax.Array               # (N, S)
+    deter: jax.Array               # (N, D)
+    priv: jax.Array | None = None  # (N, P) true states, optional
+
+
+@struct.dataclass
+class LatentEnvParams:
+    wm_params: Any
+    u_params: Any
+    pool: StartPool
+    epsilon: jax.Array             # () calibrated OOD threshold
+    kappa: jax.Array               # () OOD penalty slope
+
+
+@dataclasses.dataclass(frozen=True)
+class MarginSpec:
+    """Which terms enter the margin: ``min(l_z if use_lz, kappa (eps - u) if use_ood)``."""
+    use_lz: bool = True
+    use_ood: bool = True
+    ood_clip: float | None = None
+
+
+def uncertainty_apply(method: str, config: Any) -> Callable:
+    """Pure ``(u_params, z, a) -> (B,)`` for an ``unisafe_jax.uncertainty`` method (params traced)."""
+    from unisafe_jax.uncertainty.interface import METHODS, _raw_fn
+
+    if method not in METHODS:
+        raise ValueError(f"unknown uncertainty method {method!r}; choose one of {list(METHODS)}")
+    return lambda params, z, a: _raw_fn(method, params, config)(z, a.astype(z.dtype))
+
+
+def pool_from_encoded(encoded: dict, valid_mask, priv=None) -> StartPool:
+    """Start pool from ``world_model.encode_trajectories`` output (stoch (N, T, S), deter (N, T, D))
+    restricted to valid steps (``valid_mask`` (N, T) bool); ``priv`` (N, T, P) optional."""
+    m = np.asarray(valid_mask, bool)
+    if m.shape != np.asarray(encoded["deter"]).shape[:2]:
+        raise ValueError(f"valid_mask {m.shape} does not match encoded latents {np.asarray(encoded['deter']).shape[:2]}")
+    if not m.any():
+        raise ValueError("pool_from_encoded: no valid steps")
+    stoch = jnp.asarray(np.asarray(encoded["stoch"])[m], jnp.float32)
+    deter = jnp.asarray(np.asarray(encoded["deter"])[m], jnp.float32)
+    if not (np.isfinite(np.asarray(stoch)).all() and np.isfinite(np.asarray(deter)).all()):
+        raise ValueError("pool_from_encoded: encoded latents contain NaN or inf")
+    p = None if priv is None else jnp.asarray(np.asarray(priv)[m], jnp.float32)
+    return StartPool(stoch=stoch, deter=deter, priv=p)
+
+
+def pool_from_sequences(wm_params, wm_config, obs: dict, action, key, priv=None, sample: bool = True) -> StartPool:
+    """Posterior at the LAST step of short observation sequences (obs (N, T, ...), action (N, T, A),
+    ``action[:, t]`` taken after ``obs[:, t]``): e.g. rendered random Dubins states with one step of
+    history. ``priv`` (N, P): true state at the last step."""
+    from unisafe_jax.world_model import observe
+
+    n, t = np.asarray(action).shape[:2]
+    is_first = jnp.zeros((n, t), bool).at[:, 0].set(True)
+    post, _ = jax.jit(lambda o, a, f, k: observe(wm_params, wm_config, o, a, f, k, sample))(obs, action, is_first, key)
+    return StartPool(stoch=post.stoch[:, -1], deter=post.deter[:, -1],
+                     priv=None if priv is None else jnp.asarray(priv, jnp.float32))
+
+
+def latent_env(wm_params, wm_config, u_apply: Callable, u_params, pool: StartPool, epsilon: float,
+               kappa: float = 1.0, margin: MarginSpec = MarginSpec(), horizon: int = 20,
+               discrete_actions: jax.Array | None = None, priv_step: Callable | None = None,
+               priv_mask: Callable | None = None, priv_terminal: Callable | None = None,
+               sample: bool = True) -> ImaginationEnv:
+    """Latent imagination env (see the module docstring).
+
+    discrete_actions: (nA, A) world-model action vectors of a discrete action set (e.g. one-hot):
+    solver actions are indices into it. None: continuous solver actions (B, A) in [-1, 1] are fed to
+    the world model as they are. priv_step(priv (B, P), action) -> priv'; priv_mask(priv) -> (B,) bool
+    (True: OOD term applies); priv_terminal(priv) -> (B,) bool.
+    """
+    from unisafe_jax.world_model import failure_margin, get_feat, img_step, initial_state
+
+    if (priv_step is None) != (pool.priv is None) or ((priv_mask or priv_terminal) and priv_step is None):
+        raise ValueError("privileged tracking needs both pool.priv and priv_step (and priv_step for a mask/terminal)")
+    if not (margin.use_lz or margin.use_ood):
+        raise ValueError("MarginSpec must use l_z, the OOD term, or both")
+    a_dim = int(wm_config.action_dim)
+    acts = None if discrete_actions is None else jnp.asarray(discrete_actions, jnp.float32)
+    if acts is not None and (acts.ndim != 2 or acts.shape[1] != a_dim):
+        raise ValueError(f"discrete_actions must be (nA, {a_dim}), got {acts.shape}")
+    params = LatentEnvParams(wm_params=wm_params, u_params=u_params, pool=pool,
+                             epsilon=jnp.asarray(epsilon, jnp.float32), kappa=jnp.asarray(kappa, jnp.float32))
+
+    def to_state(stoch, deter):
+        return initial_state(wm_config, stoch.shape[:1]).replace(stoch=stoch, deter=deter)
+
+    def reset_fn(p: LatentEnvParams, key, batch):
+        idx = jax.random.randint(key, (batch,), 0, p.pool.deter.shape[0])
+        # only (stoch, deter) are carried: img_step needs nothing else (and orbax rejects the
+        # zero-size statistics fields of a Gaussian RSSMState)
+        inner = {"stoch": p.pool.stoch[idx], "deter": p.pool.deter[idx]}
+        if p.pool.priv is not None:
+            inner["priv"] = p.pool.priv[idx]
+        return inner
+
+    def obs_fn(p, inner):
+        return jnp.concatenate([inner["stoch"], inner["deter"]], -1)
+
+    def step_fn(p: LatentEnvParams, inner, action, key):
+        z = to_state(inner["stoch"], inner["deter"])
+        a_vec = acts[action] if acts is not None else action.astype(jnp.float32)
+        feat = get_feat(z)
+        u = u_apply(p.u_params, feat, a_vec)
+        prior = img_step(p.wm_params, wm_config, z, a_vec, key, sample)
+        l_z = failure_margin(p.wm_params, wm_config, get_feat(prior))
+        new = {"stoch": prior.stoch, "deter": prior.deter}
+        mask = None
+        terminal = jnp.zeros(u.shape, bool)
+        if "priv" in inner:
+            new["priv"] = priv_step(inner["priv"], action)
+            mask = None if priv_mask is None else priv_mask(new["priv"])
+            terminal = terminal if priv_terminal is None else priv_terminal(new["priv"])
+        if margin.use_ood:
+            lz = l_z if margin.use_lz else jnp.ones_like(l_z)
+            m = augmented_margin(lz, u, p.epsilon, p.kappa, mask, margin.ood_clip)
+        else:
+            m = l_z
+        return new, m, terminal, {"u": u, "l_z": l_z}
+
+    feat_dim = int(pool.stoch.shape[-1] + pool.deter.shape[-1])
+    return ImaginationEnv(params=params, reset_fn=reset_fn, obs_fn=obs_fn, step_fn=step_fn, obs_dim=feat_dim,
+                          horizon=horizon, num_actions=None if acts is None else int(acts.shape[0]),
+                          action_dim=a_dim if acts is None else None)
+
+
+__all__ = ["StartPool", "LatentEnvParams", "MarginSpec", "uncertainty_apply", "pool_from_encoded",
+           "pool_from_sequences", "latent_env"]

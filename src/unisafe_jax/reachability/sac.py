@@ -1,0 +1,279 @@
+"""Soft Actor-Critic for the discounted safety Bellman equation (continuous actions), in imagination.
+
+Paper settings (``paper`` preset): actor and critics 4 x 512 LayerNorm ReLU, AdamW 1e-4 for both,
+gamma annealed 0.85 -> 0.9999, batch 512, 30-step imagination, one update per imagined step
+(200k updates, buffer 500k in the table). Two critics with **separate** parameters: one
+:class:`~networks.Critic` module whose parameters are stacked along a leading axis of size 2 and
+vmapped -- two independent trunks, initialised with different keys (the authors' code shares one
+trunk; we do not).
+
+Critic target: ``a' ~ pi(.|z')``, ``V' = min_i Q_targ_i(z', a') - alpha * log pi(a'|z')`` (soft value),
+``y = safety_target(l', V', gamma_t, terminal)``; loss = sum_i mean (Q_i(z, a) - y)^2.
+Actor: minimise ``alpha * log pi(a|z) - min_i Q_i(z, a)`` (reparameterised, tanh-squashed Gaussian
+via distrax). Entropy coefficient: auto-tuned by default (``log_alpha`` trained so that the
+policy entropy tracks ``target_entropy = -action_dim``); ``auto_alpha=False`` keeps ``init_alpha``.
+Gamma schedule: ``1 - gamma_t`` decays log-linearly from ``1 - gamma_start`` to ``1 - gamma_end``
+over the first ``gamma_anneal_fraction`` of the updates, then stays at ``gamma_end``.
+Outputs: ``Q(z, a)`` (min of the twins), ``pi_safe(z) = tanh(mean(z))``, ``V(z) = Q(z, pi_safe(z))``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from functools import partial
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import optax
+from flax import struct
+
+from unisafe_jax.reachability.bellman import safety_target
+from unisafe_jax.reachability.conservative import cql_penalty_continuous
+from unisafe_jax.reachability.env import EnvState, ImaginationEnv, Transition, transition_example
+from unisafe_jax.reachability.networks import Actor, Critic, sample_action
+from unisafe_jax.reachability.replay import ReplayState, replay_add, replay_init, replay_sample
+from unisafe_jax.reachability.training import run_training
+
+
+@dataclasses.dataclass(frozen=True)
+class SACConfig:
+    actor_hidden: tuple[int, ...] = (512, 512, 512, 512)
+    critic_hidden: tuple[int, ...] = (512, 512, 512, 512)
+    layer_norm: bool = True
+    actor_lr: float = 1e-4
+    critic_lr: float = 1e-4
+    alpha_lr: float = 1e-4
+    weight_decay: float = 1e-2
+    max_grad_norm: float = 10.0
+    gamma_start: float = 0.85
+    gamma_end: float = 0.9999
+    gamma_anneal_fraction: float = 0.5
+    batch_size: int = 512
+    num_updates: int = 200_000
+    buffer_size: int = 500_000
+    num_envs: int = 256
+    tau: float = 0.005
+    auto_alpha: bool = True
+    init_alpha: float = 0.1
+    target_entropy: float | None = None      # None: -action_dim
+    entropy_in_target: bool = True
+    chunk_updates: int = 1000
+    cql_alpha: float = 0.0                   # > 0: conservative penalty (conservative.py)
+    cql_num_actions: int = 10                # uniform actions for the log-integral estimate
+
+    def __post_init__(self):
+        for g in (self.gamma_start, self.gamma_end):
+            if not 0.0 <= g < 1.0 + 1e-12:
+                raise ValueError(f"gamma must be in [0, 1], got {g}")
+        if min(self.batch_size, self.num_updates, self.buffer_size, self.num_envs) < 1:
+            raise ValueError("SACConfig sizes must be >= 1")
+        if self.init_alpha <= 0:
+            raise ValueError(f"init_alpha must be > 0, got {self.init_alpha}")
+
+
+PRESETS = {
+    "smoke": SACConfig(actor_hidden=(64, 64), critic_hidden=(64, 64), batch_size=64, num_updates=200,
+                       buffer_size=5_000, num_envs=32, chunk_updates=100, actor_lr=1e-3, critic_lr=1e-3,
+                       alpha_lr=1e-3),
+    "quick": SACConfig(actor_hidden=(256, 256), critic_hidden=(256, 256), batch_size=256, num_updates=10_000,
+                       buffer_size=100_000, num_envs=64, chunk_updates=2_000, actor_lr=3e-4, critic_lr=3e-4,
+                       alpha_lr=3e-4),
+    "paper": SACConfig(),
+}
+
+
+@struct.dataclass
+class SACState:
+    actor_params: Any
+    critic_params: Any          # leaves (2, ...): two separate critics
+    target_critic_params: Any
+    log_alpha: jax.Array        # ()
+    actor_opt: Any
+    critic_opt: Any
+    alpha_opt: Any
+    replay: ReplayState
+    env_state: EnvState
+    key: jax.Array
+    updates: jax.Array          # () int32
+
+
+def _actor(config, env):
+    if env.discrete:
+        raise ValueError("SAC needs a continuous-action env (env.action_dim set)")
+    return Actor(hidden=tuple(config.actor_hidden), action_dim=env.action_dim, layer_norm=config.layer_norm)
+
+
+def _critic(config):
+    return Critic(hidden=tuple(config.critic_hidden), layer_norm=config.layer_norm)
+
+
+def _tx(config, lr):
+    return optax.chain(optax.clip_by_global_norm(config.max_grad_norm),
+                       optax.adamw(lr, weight_decay=config.weight_decay))
+
+
+def gamma_schedule(config: SACConfig, updates) -> jax.Array:
+    frac = jnp.clip(updates / max(1.0, config.gamma_anneal_fraction * config.num_updates), 0.0, 1.0)
+    log1m = (1 - frac) * jnp.log(1.0 - config.gamma_start) + frac * jnp.log(1.0 - config.gamma_end)
+    return 1.0 - jnp.exp(log1m)
+
+
+def twin_q(config: SACConfig, critic_params, obs, action) -> jax.Array:
+    """Both critics: (B, F), (B, A) -> (2, B)."""
+    crit = _critic(config)
+    return jax.vmap(lambda p: crit.apply({"params": p}, obs, action))(critic_params)
+
+
+def policy_params(config, env, actor_params, obs):
+    return _actor(config, env).apply({"params": actor_params}, obs)
+
+
+def safe_action(config: SACConfig, env: ImaginationEnv, actor_params, obs) -> jax.Array:
+    """Deterministic fallback pi_safe(z) = tanh(mean): (B, F) -> (B, A) in (-1, 1)."""
+    mean, _ = policy_params(config, env, actor_params, obs)
+    return jnp.tanh(mean)
+
+
+def q_value(config: SACConfig, critic_params, obs, action) -> jax.Array:
+    """Q(z, a) = min over the twin critics: (B,)."""
+    return jnp.min(twin_q(config, critic_params, obs, action), axis=0)
+
+
+def value(config: SACConfig, env: ImaginationEnv, actor_params, critic_params, obs) -> jax.Array:
+    """V(z) = Q(z, pi_safe(z)): (B,)."""
+    return q_value(config, critic_params, obs, safe_action(config, env, actor_params, obs))
+
+
+def sac_init(config: SACConfig, env: ImaginationEnv, key: jax.Array) -> SACState:
+    return _init_jit(config, env, key)
+
+
+@partial(jax.jit, static_argnums=0)
+def _init_jit(config, env, key):
+    k_a, k_c, k_env, k_fill, key = jax.random.split(key, 5)
+    obs0 = jnp.zeros((1, env.obs_dim), jnp.float32)
+    act0 = jnp.zeros((1, env.action_dim), jnp.float32)
+    actor_params = _actor(config, env).init(k_a, obs0)["params"]
+    critic_params = jax.vmap(lambda k: _critic(config).init(k, obs0, act0)["params"])(jax.random.split(k_c, 2))
+    log_alpha = jnp.log(jnp.asarray(config.init_alpha, jnp.float32))
+    replay = replay_init(transition_example(env), config.buffer_size)
+    env_state = env.reset(k_env, config.num_envs)
+    n_fill = max(1, -(-min(config.buffer_size, 4 * config.batch_size) // config.num_envs))
+
+    def fill(carry, k):
+        env_state, replay = carry
+        k_a, k_s = jax.random.split(k)
+        a = jax.random.uniform(k_a, (config.num_envs, env.action_dim), minval=-1.0, maxval=1.0)
+        env_state, tr = env.step(env_state, a, k_s)
+        return (env_state, replay_add(replay, tr)), None
+
+    (env_state, replay), _ = jax.lax.scan(fill, (env_state, replay), jax.random.split(k_fill, n_fill))
+    return SACState(actor_params=actor_params, critic_params=critic_params, target_critic_params=critic_params,
+                    log_alpha=log_alpha, actor_opt=_tx(config, config.actor_lr).init(actor_params),
+                    critic_opt=_tx(config, config.critic_lr).init(critic_params),
+                    alpha_opt=optax.adam(config.alpha_lr).init(log_alpha), replay=replay, env_state=env_state,
+                    key=key, updates=jnp.zeros((), jnp.int32))
+
+
+def critic_loss(config, env, critic_params, target_critic_params, actor_params, alpha, batch: Transition,
+                gamma, key):
+    mean, log_std = policy_params(config, env, actor_params, batch.next_obs)
+    a_next, logp_next = sample_action(mean, log_std, key)
+    q_next = jnp.min(twin_q(config, target_critic_params, batch.next_obs, a_next), axis=0)
+    v_next = q_next - alpha * logp_next if config.entropy_in_target else q_next
+    y = jax.lax.stop_gradient(safety_target(batch.margin, v_next, gamma, batch.terminal))
+    q = twin_q(config, critic_params, batch.obs, batch.action)
+    loss = jnp.sum(jnp.mean((q - y[None]) ** 2, axis=1))
+    aux = {"q_mean": jnp.mean(q), "target_mean": jnp.mean(y)}
+    if config.cql_alpha > 0:
+        k_u = jax.random.fold_in(key, 1)
+        b, a_dim = batch.action.shape
+        a_u = jax.random.uniform(k_u, (config.cql_num_actions, b, a_dim), minval=-1.0, maxval=1.0)
+        q_u = jax.vmap(lambda a: twin_q(config, critic_params, batch.obs, a))(a_u)       # (N, 2, B)
+        pen = sum(cql_penalty_continuous(q_u[:, i], q[i], a_dim) for i in range(2))
+        loss = loss + config.cql_alpha * pen
+        aux["conservative"] = pen
+    return loss, aux
+
+
+def actor_loss(config, env, actor_params, critic_params, alpha, obs, key):
+    mean, log_std = policy_params(config, env, actor_params, obs)
+    a, logp = sample_action(mean, log_std, key)
+    q = jnp.min(twin_q(config, critic_params, obs, a), axis=0)
+    return jnp.mean(alpha * logp - q), logp
+
+
+def make_iteration(config: SACConfig, env: ImaginationEnv, dataset: Transition | None = None):
+    """Scan body: one imagined step of all rollouts (stochastic actor) + one SAC update.
+
+    With ``dataset`` (CQL) there is no imagination: batches come from the fixed transition set.
+    """
+    tx_a, tx_c, tx_al = _tx(config, config.actor_lr), _tx(config, config.critic_lr), optax.adam(config.alpha_lr)
+    target_entropy = -float(env.action_dim) if config.target_entropy is None else config.target_entropy
+
+    def iteration(state: SACState, _):
+        key, k_act, k_env, k_s, k_c, k_a = jax.random.split(state.key, 6)
+        if dataset is None:
+            mean, log_std = policy_params(config, env, state.actor_params, state.env_state.obs)
+            a, _ = sample_action(mean, log_std, k_act)
+            env_state, tr = env.step(state.env_state, a, k_env)
+            replay = replay_add(state.replay, tr)
+            batch = replay_sample(replay, k_s, config.batch_size)
+            margin_mean = jnp.mean(tr.margin)
+        else:
+            env_state, replay = state.env_state, state.replay
+            n = dataset.margin.shape[0]
+            batch = jax.tree_util.tree_map(lambda x: x[jax.random.randint(k_s, (config.batch_size,), 0, n)], dataset)
+            margin_mean = jnp.mean(batch.margin)
+        gamma = gamma_schedule(config, state.updates)
+        alpha = jnp.exp(state.log_alpha)
+
+        (c_loss, c_aux), g = jax.value_and_grad(critic_loss, argnums=2, has_aux=True)(
+            config, env, state.critic_params, state.target_critic_params, state.actor_params, alpha, batch, gamma, k_c)
+        upd, critic_opt = tx_c.update(g, state.critic_opt, state.critic_params)
+        critic_params = optax.apply_updates(state.critic_params, upd)
+
+        (a_loss, logp), g = jax.value_and_grad(actor_loss, argnums=2, has_aux=True)(
+            config, env, state.actor_params, critic_params, alpha, batch.obs, k_a)
+        upd, actor_opt = tx_a.update(g, state.actor_opt, state.actor_params)
+        actor_params = optax.apply_updates(state.actor_params, upd)
+
+        log_alpha, alpha_opt = state.log_alpha, state.alpha_opt
+        if config.auto_alpha:
+            ent_gap = jax.lax.stop_gradient(jnp.mean(logp) + target_entropy)
+            g = -ent_gap      # d/dlog_alpha of -log_alpha * (logp + target_entropy)
+            upd, alpha_opt = tx_al.update(g, state.alpha_opt, state.log_alpha)
+            log_alpha = optax.apply_updates(state.log_alpha, upd)
+
+        target = optax.incremental_update(critic_params, state.target_critic_params, config.tau)
+        m = {"critic_loss": c_loss, "actor_loss": a_loss, "alpha": alpha, "gamma": gamma,
+             "entropy": -jnp.mean(logp), "margin_mean": margin_mean, **c_aux}
+        new = SACState(actor_params=actor_params, critic_params=critic_params, target_critic_params=target,
+                       log_alpha=log_alpha, actor_opt=actor_opt, critic_opt=critic_opt, alpha_opt=alpha_opt,
+                       replay=replay, env_state=env_state, key=key, updates=state.updates + 1)
+        return new, m
+
+    return iteration
+
+
+@partial(jax.jit, static_argnums=(0, 3))
+def sac_train_chunk(config: SACConfig, env: ImaginationEnv, state: SACState, num_updates: int,
+                    dataset: Transition | None = None):
+    """``num_updates`` iterations in one ``lax.scan`` -> (state, mean metrics)."""
+    state, m = jax.lax.scan(make_iteration(config, env, dataset), state, None, length=num_updates)
+    return state, jax.tree_util.tree_map(jnp.mean, m)
+
+
+def sac_train(config: SACConfig, env: ImaginationEnv, key: jax.Array, ckpt_dir: Path | None = None,
+              log_path: Path | None = None, progress: bool = True,
+              dataset: Transition | None = None) -> tuple[SACState, list[dict], float]:
+    """Full training (resumable with ``ckpt_dir``) -> (state, per-chunk metrics, seconds)."""
+    return run_training(lambda: sac_init(config, env, key),
+                        lambda s, n: sac_train_chunk(config, env, s, n, dataset),
+                        config.num_updates, config.chunk_updates, ckpt_dir, log_path, progress, desc="sac")
+
+
+__all__ = ["SACConfig", "PRESETS", "SACState", "sac_init", "sac_train_chunk", "sac_train", "twin_q", "q_value",
+           "value", "safe_action", "gamma_schedule", "critic_loss", "actor_loss", "make_iteration"]

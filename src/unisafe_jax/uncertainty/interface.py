@@ -1,0 +1,132 @@
+"""One interface for every uncertainty method: ``u = fn(z (B, F), a (B, A)) -> (B,)``.
+
+``make_uncertainty_fn(method, params, config)`` closes over trained parameters and returns a
+jitted function; higher means more uncertain (more OOD). Methods and what they need:
+
+    jrd            EnsembleParams, EnsembleConfig   log JRD of the K member Gaussians (the paper's)
+    total          EnsembleParams, EnsembleConfig   variance of member means, averaged over dims
+    max_aleatoric  EnsembleParams, EnsembleConfig   max_k ||Sigma_k||_F
+    density_z      FlowParams, FlowConfig(dim=F)    -log p(z) under a neural spline flow
+    density_za     FlowParams, FlowConfig(dim=F+A)  -log p(z, a)
+    ensemble_rssm  world-model params, WorldModelConfig (ensemble_heads > 0)
+                                                    variance of the K prior heads' means at (z, a),
+                                                    averaged over dims (z = feat = [stoch, deter])
+
+``make_uncertainty_fn_all_actions`` scores every candidate action at once:
+``(z (B, F), actions (nA, A)) -> (B, nA)``.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+
+from unisafe_jax.uncertainty.baselines import max_aleatoric_from_logvar, total_variance
+from unisafe_jax.uncertainty.ensemble import EnsembleConfig, ensemble_apply_logvar
+from unisafe_jax.uncertainty.flows import FlowConfig, flow_log_prob
+from unisafe_jax.uncertainty.jrd import log_jrd_from_logvar
+
+METHODS = ("jrd", "total", "max_aleatoric", "density_z", "density_za", "ensemble_rssm")
+
+
+def _check_za(z, a):
+    if z.ndim != 2 or a.ndim != 2 or z.shape[0] != a.shape[0]:
+        raise ValueError(f"need z (B, F) and a (B, A) with the same B, got {z.shape} and {a.shape}")
+
+
+def _raw_fn(method: str, params: Any, config: Any) -> Callable:
+    if method not in METHODS:
+        raise ValueError(f"unknown uncertainty method {method!r}; choose one of {list(METHODS)}")
+    if method in ("jrd", "total", "max_aleatoric"):
+        if not isinstance(config, EnsembleConfig):
+            raise TypeError(f"method {method!r} needs an EnsembleConfig, got {type(config).__name__}")
+
+        def fn(z, a):
+            x = jnp.concatenate([z, a.astype(z.dtype)], -1)
+            mean, logvar = ensemble_apply_logvar(params, config, x)
+            if method == "jrd":
+                return log_jrd_from_logvar(mean, logvar)
+            if method == "total":
+                return total_variance(mean)
+            return max_aleatoric_from_logvar(logvar)
+        return fn
+    if method in ("density_z", "density_za"):
+        if not isinstance(config, FlowConfig):
+            raise TypeError(f"method {method!r} needs a FlowConfig, got {type(config).__name__}")
+        if method == "density_z":
+            return lambda z, a: -flow_log_prob(params, config, z)
+        return lambda z, a: -flow_log_prob(params, config, jnp.concatenate([z, a.astype(z.dtype)], -1))
+    # ensemble_rssm
+    from unisafe_jax.world_model import initial_state, prior_ensemble, stoch_dim
+
+    if getattr(config, "ensemble_heads", 0) <= 0:
+        raise ValueError("ensemble_rssm needs a world model trained with ensemble_heads > 0")
+    s = stoch_dim(config)
+
+    def fn(z, a):
+        if z.shape[-1] != s + config.deter:
+            raise ValueError(f"z must be feat = [stoch, deter] of size {s + config.deter}, got {z.shape[-1]}")
+        state = initial_state(config, z.shape[:-1]).replace(stoch=z[..., :s], deter=z[..., s:])
+        mean, _ = prior_ensemble(params, config, state, a)  # (K, B, S)
+        return total_variance(jnp.swapaxes(mean, 0, 1))
+    return fn
+
+
+def make_uncertainty_fn(method: str, params: Any, config: Any) -> Callable:
+    """Jitted ``u(z (B, F), a (B, A)) -> (B,)`` for ``method`` (see the module docstring)."""
+    fn = _raw_fn(method, params, config)
+
+    @jax.jit
+    def u(z, a):
+        z = jnp.asarray(z, jnp.float32)
+        a = jnp.asarray(a, jnp.float32)
+        _check_za(z, a)
+        return fn(z, a)
+    return u
+
+
+def make_uncertainty_fn_all_actions(method: str, params: Any, config: Any) -> Callable:
+    """Jitted ``u(z (B, F), actions (nA, A)) -> (B, nA)``: every candidate action for every z."""
+    fn = _raw_fn(method, params, config)
+
+    @jax.jit
+    def u(z, actions):
+        z = jnp.asarray(z, jnp.float32)
+        actions = jnp.asarray(actions, jnp.float32)
+        if z.ndim != 2 or actions.ndim != 2:
+            raise ValueError(f"need z (B, F) and actions (nA, A), got {z.shape} and {actions.shape}")
+        b, na = z.shape[0], actions.shape[0]
+        zz = jnp.broadcast_to(z[:, None, :], (b, na, z.shape[1])).reshape(b * na, -1)
+        aa = jnp.broadcast_to(actions[None], (b, na, actions.shape[1])).reshape(b * na, -1)
+        return fn(zz, aa).reshape(b, na)
+    return u
+
+
+def load_uncertainty(out_dir, world_model_dir=None) -> dict[str, Any]:
+    """Load what ``experiments.train_uncertainty`` wrote in ``out_dir``.
+
+    Returns ``{"method", "epsilon_hat", "fn" (z, a) -> (B,), "fn_all_actions" (z, actions) -> (B, nA),
+    "report"}``. ``ensemble_rssm`` needs ``world_model_dir`` (default: the one recorded in the run).
+    """
+    from pathlib import Path
+
+    from unisafe_jax.io import read_json
+    from unisafe_jax.uncertainty.ensemble import load_ensemble
+    from unisafe_jax.uncertainty.flows import load_flow
+
+    out_dir = Path(out_dir)
+    info = read_json(out_dir / "uncertainty.json")
+    method = info["method"]
+    if method in ("jrd", "total", "max_aleatoric"):
+        params, config = load_ensemble(out_dir / "params")
+    elif method in ("density_z", "density_za"):
+        params, config = load_flow(out_dir / "params")
+    else:
+        from unisafe_jax.world_model import load_world_model
+
+        config, params = load_world_model(world_model_dir or info["world_model"])
+    return {"method": method, "epsilon_hat": info["epsilon_hat"], "report": info,
+            "fn": make_uncertainty_fn(method, params, config),
+            "fn_all_actions": make_uncertainty_fn_all_actions(method, params, config)}

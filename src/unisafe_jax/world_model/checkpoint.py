@@ -1,0 +1,71 @@
+"""Orbax checkpoints of the training state, and loading a trained world model.
+
+Layout of a training directory ``out_dir``::
+
+    config.json          world-model config (written once)
+    train_config.json    training config
+    checkpoints/<step>/  orbax: {params, opt_state, step, key}
+    metrics.jsonl        one line per logged chunk
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import jax
+import orbax.checkpoint as ocp
+
+from unisafe_jax.io import read_json, write_json
+from unisafe_jax.world_model.config import (TrainConfig, WorldModelConfig, config_from_dict,
+                                            config_to_dict)
+
+
+def checkpoint_manager(out_dir, keep: int = 2) -> ocp.CheckpointManager:
+    path = (Path(out_dir) / "checkpoints").absolute()
+    opts = ocp.CheckpointManagerOptions(max_to_keep=keep, create=True, enable_async_checkpointing=False)
+    return ocp.CheckpointManager(path, options=opts)
+
+
+def save_state(manager: ocp.CheckpointManager, step: int, state) -> None:
+    manager.save(int(step), args=ocp.args.StandardSave(state), force=True)
+    manager.wait_until_finished()
+
+
+def restore_state(manager: ocp.CheckpointManager, target, step: int | None = None):
+    """Restore into the structure of ``target`` (arrays or ShapeDtypeStructs; the latest step by
+    default); None if nothing was saved."""
+    step = manager.latest_step() if step is None else step
+    if step is None:
+        return None
+    abstract = jax.tree_util.tree_map(
+        lambda x: x if isinstance(x, jax.ShapeDtypeStruct) else ocp.utils.to_shape_dtype_struct(x), target)
+    return manager.restore(step, args=ocp.args.StandardRestore(abstract))
+
+
+def write_configs(out_dir, config: WorldModelConfig, train_config: TrainConfig) -> None:
+    out_dir = Path(out_dir)
+    cfg = config_to_dict(config)
+    path = out_dir / "config.json"
+    if path.exists() and read_json(path) != cfg:
+        raise ValueError(f"{path}: a run with a different world-model config exists in {out_dir}; "
+                         "use a fresh --out directory")
+    write_json(path, cfg)
+    write_json(out_dir / "train_config.json", train_config)
+
+
+def load_world_model(out_dir, step: int | None = None):
+    """``(config, params)`` of the latest (or given) checkpoint of a training run in ``out_dir``."""
+    from unisafe_jax.world_model.train import init_train_state  # avoid an import cycle
+
+    out_dir = Path(out_dir)
+    if not (out_dir / "config.json").exists():
+        raise FileNotFoundError(f"{out_dir / 'config.json'}: missing; not a world-model training directory")
+    config = config_from_dict(read_json(out_dir / "config.json"))
+    train_config = TrainConfig(**read_json(out_dir / "train_config.json"))
+    target = jax.eval_shape(lambda k: init_train_state(config, train_config, k), jax.random.PRNGKey(0))
+    manager = checkpoint_manager(out_dir)
+    state = restore_state(manager, target, step)
+    manager.close()
+    if state is None:
+        raise FileNotFoundError(f"{out_dir / 'checkpoints'}: no checkpoint saved yet")
+    return config, state["params"]

@@ -1,0 +1,193 @@
+"""World-model configuration (frozen dataclasses) and presets.
+
+``obs_spec`` lists every observation key the model reads, as ``(key, shape, dtype)`` tuples:
+``uint8`` entries of shape ``(H, W, 3)`` are images (all images must share ``H, W``; several
+cameras are stacked along channels, as in DreamerV3), ``float32`` entries of shape ``(D,)`` are
+vectors (symlog-encoded by an MLP).
+
+The stochastic state is Gaussian with ``stoch`` dimensions when ``discrete == 0`` and
+categorical with ``stoch`` groups of ``discrete`` classes (straight-through one-hot samples,
+``unimix`` uniform mixing) otherwise. Flattened stochastic size: ``stoch_dim(config)``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Mapping
+
+import numpy as np
+
+from unisafe_jax.cli import select_preset
+
+ObsSpec = tuple[tuple[str, tuple[int, ...], str], ...]
+
+
+@dataclasses.dataclass(frozen=True)
+class WorldModelConfig:
+    """Architecture and loss of the Dreamer RSSM world model with a failure-margin head."""
+
+    obs_spec: ObsSpec
+    action_dim: int
+    deter: int = 512                  # GRU state size
+    stoch: int = 32                   # Gaussian dims, or number of categorical groups
+    discrete: int = 0                 # 0: Gaussian; > 0: classes per categorical group
+    hidden: int = 512                 # RSSM hidden units
+    unimix: float = 0.01              # categorical: mix 1% uniform into the probabilities
+    min_std: float = 0.1              # Gaussian: std = 2 sigmoid(x / 2) + min_std
+    cnn_depth: int = 32               # channels of the first conv; doubles each stride-2 layer
+    cnn_kernel: int = 4
+    cnn_min_res: int = 4              # stop downsampling at this resolution
+    mlp_layers: int = 5               # vector encoder / decoder layers
+    mlp_units: int = 512
+    failure_layers: int = 2
+    failure_units: int = 512
+    # loss (DreamerV3): dyn = KL(sg(post) || prior), rep = KL(post || sg(prior)), free bits each
+    kl_free: float = 1.0
+    kl_dyn_scale: float = 0.5
+    kl_rep_scale: float = 0.1
+    image_scale: float = 1.0          # image loss = scale * sum over pixels of squared error
+    vector_scale: float = 1.0         # vector loss = scale * sum over dims of symlog squared error
+    failure_scale: float = 1.0
+    failure_weighting: str = "balanced"   # "balanced": each class weighs half; "none"
+    failure_max_weight: float = 50.0  # cap on the class weight of the rare class
+    failure_grad_to_model: bool = True    # failure loss shapes the representation (Dreamer heads)
+    ensemble_heads: int = 0           # EnsembleRSSM baseline: K prior heads sharing the GRU
+    compute_dtype: str = "float32"    # "bfloat16": encoder/decoder convs and dense in bf16
+
+    def __post_init__(self):
+        if self.action_dim < 1:
+            raise ValueError(f"action_dim must be >= 1, got {self.action_dim}")
+        if not self.obs_spec:
+            raise ValueError("obs_spec is empty: the model needs at least one observation key")
+        if self.failure_weighting not in ("balanced", "none"):
+            raise ValueError(f"failure_weighting must be 'balanced' or 'none', got {self.failure_weighting!r}")
+        if self.compute_dtype not in ("float32", "bfloat16"):
+            raise ValueError(f"compute_dtype must be 'float32' or 'bfloat16', got {self.compute_dtype!r}")
+        if self.discrete < 0 or self.stoch < 1 or self.deter < 1 or self.ensemble_heads < 0:
+            raise ValueError("stoch, deter must be >= 1 and discrete, ensemble_heads >= 0")
+        sizes = set()
+        for key, shape, dtype in self.obs_spec:
+            if dtype == "uint8":
+                if len(shape) != 3 or shape[-1] != 3:
+                    raise ValueError(f"image obs {key!r} must have shape (H, W, 3), got {shape}")
+                h, w, _ = shape
+                res = h
+                while res > self.cnn_min_res:
+                    res //= 2
+                if h != w or res != self.cnn_min_res:
+                    raise ValueError(f"image obs {key!r}: {h}x{w} must be square, cnn_min_res * 2^k")
+                sizes.add((h, w))
+            elif dtype == "float32":
+                if len(shape) != 1:
+                    raise ValueError(f"vector obs {key!r} must have shape (D,), got {shape}")
+            else:
+                raise ValueError(f"obs {key!r}: dtype must be 'uint8' (image) or 'float32', got {dtype!r}")
+        if len(sizes) > 1:
+            raise ValueError(f"all images must share one size, got {sorted(sizes)}")
+
+    @property
+    def image_keys(self) -> tuple[str, ...]:
+        return tuple(k for k, _, d in self.obs_spec if d == "uint8")
+
+    @property
+    def vector_keys(self) -> tuple[str, ...]:
+        return tuple(k for k, _, d in self.obs_spec if d == "float32")
+
+    @property
+    def image_size(self) -> int:
+        for _, shape, d in self.obs_spec:
+            if d == "uint8":
+                return int(shape[0])
+        return 0
+
+    def shape_of(self, key: str) -> tuple[int, ...]:
+        for k, shape, _ in self.obs_spec:
+            if k == key:
+                return tuple(shape)
+        raise KeyError(f"observation {key!r} is not in obs_spec {[k for k, _, _ in self.obs_spec]}")
+
+
+def stoch_dim(config: WorldModelConfig) -> int:
+    """Flattened size S of the stochastic state."""
+    return config.stoch * config.discrete if config.discrete else config.stoch
+
+
+def feat_dim(config: WorldModelConfig) -> int:
+    """Size S + D of ``get_feat``."""
+    return stoch_dim(config) + config.deter
+
+
+def obs_spec_from_trajectories(traj, keys=None) -> ObsSpec:
+    """``obs_spec`` of a :class:`~unisafe_jax.data.trajectories.Trajectories` (all keys by default)."""
+    keys = sorted(traj.obs) if keys is None else list(keys)
+    spec = []
+    for k in keys:
+        if k not in traj.obs:
+            raise KeyError(f"observation {k!r} not in dataset keys {sorted(traj.obs)}")
+        v = traj.obs[k]
+        spec.append((k, tuple(int(s) for s in v.shape[2:]), np.dtype(v.dtype).name))
+    return tuple(spec)
+
+
+def config_to_dict(config: WorldModelConfig) -> dict[str, Any]:
+    d = dataclasses.asdict(config)
+    d["obs_spec"] = [[k, list(s), t] for k, s, t in config.obs_spec]
+    return d
+
+
+def config_from_dict(d: Mapping[str, Any]) -> WorldModelConfig:
+    d = dict(d)
+    d["obs_spec"] = tuple((k, tuple(s), t) for k, s, t in d["obs_spec"])
+    fields = {f.name for f in dataclasses.fields(WorldModelConfig)}
+    unknown = sorted(set(d) - fields)
+    if unknown:
+        raise ValueError(f"world-model config has unknown fields {unknown}")
+    return WorldModelConfig(**d)
+
+
+# Architecture presets: paper = the authors' Dubins / manipulation tables.
+_ARCH = {
+    "smoke": dict(deter=32, stoch=8, hidden=32, cnn_depth=4, mlp_layers=2, mlp_units=32,
+                  failure_units=32),
+    "quick": dict(deter=128, stoch=16, hidden=128, cnn_depth=8, mlp_layers=2, mlp_units=128,
+                  failure_units=128),
+    "paper": dict(deter=512, stoch=32, hidden=512, cnn_depth=32, mlp_layers=5, mlp_units=512,
+                  failure_units=512),
+}
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """Optimisation and bookkeeping of :func:`train_world_model`."""
+
+    steps: int = 100_000
+    batch_size: int = 16
+    seq_len: int = 32
+    lr: float = 1e-4
+    adam_eps: float = 1e-8
+    grad_clip: float = 1000.0         # global-norm clipping (DreamerV3 model_grad_clip)
+    chunk: int = 100                  # train steps per jitted lax.scan
+    checkpoint_every: int = 5000      # steps (rounded up to whole chunks)
+    keep_checkpoints: int = 2
+    eval_every: int = 0               # steps; 0: only at the end
+
+
+_TRAIN = {
+    "smoke": TrainConfig(steps=20, batch_size=4, seq_len=8, lr=1e-3, chunk=10, checkpoint_every=10),
+    "quick": TrainConfig(steps=3000, batch_size=16, seq_len=16, lr=3e-4, chunk=50,
+                         checkpoint_every=500),
+    "paper": TrainConfig(),
+}
+
+
+def world_model_preset(name: str, obs_spec: ObsSpec, action_dim: int, **overrides) -> WorldModelConfig:
+    """Architecture preset ``smoke`` | ``quick`` | ``paper`` for the given observations/actions."""
+    arch = dict(select_preset(_ARCH, name, "world-model preset"))
+    arch.update(overrides)
+    return WorldModelConfig(obs_spec=tuple(obs_spec), action_dim=int(action_dim), **arch)
+
+
+def train_preset(name: str, **overrides) -> TrainConfig:
+    """Training preset; ``paper`` = batch 16 x 32, 100k steps, Adam 1e-4 (Dubins table)."""
+    cfg = select_preset(_TRAIN, name, "training preset")
+    return dataclasses.replace(cfg, **overrides) if overrides else cfg

@@ -1,0 +1,142 @@
+"""Whole-dataset encoding and held-out evaluation of a trained world model.
+
+Both stream the dataset through jitted fixed-size chunks of trajectories (the last chunk is
+padded), so memory stays ``O(batch_size * T)`` and there is one compilation.
+"""
+
+from __future__ import annotations
+
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from unisafe_jax.data.trajectories import Trajectories
+from unisafe_jax.metrics import binary_classification
+from unisafe_jax.world_model import rssm
+from unisafe_jax.world_model.config import WorldModelConfig
+from unisafe_jax.world_model.model import decode, failure_margin, observe
+from unisafe_jax.world_model.sampler import check_dataset
+
+
+def _chunks(traj: Trajectories, config: WorldModelConfig, batch_size: int):
+    """Yield (start, count, obs, action, is_first) with arrays padded to ``batch_size`` rows."""
+    keys = [k for k, _, _ in config.obs_spec]
+    for start in range(0, traj.num, batch_size):
+        stop = min(start + batch_size, traj.num)
+        pad = batch_size - (stop - start)
+        take = lambda x: np.concatenate([np.asarray(x[start:stop]), np.repeat(np.asarray(x[stop - 1:stop]), pad, 0)]) \
+            if pad else np.asarray(x[start:stop])
+        yield start, stop - start, {k: take(traj.obs[k]) for k in keys}, take(traj.action), take(traj.is_first)
+
+
+@partial(jax.jit, static_argnums=(1, 6))
+def _encode_chunk(params, config, obs, action, is_first, key, sample):
+    post, _ = observe(params, config, obs, action, is_first, key, sample)
+    feat = rssm.get_feat(post)
+    return {"feat": feat, "deter": post.deter, "stoch": post.stoch,
+            "margin": failure_margin(params, config, feat)}
+
+
+def encode_trajectories(params, config: WorldModelConfig, traj: Trajectories, batch_size: int, key,
+                        sample: bool = True) -> dict[str, np.ndarray]:
+    """Posterior latents of every step: feat (N, T, S + D), deter (N, T, D), stoch (N, T, S),
+    margin (N, T) float32 numpy arrays (steps past ``length`` hold whatever the padded inputs
+    gave; use ``traj.valid_mask()``). ``sample=False`` uses the posterior mean / mode."""
+    check_dataset(config, traj)
+    out = None
+    for i, (start, count, obs, action, is_first) in enumerate(_chunks(traj, config, batch_size)):
+        res = jax.device_get(_encode_chunk(params, config, obs, action, is_first,
+                                           jax.random.fold_in(key, i), sample))
+        if out is None:
+            out = {k: np.zeros((traj.num,) + v.shape[1:], np.float32) for k, v in res.items()}
+        for k, v in res.items():
+            out[k][start:start + count] = v[:count]
+    return out
+
+
+def _image_err(config, pred: dict, obs: dict):
+    """Per-step mean squared error over pixels (images in [0, 1]) or vector dims."""
+    keys = config.image_keys or config.vector_keys
+    errs = []
+    for k in keys:
+        target = obs[k].astype(jnp.float32) / 255.0 if k in config.image_keys else obs[k]
+        d = pred[k] - target
+        errs.append(jnp.mean(d.reshape(d.shape[:2] + (-1,)) ** 2, -1))
+    return sum(errs) / len(errs)
+
+
+@partial(jax.jit, static_argnums=(1, 6, 7))
+def _eval_chunk(params, config, obs, action, is_first, key, context, horizon):
+    k_obs, k_img = jax.random.split(key)
+    post, _ = observe(params, config, obs, action, is_first, k_obs, False)
+    feat = rssm.get_feat(post)
+    margin = failure_margin(params, config, feat)
+    recon_err = _image_err(config, decode(params, config, feat), obs)
+    start = jax.tree_util.tree_map(lambda x: x[:, context], post)
+    states, _ = rssm.imagine(params, config, start, k_img, actions=action[:, context:context + horizon],
+                             sample=False)
+    future = {k: v[:, context + 1:context + 1 + horizon] for k, v in obs.items()}
+    img_err = _image_err(config, decode(params, config, rssm.get_feat(states)), future)
+    return margin, recon_err, img_err
+
+
+def evaluate_world_model(params, config: WorldModelConfig, traj: Trajectories, key, horizon: int = 20,
+                         context: int = 5, batch_size: int = 16) -> dict:
+    """Held-out metrics: failure accuracy / balanced accuracy (margin >= 0 predicts safe; positive =
+    safe), ``recon_mse`` (posterior-mean reconstruction, per pixel in [0, 1] units, valid steps),
+    ``imagination_mse`` (list of H: open-loop prior rollout with the true actions from the
+    posterior at step ``context``, against frames ``context + 1 ..``; trajectories too short for a
+    step are left out of it) and ``imagination_count`` per step."""
+    check_dataset(config, traj)
+    t = traj.max_len
+    horizon = max(0, min(horizon, t - context - 1))
+    valid = traj.valid_mask()
+    margins = np.zeros((traj.num, t), np.float32)
+    recon = np.zeros((traj.num, t), np.float32)
+    img_sum = np.zeros(horizon)
+    img_cnt = np.zeros(horizon)
+    length = np.asarray(traj.length)
+    for i, (start, count, obs, action, is_first) in enumerate(_chunks(traj, config, batch_size)):
+        m, r, e = jax.device_get(_eval_chunk(params, config, obs, action, is_first, jax.random.fold_in(key, i),
+                                             context, horizon))
+        margins[start:start + count], recon[start:start + count] = m[:count], r[:count]
+        ok = (context + 1 + np.arange(horizon))[None, :] < length[start:start + count, None]
+        img_sum += np.sum(np.where(ok, e[:count], 0.0), 0)
+        img_cnt += ok.sum(0)
+    label = np.asarray(traj.label)
+    cls = binary_classification(margins >= 0, label > 0, mask=valid)
+    return {
+        "failure_accuracy": cls["accuracy"], "failure_balanced_accuracy": cls["balanced_accuracy"],
+        "failure_tpr": cls["tpr"], "failure_tnr": cls["tnr"], "failure_counts":
+            {k: cls[k] for k in ("tp", "fp", "tn", "fn")},
+        "recon_mse": float(recon[valid].mean()),
+        "imagination_mse": (img_sum / np.maximum(img_cnt, 1)).tolist(),
+        "imagination_count": img_cnt.astype(int).tolist(),
+        "imagination_context": context,
+    }
+
+
+def open_loop_frames(params, config: WorldModelConfig, traj: Trajectories, index: int, key, context: int = 5,
+                     horizon: int = 20, image_key: str | None = None) -> dict[str, np.ndarray]:
+    """Frames of trajectory ``index`` for a figure: ``true``, ``recon`` (posterior) and ``imagined``
+    (open loop from the posterior at ``context``), each (H, h, w, 3) float in [0, 1], for steps
+    ``context + 1 .. context + H``."""
+    image_key = image_key or (config.image_keys[0] if config.image_keys else None)
+    if image_key is None:
+        raise ValueError("open_loop_frames needs an image observation")
+    one = traj.select(np.array([index]))
+    horizon = min(horizon, int(one.length[0]) - context - 1)
+    if horizon < 1:
+        raise ValueError(f"trajectory {index} (length {int(one.length[0])}) is too short for context {context}")
+    obs = {k: jnp.asarray(np.asarray(one.obs[k])) for k, _, _ in config.obs_spec}
+    post, _ = observe(params, config, obs, jnp.asarray(one.action), jnp.asarray(one.is_first), key, False)
+    recon = decode(params, config, rssm.get_feat(post))[image_key][0]
+    start = jax.tree_util.tree_map(lambda x: x[:, context], post)
+    states, _ = rssm.imagine(params, config, start, key, actions=jnp.asarray(one.action)[:, context:context + horizon],
+                             sample=False)
+    imagined = decode(params, config, rssm.get_feat(states))[image_key][0]
+    sl = slice(context + 1, context + 1 + horizon)
+    return {"true": np.asarray(one.obs[image_key][0, sl]) / 255.0,
+            "recon": np.clip(np.asarray(recon[sl]), 0, 1), "imagined": np.clip(np.asarray(imagined), 0, 1)}

@@ -1,0 +1,182 @@
+"""World-model training: jitted ``lax.scan`` chunks of Adam steps, a thin host loop with tqdm,
+JSONL metrics and resumable orbax checkpoints.
+
+Training state (a dict pytree, checkpointed whole): ``params``, ``opt_state``, ``step`` (int32),
+``key`` (uint32 PRNG key). Each step splits ``key`` into a window-sampling key, an ensemble
+member (EnsembleRSSM only) and a model-sampling key, so a resumed run continues the same RNG
+stream and reproduces an uninterrupted run exactly.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import json
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from unisafe_jax.data.trajectories import Trajectories
+from unisafe_jax.world_model import checkpoint as ckpt
+from unisafe_jax.world_model import sampler
+from unisafe_jax.world_model.config import TrainConfig, WorldModelConfig
+from unisafe_jax.world_model.model import failure_class_weights, init_world_model, world_model_loss
+from unisafe_jax.world_model.rssm import num_heads
+
+
+def make_optimizer(train_config: TrainConfig) -> optax.GradientTransformation:
+    """Global-norm clipping then Adam."""
+    return optax.chain(optax.clip_by_global_norm(train_config.grad_clip),
+                       optax.adam(train_config.lr, eps=train_config.adam_eps))
+
+
+def init_train_state(config: WorldModelConfig, train_config: TrainConfig, key) -> dict:
+    """Fresh training state (jitted: one compilation per config)."""
+    return _init_train_state(config, dataclasses.replace(train_config, steps=0, chunk=0, checkpoint_every=0,
+                                                         keep_checkpoints=0, eval_every=0), key)
+
+
+@functools.partial(jax.jit, static_argnums=(0, 1))
+def _init_train_state(config: WorldModelConfig, train_config: TrainConfig, key) -> dict:
+    k_init, k_run = jax.random.split(key)
+    params = init_world_model(config, k_init)
+    return {"params": params, "opt_state": make_optimizer(train_config).init(params),
+            "step": jnp.zeros((), jnp.int32), "key": k_run}
+
+
+def train_step(config: WorldModelConfig, train_config: TrainConfig, state: dict, data: dict, starts,
+               class_weights) -> tuple[dict, dict]:
+    """One Adam step on a freshly sampled batch of windows."""
+    key, k_batch, k_member, k_model = jax.random.split(state["key"], 4)
+    batch = sampler.sample_windows(data, starts, k_batch, train_config.batch_size, train_config.seq_len)
+    member = jax.random.randint(k_member, (), 0, num_heads(config)) if config.ensemble_heads else None
+    grad_fn = jax.value_and_grad(world_model_loss, has_aux=True)
+    (_, metrics), grads = grad_fn(state["params"], config, batch, k_model, class_weights, member)
+    updates, opt_state = make_optimizer(train_config).update(grads, state["opt_state"], state["params"])
+    metrics["grad_norm"] = optax.tree.norm(grads)
+    return {"params": optax.apply_updates(state["params"], updates), "opt_state": opt_state,
+            "step": state["step"] + 1, "key": key}, metrics
+
+
+def make_train_chunk(config: WorldModelConfig, train_config: TrainConfig, num_steps: int):
+    """jitted ``(state, data, starts, class_weights) -> (state, mean metrics)`` of ``num_steps`` steps.
+
+    Cached on the fields that change the computation, so runs differing only in length or
+    bookkeeping (steps, checkpoint_every, ...) share one compilation."""
+    relevant = dataclasses.replace(train_config, steps=0, chunk=0, checkpoint_every=0, keep_checkpoints=0,
+                                   eval_every=0)
+    return _make_train_chunk(config, relevant, int(num_steps))
+
+
+@functools.lru_cache(maxsize=16)
+def _make_train_chunk(config: WorldModelConfig, train_config: TrainConfig, num_steps: int):
+    def chunk(state, data, starts, class_weights):
+        def body(s, _):
+            return train_step(config, train_config, s, data, starts, class_weights)
+
+        state, metrics = jax.lax.scan(body, state, None, length=num_steps)
+        return state, jax.tree_util.tree_map(jnp.mean, metrics)
+
+    return jax.jit(chunk, donate_argnums=(0,))
+
+
+def _truncate_jsonl(path: Path, step: int) -> list[dict]:
+    """Keep lines with ``step <= step`` (entries written after the checkpoint we resume from)."""
+    if not path.exists():
+        return []
+    rows = []
+    for line in path.read_text().splitlines():
+        try:
+            row = json.loads(line)
+        except json.JSONDecodeError:
+            continue  # a line cut by a kill
+        if row.get("step", 0) <= step:
+            rows.append(row)
+    path.write_text("".join(json.dumps(r) + "\n" for r in rows))
+    return rows
+
+
+def train_world_model(config: WorldModelConfig, train_config: TrainConfig, key, train: Trajectories,
+                      eval: Trajectories | None = None, out_dir=None, progress: bool = True,
+                      stop_after: int | None = None):
+    """Train (or resume training in ``out_dir``) for ``train_config.steps`` steps.
+
+    Returns ``(params, metrics)``; metrics has ``train_steps``, ``steps_per_second`` (excluding the
+    first, compiling chunk), ``resumed_from``, ``history`` (per-chunk means) and, with ``eval``,
+    ``eval`` (:func:`unisafe_jax.world_model.evaluate.evaluate_world_model`). ``stop_after`` ends
+    the host loop after that many chunks (a deterministic stand-in for an interrupted run).
+    """
+    from unisafe_jax.world_model.evaluate import evaluate_world_model
+
+    data = sampler.device_dataset(config, train)
+    if eval is not None:
+        sampler.check_dataset(config, eval, "eval dataset")
+    starts = sampler.valid_starts(train.length)
+    class_weights = jnp.asarray(failure_class_weights(config, train.label, train.valid_mask()))
+    state = None
+    manager = None
+    resumed_from = 0
+    history: list[dict] = []
+    log_path = None
+    if out_dir is not None:
+        out_dir = Path(out_dir)
+        out_dir.mkdir(parents=True, exist_ok=True)
+        ckpt.write_configs(out_dir, config, train_config)
+        manager = ckpt.checkpoint_manager(out_dir, train_config.keep_checkpoints)
+        abstract = jax.eval_shape(lambda k: init_train_state(config, train_config, k), key)
+        state = ckpt.restore_state(manager, abstract)
+        if state is not None:
+            resumed_from = int(state["step"])
+        log_path = out_dir / "metrics.jsonl"
+        history = _truncate_jsonl(log_path, resumed_from)
+    if state is None:
+        state = init_train_state(config, train_config, key)
+    step = int(state["step"])
+    chunks = {}
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+        bar = tqdm(total=train_config.steps, initial=step, desc="world model", unit="step")
+    timed_steps, timed_seconds, n_chunks = 0, 0.0, 0
+    last_saved = step
+    while step < train_config.steps:
+        n = min(train_config.chunk, train_config.steps - step)
+        if n not in chunks:
+            chunks[n] = make_train_chunk(config, train_config, n)
+        t0 = time.perf_counter()
+        state, metrics = chunks[n](state, data, starts, class_weights)
+        metrics = {k: float(v) for k, v in jax.device_get(metrics).items()}
+        dt = time.perf_counter() - t0
+        if n_chunks > 0:
+            timed_steps, timed_seconds = timed_steps + n, timed_seconds + dt
+        n_chunks += 1
+        step += n
+        if not all(np.isfinite(v) for v in metrics.values()):
+            raise FloatingPointError(f"world-model training diverged at step {step}: {metrics}")
+        row = {"step": step, **metrics, "seconds": dt}
+        history.append(row)
+        if log_path is not None:
+            with open(log_path, "a") as f:
+                f.write(json.dumps(row) + "\n")
+        if manager is not None and (step - last_saved >= train_config.checkpoint_every or step >= train_config.steps):
+            ckpt.save_state(manager, step, state)
+            last_saved = step
+        if bar is not None:
+            bar.update(n)
+            bar.set_postfix(loss=f"{metrics['loss']:.2f}", fail_acc=f"{metrics['failure_acc']:.3f}")
+        if stop_after is not None and n_chunks >= stop_after:
+            break
+    if bar is not None:
+        bar.close()
+    if manager is not None:
+        manager.close()
+    out = {"train_steps": step, "resumed_from": resumed_from,
+           "steps_per_second": timed_steps / timed_seconds if timed_seconds > 0 else float("nan"),
+           "history": history}
+    if eval is not None and step >= train_config.steps:
+        out["eval"] = evaluate_world_model(state["params"], config, eval, jax.random.fold_in(key, 1))
+    return state["params"], out

@@ -1,0 +1,124 @@
+"""Dubins collection: dynamics consistency, expert safety, splits, on-disk round trip."""
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from unisafe_jax.data import dubins as DD
+from unisafe_jax.data.trajectories import load_trajectories, save_trajectories
+from unisafe_jax.envs import dubins as D
+from unisafe_jax.groundtruth.grid import solve_dubins
+
+SIZE = 64
+
+
+@pytest.fixture(scope="module")
+def gt_obstacle():
+    return solve_dubins("obstacle", (17, 17, 17), refine=(3, 6))
+
+
+@pytest.fixture(scope="module")
+def gt_bands():
+    return solve_dubins("bands", (17, 17, 17), refine=(3, 6))
+
+
+@pytest.fixture(scope="module")
+def obstacle_splits(gt_obstacle):
+    return DD.make_dubins_dataset("obstacle", 10, 4, 7, image_size=SIZE, seed=3, gt=gt_obstacle)
+
+
+def _check_structure(traj, setting):
+    n, t = traj.label.shape
+    L = traj.length
+    st = np.asarray(traj.state)
+    assert traj.obs["image"].shape == (n, t, SIZE, SIZE, 3) and traj.obs["image"].dtype == np.uint8
+    for i in range(n):
+        s = st[i, : L[i]]
+        inside = np.asarray(D.in_box(jnp.asarray(s)))
+        assert inside[:-1].all(), "only the last step may leave the box"
+        assert (not inside[-1]) or L[i] == t
+        a = traj.action[i, : L[i] - 1].argmax(-1)
+        nxt = np.asarray(D.step_discrete(jnp.asarray(s[:-1]), jnp.asarray(a, jnp.int32)))
+        np.testing.assert_allclose(nxt, s[1:], atol=1e-5)            # recorded transitions are true ones
+        np.testing.assert_allclose(traj.action[i, : L[i]].sum(-1), 1.0)
+        assert (traj.action[i, L[i]:] == 0).all() and (traj.obs["image"][i, L[i]:] == 0).all()
+    m = traj.valid_mask()
+    lab = np.where(np.asarray(D.margin_fn(DD.setting_failure(setting))(jnp.asarray(st))) < 0, -1, 1)
+    np.testing.assert_array_equal(traj.label[m], lab[m])
+    # images are the renderer's
+    np.testing.assert_array_equal(traj.obs["image"][0, 1],
+                                  np.asarray(D.render(jnp.asarray(st[0, 1]), SIZE,
+                                                      "bands" if setting == "ood_only" else "obstacle")))
+
+
+def test_obstacle_splits(obstacle_splits, gt_obstacle):
+    tr, cal = obstacle_splits["train"], obstacle_splits["calibration"]
+    assert set(obstacle_splits) == {"train", "calibration"}
+    assert tr.num == 14 and cal.num == 7 and tr.meta["num_random"] == 4 and cal.meta["num_random"] == 2
+    for t in (tr, cal):
+        _check_structure(t, "obstacle")
+    assert not np.array_equal(tr.state[:7], cal.state[:7])     # held out, not copies
+    exp = tr.select(np.arange(10))
+    v = np.asarray(gt_obstacle.value(jnp.asarray(exp.state)))
+    assert (v[exp.valid_mask()] >= 0).all(), "expert entered the GT-unsafe set"
+    assert (exp.label[exp.valid_mask()] == 1).all()
+    rnd = tr.select(np.arange(10, 14))
+    s0 = rnd.state[:, 0]
+    assert (np.maximum(np.abs(s0[:, 0]), np.abs(s0[:, 1])) >= 0.5).all()
+    stats = DD.dataset_stats(obstacle_splits, gt_obstacle)
+    assert stats["trajectories"] == {"train": 14, "calibration": 7}
+    assert stats["transitions"]["train"] == int((tr.length - 1).sum())
+
+
+def test_expert_rarely_rejected(gt_obstacle):
+    tr = DD.collect_expert(jax.random.PRNGKey(5), gt_obstacle, 200, image_size=SIZE)
+    assert tr.meta["rejected"] <= 10
+    s0 = tr.state[:, 0]
+    toward = np.arctan2(-s0[:, 1], -s0[:, 0])
+    dev = np.abs((s0[:, 2] - toward + math.pi) % (2 * math.pi) - math.pi)
+    assert 0.4 < np.median(dev) < 1.2     # N(0,1) heading noise: median |noise| = 0.67 (before rejection)
+
+
+def test_ood_only(gt_bands):
+    d = DD.make_dubins_dataset("ood_only", 6, 0, 4, image_size=SIZE, seed=1, gt=gt_bands, num_ood_eval=5)
+    assert set(d) == {"train", "calibration", "ood_eval"}
+    for name in ("train", "calibration"):
+        _check_structure(d[name], "ood_only")
+        assert (d[name].label[d[name].valid_mask()] == 1).all(), "OOD-only data entered the bands"
+    ev = d["ood_eval"]
+    _check_structure(ev, "ood_only")
+    assert ((ev.label == -1) & ev.valid_mask()).any(1).all()
+    assert ev.meta["evaluation_only"]
+
+
+def test_round_trip_and_corruption(obstacle_splits, tmp_path):
+    tr = obstacle_splits["train"]
+    save_trajectories(tmp_path / "train", tr)
+    back = load_trajectories(tmp_path / "train")
+    for k, v in tr.arrays().items():
+        np.testing.assert_array_equal(np.asarray(back.arrays()[k]), v)
+    assert back.meta["setting"] == "obstacle" and back.meta["action_values"] == [-1.25, 0.0, 1.25]
+    img = tmp_path / "train" / "obs.image.npy"
+    data = img.read_bytes()
+    img.write_bytes(data[:-100])
+    with pytest.raises(ValueError, match="obs.image.npy"):
+        load_trajectories(tmp_path / "train")
+    save_trajectories(tmp_path / "t2", tr)
+    lab = tmp_path / "t2" / "label.npy"
+    np.save(lab, np.zeros((tr.num, tr.max_len - 1), np.int8))
+    with pytest.raises(ValueError, match="label.npy"):
+        load_trajectories(tmp_path / "t2")
+
+
+def test_bad_arguments(gt_obstacle, gt_bands):
+    with pytest.raises(ValueError, match="unknown setting"):
+        DD.make_dubins_dataset("lava", 2, gt=gt_obstacle)
+    with pytest.raises(ValueError, match="num_random"):
+        DD.make_dubins_dataset("ood_only", 2, 3, gt=gt_bands)
+    with pytest.raises(ValueError, match="failure 'bands'"):
+        DD.make_dubins_dataset("ood_only", 2, 0, gt=gt_obstacle)
+    with pytest.raises(ValueError, match="positive"):
+        DD.collect_random(jax.random.PRNGKey(0), 0)

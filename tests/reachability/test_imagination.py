@@ -1,0 +1,97 @@
+"""Latent imagination env on a tiny random world model: margins, horizon, auto-reset, privileged mask,
+and the world-model-wired filter end to end."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from unisafe_jax.reachability.bellman import augmented_margin
+from unisafe_jax.reachability.imagination import MarginSpec, StartPool, latent_env
+from unisafe_jax.world_model import failure_margin, get_feat, img_step, init_world_model, world_model_preset
+
+EPS, KAPPA = 0.3, 2.0
+
+
+@pytest.fixture(scope="module")
+def wm():
+    cfg = world_model_preset("smoke", (("vec", (4,), "float32"),), action_dim=3)
+    return cfg, init_world_model(cfg, jax.random.PRNGKey(0))
+
+
+def u_apply(p, z, a):  # toy uncertainty: grows with |z| and with action 2
+    return p["w"] * jnp.mean(z ** 2, -1) + a[:, 2]
+
+
+def _pool(cfg, n=16, priv=None):
+    k1, k2 = jax.random.split(jax.random.PRNGKey(1))
+    return StartPool(stoch=jax.random.normal(k1, (n, 8)), deter=jax.random.normal(k2, (n, cfg.deter)), priv=priv)
+
+
+def test_latent_step_margin_matches_definition(wm):
+    cfg, params = wm
+    acts = jnp.eye(3)
+    env = latent_env(params, cfg, u_apply, {"w": jnp.float32(0.5)}, _pool(cfg), EPS, KAPPA, horizon=3,
+                     discrete_actions=acts, sample=False)
+    s = env.reset(jax.random.PRNGKey(2), 8)
+    a = jnp.array([0, 1, 2, 0, 1, 2, 0, 1], jnp.int32)
+    s1, tr = env.step(s, a, jax.random.PRNGKey(3))
+    # independent recomputation
+    from unisafe_jax.world_model import initial_state
+    z = initial_state(cfg, (8,)).replace(stoch=s.inner["stoch"], deter=s.inner["deter"])
+    prior = img_step(params, cfg, z, acts[a], jax.random.PRNGKey(9), sample=False)
+    l_z = failure_margin(params, cfg, get_feat(prior))
+    u = 0.5 * jnp.mean(get_feat(z) ** 2, -1) + acts[a][:, 2]
+    np.testing.assert_allclose(np.asarray(tr.margin), np.asarray(jnp.minimum(l_z, KAPPA * (EPS - u))), atol=1e-5)
+    np.testing.assert_allclose(np.asarray(tr.next_obs), np.asarray(get_feat(prior)), atol=1e-5)
+    assert tr.obs.shape == (8, 8 + cfg.deter) and not bool(tr.done.any())
+    # fixed horizon 3: done on the third step, then auto-reset (t back to 0, obs from the pool)
+    s2, _ = env.step(s1, a, jax.random.PRNGKey(4))
+    s3, tr3 = env.step(s2, a, jax.random.PRNGKey(5))
+    assert bool(tr3.done.all()) and not bool(tr3.terminal.any()) and int(s3.t.max()) == 0
+    pool_feats = np.concatenate([np.asarray(_pool(cfg).stoch), np.asarray(_pool(cfg).deter)], -1)
+    d = np.abs(np.asarray(s3.obs)[:, None, :] - pool_feats[None]).max(-1).min(-1)
+    assert np.all(d < 1e-6)
+
+
+def test_variants_and_privileged_mask(wm):
+    cfg, params = wm
+    acts = jnp.eye(3)
+    priv = jnp.concatenate([jnp.linspace(-1, 1, 16)[:, None], jnp.zeros((16, 1))], -1)
+    pool = _pool(cfg, priv=priv)
+    common = dict(discrete_actions=acts, sample=False, priv_step=lambda p, a: p,
+                  priv_mask=lambda p: p[:, 0] < 0.0)   # OOD term only where x < 0
+    u_params = {"w": jnp.float32(100.0)}           # everything very uncertain
+    uni = latent_env(params, cfg, u_apply, u_params, pool, EPS, KAPPA, **common)
+    lat = latent_env(params, cfg, u_apply, u_params, pool, EPS, KAPPA, margin=MarginSpec(use_ood=False), **common)
+    s = uni.reset(jax.random.PRNGKey(2), 32)
+    a = jnp.zeros(32, jnp.int32)
+    _, tr_u = uni.step(s, a, jax.random.PRNGKey(3))
+    _, tr_l = lat.step(s, a, jax.random.PRNGKey(3))
+    inside = np.asarray(s.inner["priv"][:, 0] < 0.0)
+    # where the mask is off, UNISafe's margin equals LatentSafe's l_z; where on, the OOD term dominates
+    np.testing.assert_allclose(np.asarray(tr_u.margin)[~inside], np.asarray(tr_l.margin)[~inside], atol=1e-6)
+    assert np.all(np.asarray(tr_u.margin)[inside] < -1.0)
+    assert np.all(np.abs(np.asarray(tr_l.margin)) <= 1.0)
+
+
+def test_world_model_filter_end_to_end(wm):
+    from unisafe_jax.filter import FilterConfig, init_filter_state, make_safety_filter, world_model_fns
+    from unisafe_jax.reachability import ddqn
+    from unisafe_jax.world_model import initial_state
+
+    cfg, params = wm
+    qcfg = ddqn.DDQNConfig(hidden=(16,))
+    from unisafe_jax.reachability.networks import QNetwork
+    qp = QNetwork(hidden=(16,), num_actions=3).init(jax.random.PRNGKey(0), jnp.zeros((1, 8 + cfg.deter)))["params"]
+    fns = world_model_fns(cfg, u_apply, "ddqn", qcfg, discrete_actions=jnp.eye(3))
+    f = make_safety_filter(fns, FilterConfig(delta=0.0, epsilon=1e9),
+                           {"vec": ((4,), jnp.float32)})
+    p = {"wm": params, "u": {"w": jnp.float32(0.0)}, "q": qp}
+    st = init_filter_state(initial_state(cfg, (4,)), 3)
+    obs = {"vec": jnp.ones((4, 4), jnp.float32).at[3, 0].set(jnp.nan)}
+    a_exec, st, info = f(p, st, obs, jnp.zeros(4, jnp.int32))
+    assert not bool(info["halted"][:3].any()) and bool(info["halted"][3]) and bool(info["invalid"][3])
+    q_all = ddqn.q_values(qcfg, 3, qp, get_feat(st.latent))[:3]
+    expect = np.where(np.asarray(q_all[:, 0]) > 0.0, 0, np.asarray(jnp.argmax(q_all, -1)))
+    np.testing.assert_array_equal(np.asarray(a_exec)[:3], expect)

@@ -1,0 +1,66 @@
+"""DDQN / SAC on the privileged Dubins car (coarse, short) against the grid ground truth."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from unisafe_jax.groundtruth.grid import solve_dubins
+from unisafe_jax.metrics import binary_classification
+from unisafe_jax.reachability import ddqn, privileged, sac
+
+
+@pytest.fixture(scope="module")
+def gt():
+    return solve_dubins("obstacle", grid=(21, 21, 16), refine=(2, 2))
+
+
+def _grid_states(gt):
+    X, Y, T = np.meshgrid(np.asarray(gt.x), np.asarray(gt.y), np.asarray(gt.theta), indexing="ij")
+    return jnp.asarray(np.stack([X, Y, T], -1).reshape(-1, 3))
+
+
+def test_ddqn_privileged_beats_chance(gt, tmp_path):
+    env = privileged.dubins_env("obstacle", discrete=True, horizon=20)
+    cfg = dataclasses.replace(ddqn.PRESETS["smoke"], num_updates=3000, chunk_updates=1500, batch_size=128,
+                              num_envs=64, eps_decay_fraction=0.3)
+    state, hist, _ = ddqn.ddqn_train(cfg, env, jax.random.PRNGKey(0), ckpt_dir=tmp_path / "ck", progress=False)
+    assert int(state.updates) == 3000 and np.isfinite(hist[-1]["loss"])
+    s = _grid_states(gt)
+    v = ddqn.value(cfg, 3, state.params, privileged.features(s))
+    v = jnp.minimum(v, jnp.hypot(s[:, 0], s[:, 1]) - 0.5)
+    m = binary_classification(np.asarray(v > 0), np.asarray(gt.values).reshape(-1) > 0)
+    assert m["balanced_accuracy"] > 0.85, m
+
+    # resume: drop the final checkpoint; training restarts from update 1500, runs one chunk
+    import shutil
+    shutil.rmtree(tmp_path / "ck" / "3000")
+    state2, hist2, _ = ddqn.ddqn_train(cfg, env, jax.random.PRNGKey(0), ckpt_dir=tmp_path / "ck", progress=False)
+    assert int(state2.updates) == 3000 and len(hist2) == 1 and hist2[0]["updates"] == 3000
+
+
+def test_sac_twin_critics_are_separate_and_train():
+    env = privileged.dubins_env("obstacle", discrete=False, horizon=30)
+    cfg = dataclasses.replace(sac.PRESETS["smoke"], num_updates=50, chunk_updates=50)
+    state = sac.sac_init(cfg, env, jax.random.PRNGKey(0))
+    leaves = jax.tree_util.tree_leaves(state.critic_params)
+    assert all(l.shape[0] == 2 for l in leaves)
+    kernels = [l for l in leaves if l.ndim == 3]
+    assert all(not np.allclose(np.asarray(l[0]), np.asarray(l[1])) for l in kernels)
+    state, m = sac.sac_train_chunk(cfg, env, state, 50)
+    assert all(np.isfinite(float(v)) for v in m.values())
+    # after training the critics still differ and both moved
+    obs = privileged.features(jnp.array([[0.8, 0.0, np.pi], [0.0, 0.9, 0.0]]))
+    q = sac.twin_q(cfg, state.critic_params, obs, jnp.zeros((2, 1)))
+    assert q.shape == (2, 2) and not np.allclose(np.asarray(q[0]), np.asarray(q[1]))
+    a = sac.safe_action(cfg, env, state.actor_params, obs)
+    assert a.shape == (2, 1) and np.all(np.abs(np.asarray(a)) < 1)
+
+
+def test_gamma_schedule_endpoints():
+    cfg = sac.SACConfig(num_updates=1000, gamma_anneal_fraction=0.5)
+    g = [float(sac.gamma_schedule(cfg, t)) for t in (0, 250, 500, 1000)]
+    assert g[0] == pytest.approx(0.85) and g[2] == pytest.approx(0.9999, abs=1e-6) and g[3] == g[2]
+    assert g[0] < g[1] < g[2]

@@ -1,0 +1,53 @@
+"""experiments.train_uncertainty end to end on synthetic precomputed latents (smoke preset)."""
+
+import numpy as np
+import pytest
+
+from experiments import train_uncertainty as tu
+from unisafe_jax.io import read_json
+from unisafe_jax.uncertainty import calibrate_threshold, load_uncertainty
+
+
+def _split(rng, n, t, ood=False):
+    length = rng.integers(t // 2, t + 1, n).astype(np.int32)
+    y = np.cumsum(rng.normal(0, 0.05, (n, t)), 1) + rng.uniform(-0.3, 0.3, (n, 1))
+    y = np.clip(y, -0.55, 0.55)
+    if ood:  # drift into the band |y| > 0.6 in the second half
+        y = y + np.linspace(0, 1.2, t)[None]
+    state = np.stack([np.zeros_like(y), y, np.zeros_like(y)], -1).astype(np.float32)
+    action = np.eye(3, dtype=np.float32)[rng.integers(0, 3, (n, t))]
+    deter = np.stack([np.tanh(y), np.tanh(2 * y), y ** 2, np.cos(3 * y)], -1).astype(np.float32)
+    feat = np.concatenate([rng.normal(0, 0.1, (n, t, 2)).astype(np.float32), deter], -1)
+    return dict(feat=feat, deter=deter, action=action, length=length, state=state, env=np.asarray("dubins_test"))
+
+
+@pytest.fixture(scope="module")
+def latents(tmp_path_factory):
+    rng = np.random.default_rng(0)
+    lat = {"train": _split(rng, 60, 12), "calibration": _split(rng, 40, 12), "ood_eval": _split(rng, 20, 12, True)}
+    path = tmp_path_factory.mktemp("lat") / "latents.npz"
+    tu.save_latents(path, lat)
+    return path
+
+
+@pytest.mark.parametrize("method", ["jrd", "density_za"])
+def test_pipeline(latents, tmp_path, method):
+    out = tmp_path / method
+    res = tu.main(["--latents", str(latents), "--method", method, "--preset", "smoke", "--out", str(out),
+                   "--no-progress", "--alpha-cal", "0.1", "--alpha-trans", "0.1"])
+    info = read_json(out / "uncertainty.json")
+    assert info["method"] == method and np.isfinite(info["epsilon_hat"])
+    assert info["calibration"]["num_trajectories"] == 32  # 40 minus 20% held out
+    with np.load(out / "scores.npz") as f:
+        cal, lens, idx = f["calibration_scores"], f["calibration_lengths"], f["cal_idx"]
+    eps, _ = calibrate_threshold(cal[idx], lens[idx], 0.1, 0.1)
+    assert eps == pytest.approx(info["epsilon_hat"])
+    ood = info["ood_eval"]
+    assert ood["num_entering"] > 0 and 0.0 <= ood["auroc_ood"] <= 1.0 and 0.0 <= ood["fpr_id"] <= 1.0
+    if method == "jrd":
+        assert info["config"]["num_members"] == 10  # Dubins default K
+        loaded = load_uncertainty(out)
+        z = np.zeros((3, 6), np.float32)
+        u_all = loaded["fn_all_actions"](z, np.eye(3, dtype=np.float32))
+        np.testing.assert_allclose(loaded["fn"](z, np.eye(3, dtype=np.float32)), np.diag(np.asarray(u_all)),
+                                   rtol=1e-5)

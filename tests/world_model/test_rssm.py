@@ -1,0 +1,223 @@
+"""RSSM and model functions: shapes, dtypes, resets, straight-through gradients, closed forms."""
+
+import distrax
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+import unisafe_jax.world_model as wm
+from tests.world_model import jitted as J
+from tests.world_model.synthetic import moving_dot
+from unisafe_jax.world_model import rssm
+
+B = 3
+
+
+@pytest.fixture(scope="module")
+def multi():
+    """Two observation keys (image + vector), Gaussian latent."""
+    traj = moving_dot(6, t=10, seed=3, vector=True)
+    cfg = wm.world_model_preset("smoke", wm.obs_spec_from_trajectories(traj), 2)
+    return traj, cfg, wm.init_world_model(cfg, jax.random.PRNGKey(0))
+
+
+@pytest.fixture(scope="module")
+def disc():
+    """Categorical latent 4 x 5 with a 3-head ensemble prior."""
+    traj = moving_dot(4, t=8, seed=4)
+    cfg = wm.world_model_preset("smoke", wm.obs_spec_from_trajectories(traj), 2, stoch=4, discrete=5,
+                                ensemble_heads=3)
+    return traj, cfg, wm.init_world_model(cfg, jax.random.PRNGKey(0))
+
+
+def _obs(traj, sl=slice(None)):
+    return {k: jnp.asarray(v[sl]) for k, v in traj.obs.items()}
+
+
+def _state_shapes(s, lead, cfg):
+    S, D = wm.stoch_dim(cfg), cfg.deter
+    assert s.deter.shape == lead + (D,) and s.stoch.shape == lead + (S,)
+    assert all(x.dtype == jnp.float32 for x in jax.tree_util.tree_leaves(s))
+    if cfg.discrete:
+        assert s.logits.shape == lead + (S,) and s.mean.shape == lead + (0,)
+    else:
+        assert s.mean.shape == lead + (S,) and s.std.shape == lead + (S,) and s.logits.shape == lead + (0,)
+
+
+@pytest.mark.parametrize("which", ["multi", "disc"])
+def test_shapes_and_dtypes(which, request):
+    traj, cfg, params = request.getfixturevalue(which)
+    key = jax.random.PRNGKey(1)
+    S, D, A, T = wm.stoch_dim(cfg), cfg.deter, cfg.action_dim, traj.max_len
+    assert wm.feat_dim(cfg) == S + D
+    s0 = wm.initial_state(cfg, (B,))
+    _state_shapes(s0, (B,), cfg)
+    assert wm.get_feat(s0).shape == (B, S + D)
+    obs_t = {k: v[:B, 0] for k, v in _obs(traj).items()}
+    post, prior = J.obs_step(params, cfg, s0, jnp.zeros((B, A)), obs_t, jnp.ones(B, bool), key, sample=False)
+    _state_shapes(post, (B,), cfg)
+    _state_shapes(prior, (B,), cfg)
+    nxt = J.img_step(params, cfg, post, jnp.ones((B, A)), key, sample=False)
+    _state_shapes(nxt, (B,), cfg)
+    n = traj.num
+    post, prior = J.observe(params, cfg, _obs(traj), jnp.asarray(traj.action), jnp.asarray(traj.is_first), key,
+                            sample=False)
+    _state_shapes(post, (n, T), cfg)
+    _state_shapes(prior, (n, T), cfg)
+    start = jax.tree_util.tree_map(lambda x: x[:, 2], post)
+    states, acts = J.imagine(params, cfg, start, key, actions=jnp.zeros((n, 5, A)), sample=False)
+    _state_shapes(states, (n, 5), cfg)
+    assert acts.shape == (n, 5, A)
+    feat = wm.get_feat(post)
+    rec = J.decode(params, cfg, feat)
+    for k, shape, _ in cfg.obs_spec:
+        assert rec[k].shape == (n, T) + tuple(shape) and rec[k].dtype == jnp.float32
+    m = J.failure_margin(params, cfg, feat)
+    assert m.shape == (n, T) and m.dtype == jnp.float32
+    assert bool(jnp.all(jnp.abs(m) <= 1.0))
+    # closed form: margin = 2 sigmoid(logit) - 1
+    np.testing.assert_allclose(m, 2 * jax.nn.sigmoid(J.failure_logit(params, cfg, feat)) - 1, atol=1e-6)
+    enc = wm.encode_trajectories(params, cfg, traj, 4, key, sample=False)
+    assert enc["feat"].shape == (n, T, S + D) and enc["deter"].shape == (n, T, D)
+    assert enc["stoch"].shape == (n, T, S) and enc["margin"].shape == (n, T)
+
+
+def test_encode_trajectories_matches_observe(multi):
+    """Chunked, padded encoding (batch 4 over 6 trajectories) == one observe call (posterior mean)."""
+    traj, cfg, params = multi
+    enc = wm.encode_trajectories(params, cfg, traj, 4, jax.random.PRNGKey(0), sample=False)
+    post, _ = J.observe(params, cfg, _obs(traj), jnp.asarray(traj.action), jnp.asarray(traj.is_first),
+                         jax.random.PRNGKey(9), sample=False)
+    np.testing.assert_allclose(enc["feat"], wm.get_feat(post), atol=1e-5)
+    np.testing.assert_allclose(enc["margin"], J.failure_margin(params, cfg, wm.get_feat(post)), atol=1e-5)
+
+
+def test_episode_reset_restarts_from_zero_state(multi):
+    """An is_first inside a sequence makes the posterior identical to a fresh sequence from there."""
+    traj, cfg, params = multi
+    key = jax.random.PRNGKey(0)
+    n = traj.num
+    perm = np.roll(np.arange(n), 1)  # trajectory i continues with the start of trajectory i-1
+    obs = {k: jnp.concatenate([v[:, :5], v[perm, :5]], 1) for k, v in _obs(traj).items()}
+    action = jnp.concatenate([traj.action[:, :5], traj.action[perm, :5]], 1)
+    first = jnp.zeros((n, 10), bool).at[:, 0].set(True).at[:, 5].set(True)
+    joined, _ = J.observe(params, cfg, obs, action, first, key, sample=False)
+    fresh, _ = J.observe(params, cfg, _obs(traj), jnp.asarray(traj.action), jnp.asarray(traj.is_first), key,
+                         sample=False)
+    fresh = jax.tree_util.tree_map(lambda x: x[perm, :5], fresh)
+    np.testing.assert_allclose(joined.deter[:, 5:], fresh.deter, atol=1e-5)
+    np.testing.assert_allclose(joined.stoch[:, 5:], fresh.stoch, atol=1e-5)
+    # without the reset flag the same inputs give a different state (so the check can fail)
+    carried, _ = J.observe(params, cfg, obs, action, first.at[:, 5].set(False), key, sample=False)
+    assert not np.allclose(carried.deter[:, 5], fresh.deter[:, 0], atol=1e-3)
+    # obs_step with is_first ignores an arbitrary previous state and action
+    rand = jax.tree_util.tree_map(lambda x: jax.random.normal(key, x.shape), wm.initial_state(cfg, (B,)))
+    obs_t = {k: v[:B, 3] for k, v in _obs(traj).items()}
+    a = jnp.ones((B, 2))
+    p1, _ = J.obs_step(params, cfg, rand, a, obs_t, jnp.ones(B, bool), key, sample=False)
+    p0, _ = J.obs_step(params, cfg, wm.initial_state(cfg, (B,)), 0 * a, obs_t, jnp.ones(B, bool), key, sample=False)
+    np.testing.assert_allclose(p1.deter, p0.deter, atol=1e-6)
+    p2, _ = J.obs_step(params, cfg, rand, a, obs_t, jnp.zeros(B, bool), key, sample=False)
+    assert not np.allclose(p2.deter, p0.deter, atol=1e-3)
+
+
+def test_imagine_matches_manual_steps_and_policy(multi):
+    traj, cfg, params = multi
+    key = jax.random.PRNGKey(0)
+    start = J.img_step(params, cfg, wm.initial_state(cfg, (B,)), jnp.ones((B, 2)), key, sample=False)
+    acts = jax.random.uniform(key, (B, 4, 2), minval=-1, maxval=1)
+    states, out_acts = J.imagine(params, cfg, start, key, actions=acts, sample=False)
+    s = start
+    for h in range(4):
+        s = J.img_step(params, cfg, s, acts[:, h], key, sample=False)
+        np.testing.assert_allclose(states.deter[:, h], s.deter, atol=1e-5)
+    np.testing.assert_array_equal(out_acts, acts)
+    policy = lambda feat, k: jnp.tanh(feat[..., :2] * 3.0)
+    states, pacts = J.imagine(params, cfg, start, key, policy=policy, horizon=3, sample=False)
+    np.testing.assert_allclose(pacts[:, 0], policy(wm.get_feat(start), None), atol=1e-6)
+    np.testing.assert_allclose(pacts[:, 2], policy(wm.get_feat(jax.tree_util.tree_map(lambda x: x[:, 1], states)),
+                                                   None), atol=1e-6)
+    with pytest.raises(ValueError, match="exactly one"):
+        J.imagine(params, cfg, start, key)
+
+
+def test_straight_through_categorical_gradients(disc):
+    traj, cfg, params = disc
+    key = jax.random.PRNGKey(2)
+    obs = _obs(traj)
+    w = jax.random.normal(key, (wm.stoch_dim(cfg),))
+
+    def f(p):
+        post, _ = J.observe(p, cfg, obs, jnp.asarray(traj.action), jnp.asarray(traj.is_first), key)
+        return jnp.sum(post.stoch * w), post
+
+    (val, post), g = jax.value_and_grad(f, has_aux=True)(params)
+    onehot = np.asarray(post.stoch).reshape(post.stoch.shape[:-1] + (cfg.stoch, cfg.discrete))
+    np.testing.assert_allclose(onehot.sum(-1), 1.0, atol=1e-5)  # forward value: exact one-hot samples
+    assert set(np.round(onehot, 5).ravel()) <= {0.0, 1.0}
+    for name in ("obs_out", "encoder", "gru"):
+        gn = float(jnp.sqrt(sum(jnp.sum(x ** 2) for x in jax.tree_util.tree_leaves(g[name]))))
+        assert np.isfinite(gn) and gn > 1e-6, name
+
+
+def test_prior_ensemble_members(disc, multi):
+    traj, cfg, params = disc
+    key = jax.random.PRNGKey(0)
+    s = J.img_step(params, cfg, wm.initial_state(cfg, (B,)), jnp.ones((B, 2)), key, sample=False)
+    mean, std = J.prior_ensemble(params, cfg, s, -jnp.ones((B, 2)))
+    assert mean.shape == (3, B, wm.stoch_dim(cfg)) and std.shape == mean.shape
+    for k in range(3):
+        pk = J.img_step(params, cfg, s, -jnp.ones((B, 2)), key, sample=False, member=jnp.int32(k))
+        np.testing.assert_allclose(mean[k], jnp.exp(pk.logits), atol=1e-6)
+    np.testing.assert_allclose(std, jnp.sqrt(mean * (1 - mean)), atol=1e-6)
+    assert float(jnp.max(jnp.abs(mean[0] - mean[1]))) > 1e-4  # heads differ
+    _, mcfg, mparams = multi
+    with pytest.raises(ValueError, match="ensemble_heads"):
+        J.prior_ensemble(mparams, mcfg, wm.initial_state(mcfg, (B,)), jnp.ones((B, 2)))
+
+
+@settings(max_examples=5, deadline=None)
+@given(st.integers(0, 10_000))
+def test_kl_matches_distrax(seed):
+    """Closed-form KLs against distrax (an independent implementation)."""
+    k = jax.random.split(jax.random.PRNGKey(seed), 4)
+    shape = {"obs_spec": (("x", (3,), "float32"),), "action_dim": 1}
+    g = wm.WorldModelConfig(stoch=6, **shape)
+    m1, m2 = jax.random.normal(k[0], (2, 6)), jax.random.normal(k[1], (2, 6))
+    s1, s2 = jnp.exp(jax.random.normal(k[2], (2, 6))), jnp.exp(jax.random.normal(k[3], (2, 6)))
+    e = jnp.zeros((2, 0))
+    q = rssm.RSSMState(deter=e, stoch=m1, mean=m1, std=s1, logits=e)
+    p = rssm.RSSMState(deter=e, stoch=m2, mean=m2, std=s2, logits=e)
+    ref = distrax.MultivariateNormalDiag(m1, s1).kl_divergence(distrax.MultivariateNormalDiag(m2, s2))
+    np.testing.assert_allclose(wm.kl_divergence(g, q, p), ref, rtol=1e-4, atol=1e-5)
+    c = wm.WorldModelConfig(stoch=3, discrete=4, **shape)
+    lq = jax.nn.log_softmax(3 * jax.random.normal(k[0], (2, 3, 4)))
+    lp = jax.nn.log_softmax(3 * jax.random.normal(k[1], (2, 3, 4)))
+    q = rssm.RSSMState(deter=e, stoch=e, mean=e, std=e, logits=lq.reshape(2, 12))
+    p = rssm.RSSMState(deter=e, stoch=e, mean=e, std=e, logits=lp.reshape(2, 12))
+    ref = distrax.Categorical(logits=lq).kl_divergence(distrax.Categorical(logits=lp)).sum(-1)
+    np.testing.assert_allclose(wm.kl_divergence(c, q, p), ref, rtol=1e-4, atol=1e-5)
+
+
+def test_failure_class_weights():
+    cfg = wm.WorldModelConfig(obs_spec=(("x", (3,), "float32"),), action_dim=1, failure_max_weight=4.0)
+    label = np.array([[1] * 9 + [-1], [1] * 10], np.int8)
+    # 1 failure in 20 valid steps: w_fail = 0.5 / 0.05 = 10 -> capped at 4; w_safe = 0.5 / 0.95
+    np.testing.assert_allclose(wm.failure_class_weights(cfg, label), [4.0, 0.5 / 0.95], rtol=1e-6)
+    none = wm.WorldModelConfig(obs_spec=cfg.obs_spec, action_dim=1, failure_weighting="none")
+    np.testing.assert_array_equal(wm.failure_class_weights(none, label), [1.0, 1.0])
+
+
+def test_config_errors():
+    spec = (("image", (16, 16, 3), "uint8"),)
+    with pytest.raises(ValueError, match="failure_weighting"):
+        wm.WorldModelConfig(obs_spec=spec, action_dim=2, failure_weighting="focal")
+    with pytest.raises(ValueError, match="square"):
+        wm.WorldModelConfig(obs_spec=(("image", (24, 24, 3), "uint8"),), action_dim=2)
+    with pytest.raises(ValueError, match="unknown world-model preset"):
+        wm.world_model_preset("huge", spec, 2)
+    with pytest.raises(ValueError, match="dtype"):
+        wm.WorldModelConfig(obs_spec=(("v", (3,), "float64"),), action_dim=2)

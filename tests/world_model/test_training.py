@@ -1,0 +1,133 @@
+"""Training: a tiny model learns the moving dot; checkpoints restore exactly and runs resume; bad
+datasets are rejected before anything compiles."""
+
+import dataclasses
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import unisafe_jax.world_model as wm
+from tests.world_model import jitted as J
+from tests.world_model.conftest import TRAIN
+from tests.world_model.synthetic import moving_dot
+from unisafe_jax.world_model import sampler
+
+
+def test_loss_decreases_and_failure_head_learns(trained):
+    params, metrics = trained
+    hist = metrics["history"]
+    assert metrics["train_steps"] == TRAIN.steps
+    assert hist[-1]["recon_image"] < 0.2 * hist[0]["recon_image"]
+    ev = metrics["eval"]
+    # held-out: the failure strip (x < 0.2) is visible in the image
+    assert ev["failure_balanced_accuracy"] > 0.85, ev
+    assert len(ev["imagination_mse"]) == 10  # T=16, context 5 -> 10 open-loop steps
+
+
+def test_open_loop_imagination_tracks_the_posterior(cfg, trained, dot_test):
+    """Imagining 5 steps with the true actions stays close to the observed frames; the same rollout
+    with negated actions or a constant image is far off (the model uses the actions)."""
+    params, _ = trained
+    te = dot_test
+    obs = {"image": jnp.asarray(te.obs["image"])}
+    post, _ = J.observe(params, cfg, obs, jnp.asarray(te.action), jnp.asarray(te.is_first), jax.random.PRNGKey(0),
+                         sample=False)
+    start = jax.tree_util.tree_map(lambda x: x[:, 3], post)
+    target = te.obs["image"][:, 4:9] / 255.0
+    valid = te.valid_mask()[:, 4:9]
+
+    def err(actions):
+        states, _ = J.imagine(params, cfg, start, jax.random.PRNGKey(0), actions=jnp.asarray(actions), sample=False)
+        img = np.asarray(J.decode(params, cfg, wm.get_feat(states))["image"])
+        return float(((img - target) ** 2).mean((2, 3, 4))[valid].mean()), states
+
+    true_err, states = err(te.action[:, 3:8])
+    wrong_err, _ = err(-te.action[:, 3:8])
+    blank_err = float(((target - target.mean((0, 1))) ** 2).mean((2, 3, 4))[valid].mean())
+    assert true_err < 0.35 * wrong_err, (true_err, wrong_err)
+    assert true_err < 0.25 * blank_err, (true_err, blank_err)
+    # in latent space: the imagined deter after 1 step is near the posterior's at that step
+    d_true = float(jnp.linalg.norm(states.deter[:, 0] - post.deter[:, 4], axis=-1).mean())
+    d_other = float(jnp.linalg.norm(post.deter[:, 4] - post.deter[::-1, 4], axis=-1).mean())
+    assert d_true < 0.5 * d_other, (d_true, d_other)
+
+
+def _short(steps):
+    return dataclasses.replace(TRAIN, steps=steps)
+
+
+def test_checkpoint_restore_and_resume(cfg, dot_train, tmp_path):
+    key = jax.random.PRNGKey(5)
+    full_dir, cut_dir = tmp_path / "full", tmp_path / "cut"
+    p_full, m_full = wm.train_world_model(cfg, _short(20), key, dot_train, out_dir=full_dir, progress=False)
+    # interrupted run: the host loop stops after one chunk (10 steps, checkpointed) ...
+    _, m_cut = wm.train_world_model(cfg, _short(20), key, dot_train, out_dir=cut_dir, progress=False, stop_after=1)
+    assert m_cut["train_steps"] == 10
+    # ... and a restart continues from step 10
+    p_res, m_res = wm.train_world_model(cfg, _short(20), key, dot_train, out_dir=cut_dir, progress=False)
+    assert m_res["resumed_from"] == 10 and m_res["train_steps"] == 20
+    for a, b in zip(jax.tree_util.tree_leaves(p_full), jax.tree_util.tree_leaves(p_res)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert m_res["history"][-1]["loss"] == m_full["history"][-1]["loss"]
+    rows = [json.loads(line) for line in (cut_dir / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in rows] == [10, 20]
+    # save -> restore gives identical params and an identical next loss
+    config2, p_loaded = wm.load_world_model(full_dir)
+    assert config2 == cfg
+    for a, b in zip(jax.tree_util.tree_leaves(p_full), jax.tree_util.tree_leaves(p_loaded)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    data = sampler.device_dataset(cfg, dot_train)
+    batch = sampler.sample_windows(data, sampler.valid_starts(dot_train.length), jax.random.PRNGKey(0), 4, 8)
+    w = jnp.ones(2)
+    l1, _ = J.loss(p_full, cfg, batch, jax.random.PRNGKey(3), w)
+    l2, _ = J.loss(p_loaded, cfg, batch, jax.random.PRNGKey(3), w)
+    assert float(l1) == float(l2)
+    # training is already complete: a rerun trains nothing and returns the same params
+    p_again, m_again = wm.train_world_model(cfg, _short(20), key, dot_train, out_dir=full_dir, progress=False)
+    assert m_again["resumed_from"] == 20 and m_again["history"][-1]["step"] == 20
+    # a different config in the same directory is refused
+    with pytest.raises(ValueError, match="different world-model config"):
+        wm.train_world_model(dataclasses.replace(cfg, deter=16), _short(20), key, dot_train, out_dir=full_dir,
+                             progress=False)
+
+
+def test_window_sampler_respects_episode_ends(dot_train):
+    data = sampler.device_dataset(
+        wm.world_model_preset("smoke", wm.obs_spec_from_trajectories(dot_train), 2), dot_train)
+    starts = sampler.valid_starts(dot_train.length)
+    assert starts.shape[0] == dot_train.num_steps
+    b = sampler.sample_windows(data, starts, jax.random.PRNGKey(0), 256, 8)
+    mask = np.asarray(b["mask"])
+    assert mask[:, 0].all() and (np.diff(mask, axis=1) <= 0).all()  # valid prefix, then padding
+    assert (np.asarray(b["label"])[mask > 0] != 0).all() and (np.asarray(b["label"])[mask == 0] == 0).all()
+    assert (np.asarray(b["action"])[mask == 0] == 0).all()
+    assert np.asarray(b["is_first"])[:, 0].all() and not np.asarray(b["is_first"])[:, 1:].any()
+    # windows begin mid-episode too
+    img = np.asarray(b["obs"]["image"])[:, 0]
+    assert not all((img[i] == dot_train.obs["image"][:, 0]).all((1, 2, 3)).any() for i in range(len(img)))
+
+
+def test_bad_datasets_are_rejected(cfg, dot_train):
+    key = jax.random.PRNGKey(0)
+    big = moving_dot(4, t=16, size=32)
+    with pytest.raises(ValueError, match=r"obs\['image'\].*\(32, 32, 3\).*expects \(16, 16, 3\)"):
+        wm.train_world_model(cfg, _short(10), key, big, progress=False)
+    vec = moving_dot(4, t=16, vector=True)
+    vcfg = wm.world_model_preset("smoke", wm.obs_spec_from_trajectories(vec), 2)
+    bad = dict(vec.obs)
+    bad["proprio"] = bad["proprio"].copy()
+    bad["proprio"][1, 2, 0] = np.nan
+    with pytest.raises(ValueError, match=r"proprio.*NaN"):
+        wm.train_world_model(vcfg, _short(10), key, dataclasses.replace(vec, obs=bad), progress=False)
+    act = dot_train.action.copy()
+    act[0, 0, 0] = np.inf
+    with pytest.raises(ValueError, match="action contains NaN"):
+        wm.encode_trajectories(None, cfg, dataclasses.replace(dot_train, action=act), 8, key)
+    with pytest.raises(ValueError, match="action dim 3"):
+        wm.train_world_model(cfg, _short(10), key, dataclasses.replace(dot_train, action=np.zeros(
+            dot_train.action.shape[:2] + (3,), np.float32)), progress=False)
+    with pytest.raises(ValueError, match="missing"):
+        wm.train_world_model(vcfg, _short(10), key, dot_train, progress=False)
