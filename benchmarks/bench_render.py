@@ -125,9 +125,13 @@ def main(argv=None):
 
 def _save_samples(m, out_dir, size):
     """PNG of both cameras (shadows off / on) for a few random poses, to eyeball the renderer."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    try:
+        import matplotlib
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        print("matplotlib not installed: no sample PNG")
+        return
     datas = _poses(mjx.put_model(m), m.nq, 3, 1)
     fig, axes = plt.subplots(3, 4, figsize=(8, 6))
     for col, sh in enumerate((False, True)):

@@ -109,14 +109,16 @@ def test_shapes_dtype_and_errors(scene):
         R.make_renderer(m, CAMS, N)(d.replace(geom_xpos=d.geom_xpos[:2]))
 
 
-def test_deterministic_and_chunks_equal(scene):
+def test_deterministic_and_variants_equal(scene):
     d = scene["fwd"](jnp.asarray(QPOS[2]))
     a = scene["render"](d)
     b = scene["render"](d)
     c = jax.jit(R.make_renderer(scene["m"], CAMS, N, pixel_chunks=4))(d)
+    u = jax.jit(R.make_renderer(scene["m"], CAMS, N, geom_loop="unroll"))(d)
     for k in CAMS:
         np.testing.assert_array_equal(np.asarray(a[k]), np.asarray(b[k]))
         np.testing.assert_array_equal(np.asarray(a[k]), np.asarray(c[k]))
+        np.testing.assert_array_equal(np.asarray(a[k]), np.asarray(u[k]))
 
 
 @pytest.mark.parametrize("qi", range(len(QPOS)))

@@ -25,18 +25,26 @@ python loops over pixels), so XLA fuses a whole group into one reduction whose i
 over geoms. The nearest hit is found with a single min-reduction over an int32 key that packs the
 float32 hit distance (positive floats order like their bit patterns) with the geom index in the
 low mantissa bits, which avoids a separate argmin pass. Normals and colours are then computed
-only for the one geom hit per pixel. Shadows (``shadows=True``) cast a second ray per pixel
-toward the light through the same any-hit machinery, roughly doubling the cost.
-``pixel_chunks > 1`` processes the pixels in that many sequential chunks (``lax.map``), bounding
-temporary memory if XLA does not fuse a group on some backend.
+only for the one geom hit per pixel. Spheres skip the change of frame; capsules and cylinders
+test only the cap on the side where the ray enters their infinite cylinder (one quadratic less).
+The ray-primitive formulas live in ``render_primitives.py``. Shadows (``shadows=True``) cast a
+second ray per pixel toward the light through the same any-hit machinery (planes never block
+the light); on the CPU that cost x1.8 (same run, 25 geoms, 64x64). ``pixel_chunks > 1``
+processes the pixels in sequential chunks (``lax.map``), bounding temporary memory if XLA does
+not fuse a group on some backend; ``geom_loop="unroll"`` is an alternative program layout (on
+the CPU 3.7x slower and much slower to compile). Culling by bounding spheres is left out: in this
+dense SIMD layout a culled test costs as much as a real one. bfloat16 is not used: its 8-bit
+mantissa resolves depth to ~0.4%, i.e. ~4 mm at 1 m, which makes touching blocks z-fight.
 
 Alternative considered: MuJoCo Warp's batch renderer (used by MuJoCo Playground) ray-casts the
-same scene with a BVH, meshes and textures in hand-written Warp CUDA kernels; it is faster at
-large geom counts and draws meshes and textures exactly. It needs ``warp`` + ``mujoco_warp``
-(not installed here), runs only on NVIDIA GPUs, and couples the env to MJX's Warp backend and its
-data layout. Ray casting in plain JAX trades those looks and the BVH's scaling for portability
-(same code on CPU for tests and GPU), fusion with the rest of the jitted step, vmap/jit
-transparency, and no extra dependency. With ~30 primitive geoms brute force over geoms is cheap.
+scene with a BVH in hand-written Warp CUDA kernels; it scales better with geom count and draws
+meshes (and, in recent versions, textures). It needs ``warp`` + ``mujoco_warp`` (not installed
+here), runs only on NVIDIA GPUs, and (as far as we know, unverified here) reads the Warp
+backend's data, so the env's physics would have to move to MJX's Warp backend too. Ray casting in plain JAX trades the mesh/texture looks and
+the BVH's scaling with geom count for portability (the same code runs on the CPU for tests and
+on the GPU), fusion into the one jitted, vmapped env step, jit/vmap transparency (pure function
+of ``mjx.Data``), exact agreement with ``mj_ray``, and no extra dependency. With ~30 primitive
+geoms, brute force over geoms is cheap; with hundreds of geoms or meshes, Warp would win.
 """
 
 from __future__ import annotations
