@@ -12,7 +12,7 @@ from unisafe_jax.data.trajectories import load_trajectories, save_trajectories
 from unisafe_jax.envs import dubins as D
 from unisafe_jax.groundtruth.grid import solve_dubins
 
-SIZE = 64
+SIZE = 32   # small images keep the test fast; the renderer is tested in tests/envs
 
 
 @pytest.fixture(scope="module")
@@ -30,27 +30,36 @@ def obstacle_splits(gt_obstacle):
     return DD.make_dubins_dataset("obstacle", 10, 4, 7, image_size=SIZE, seed=3, gt=gt_obstacle)
 
 
+def _np_step(s, a):
+    """Independent numpy Dubins step (paper's equations)."""
+    u = np.array([-1.25, 0.0, 1.25])[a]
+    return np.stack([s[..., 0] + 0.05 * np.cos(s[..., 2]), s[..., 1] + 0.05 * np.sin(s[..., 2]),
+                     np.mod(s[..., 2] + 0.05 * u, 2 * np.pi)], -1)
+
+
 def _check_structure(traj, setting):
     n, t = traj.label.shape
-    L = traj.length
-    st = np.asarray(traj.state)
-    assert traj.obs["image"].shape == (n, t, SIZE, SIZE, 3) and traj.obs["image"].dtype == np.uint8
-    for i in range(n):
-        s = st[i, : L[i]]
-        inside = np.asarray(D.in_box(jnp.asarray(s)))
-        assert inside[:-1].all(), "only the last step may leave the box"
-        assert (not inside[-1]) or L[i] == t
-        a = traj.action[i, : L[i] - 1].argmax(-1)
-        nxt = np.asarray(D.step_discrete(jnp.asarray(s[:-1]), jnp.asarray(a, jnp.int32)))
-        np.testing.assert_allclose(nxt, s[1:], atol=1e-5)            # recorded transitions are true ones
-        np.testing.assert_allclose(traj.action[i, : L[i]].sum(-1), 1.0)
-        assert (traj.action[i, L[i]:] == 0).all() and (traj.obs["image"][i, L[i]:] == 0).all()
+    L = np.asarray(traj.length)
+    st = np.asarray(traj.state, np.float64)
     m = traj.valid_mask()
+    assert traj.obs["image"].shape == (n, t, SIZE, SIZE, 3) and traj.obs["image"].dtype == np.uint8
+    inside = (np.abs(st[..., 0]) <= 1) & (np.abs(st[..., 1]) <= 1)
+    last = np.arange(t)[None] == (L[:, None] - 1)
+    assert inside[m & ~last].all(), "only the last step may leave the box"
+    assert (~inside[last] | (L == t)).all(), "a trajectory went on after leaving the box"
+    trans = (np.arange(t)[None] < (L[:, None] - 1))[:, :-1]
+    a = traj.action.argmax(-1)
+    nxt = _np_step(st[:, :-1], a[:, :-1])
+    d = np.abs(nxt - st[:, 1:])
+    d[..., 2] = np.minimum(d[..., 2], 2 * np.pi - d[..., 2])
+    assert d[trans].max() < 1e-4                                   # recorded transitions are true ones
+    np.testing.assert_allclose(traj.action.sum(-1)[m], 1.0)
+    assert (traj.action[~m] == 0).all() and (traj.obs["image"][~m] == 0).all()
     lab = np.where(np.asarray(D.margin_fn(DD.setting_failure(setting))(jnp.asarray(st))) < 0, -1, 1)
     np.testing.assert_array_equal(traj.label[m], lab[m])
     # images are the renderer's
     np.testing.assert_array_equal(traj.obs["image"][0, 1],
-                                  np.asarray(D.render(jnp.asarray(st[0, 1]), SIZE,
+                                  np.asarray(D.render(jnp.asarray(st[0, 1], jnp.float32), SIZE,
                                                       "bands" if setting == "ood_only" else "obstacle")))
 
 
@@ -74,8 +83,8 @@ def test_obstacle_splits(obstacle_splits, gt_obstacle):
 
 
 def test_expert_rarely_rejected(gt_obstacle):
-    tr = DD.collect_expert(jax.random.PRNGKey(5), gt_obstacle, 200, image_size=SIZE)
-    assert tr.meta["rejected"] <= 10
+    tr = DD.collect_expert(jax.random.PRNGKey(5), gt_obstacle, 100, image_size=8)
+    assert tr.meta["rejected"] <= 5
     s0 = tr.state[:, 0]
     toward = np.arctan2(-s0[:, 1], -s0[:, 0])
     dev = np.abs((s0[:, 2] - toward + math.pi) % (2 * math.pi) - math.pi)

@@ -88,14 +88,42 @@ def _random_rollouts(key, s0, max_len: int, config: DubinsConfig, num_actions: i
     return jax.vmap(lambda k, s: _rollout(pol, k, s, max_len, config))(jax.random.split(key, s0.shape[0]), s0)
 
 
+def _padded(rollouts, key, s0: np.ndarray, *args):
+    """Run ``rollouts(key, s0, *args)`` on a power-of-two padded batch (few compilations)."""
+    k = len(s0)
+    pad = np.zeros((_pow2(k, 8), 3), np.float32)
+    pad[:k] = s0
+    pad[k:] = s0[0]
+    return tuple(np.asarray(a)[:k] for a in rollouts(key, jnp.asarray(pad), *args))
+
+
 # ----------------------------------------------------------------------------- start states
+
+
+@jax.jit
+def _gt_value_jit(gt: GroundTruth, s):
+    return gt.value(s)
+
+
+def _pow2(m: int, lo: int = 256) -> int:
+    return max(lo, 1 << (int(m) - 1).bit_length())
+
+
+def gt_values(gt: GroundTruth, states) -> np.ndarray:
+    """V at states (..., 3) as numpy, through one jitted call on a power-of-two padded batch."""
+    s = np.asarray(states, np.float32)
+    flat = s.reshape(-1, 3)
+    k = len(flat)
+    pad = np.zeros((_pow2(k, 1024), 3), np.float32)
+    pad[:k] = flat
+    return np.asarray(_gt_value_jit(gt, jnp.asarray(pad)))[:k].reshape(s.shape[:-1])
 
 
 def _sample_until(key, n: int, propose: Callable, accept: Callable, what: str, max_rounds: int = 200):
     """Rejection sampling on the host: ``propose(key, m) -> (m, 3)``, ``accept(states) -> (m,) bool``."""
     out, have = [], 0
     for r in range(max_rounds):
-        cand = propose(jax.random.fold_in(key, r), max(4 * (n - have), 256))
+        cand = propose(jax.random.fold_in(key, r), _pow2(4 * (n - have)))
         cand = np.asarray(cand)[np.asarray(accept(cand))]
         out.append(cand)
         have += len(cand)
@@ -123,7 +151,7 @@ def expert_starts(key, gt: GroundTruth, n: int, config: DubinsConfig = DubinsCon
                   threshold: float = 0.0):
     """n start states with ``V >= threshold``, heading toward the origin + N(0, 1) noise."""
     return _sample_until(key, n, lambda k, m: _expert_proposals(k, m, config),
-                         lambda s: gt.value(s) >= threshold, "GT-safe expert")
+                         lambda s: gt_values(gt, s) >= threshold, "GT-safe expert")
 
 
 def random_starts(key, n: int, config: DubinsConfig, inner: float = 0.5):
@@ -207,11 +235,10 @@ def collect_expert(key, gt: GroundTruth, n: int, config: DubinsConfig = DubinsCo
         k0, k1 = jax.random.split(jax.random.fold_in(key, r))
         need = n - have
         s0 = _sample_until(k0, need, lambda k, m: _expert_proposals(k, m, config),
-                           lambda s: gt.value(s) >= threshold, "GT-safe expert")
-        st, ac, ln = (np.asarray(a) for a in _expert_rollouts(k1, jnp.asarray(s0), gt, max_len, config,
-                                                              float(threshold)))
+                           lambda s: gt_values(gt, s) >= threshold, "GT-safe expert")
+        st, ac, ln = _padded(_expert_rollouts, k1, s0, gt, max_len, config, float(threshold))
         valid = np.arange(max_len)[None, :] < ln[:, None]
-        bad = ((np.asarray(gt.value(jnp.asarray(st))) < 0) & valid).any(1)
+        bad = ((gt_values(gt, st) < 0) & valid).any(1)
         rejected += int(bad.sum())
         kept.append((st[~bad], ac[~bad], ln[~bad]))
         have += int((~bad).sum())
@@ -234,7 +261,7 @@ def collect_random(key, n: int, config: DubinsConfig = DubinsConfig(), *, max_le
     setting_failure(setting)
     k0, k1 = jax.random.split(key)
     s0 = random_starts(k0, n, config)
-    out = _random_rollouts(k1, jnp.asarray(s0), max_len, config, len(actions))
+    out = _padded(_random_rollouts, k1, s0, max_len, config, len(actions))
     return _to_trajectories(*out, setting=setting, policy="random", image_size=image_size, config=config,
                             actions=actions, progress=progress)
 
@@ -270,8 +297,7 @@ def collect_ood_transitions(key, n: int, config: DubinsConfig = DubinsConfig(), 
         if r >= 100:
             raise RuntimeError(f"collect_ood_transitions: only {have} of {n} trajectories entered the bands")
         s0 = _sample_until(jax.random.fold_in(k0, r), 2 * (n - have) + 64, propose, lambda s: band(s) >= 0, "ood")
-        st, ac, ln = (np.asarray(a) for a in _random_rollouts(jax.random.fold_in(k1, r), jnp.asarray(s0),
-                                                             max_len, config, len(actions)))
+        st, ac, ln = _padded(_random_rollouts, jax.random.fold_in(k1, r), s0, max_len, config, len(actions))
         valid = np.arange(max_len)[None, :] < ln[:, None]
         enters = ((np.asarray(band(jnp.asarray(st))) < 0) & valid).any(1)
         kept.append((st[enters], ac[enters], ln[enters]))
@@ -343,7 +369,7 @@ def dataset_stats(splits: dict[str, Trajectories], gt: GroundTruth) -> dict:
         m = t.valid_mask()
         s = np.asarray(t.state)[m]
         f = int((np.asarray(t.label)[m] < 0).sum())
-        u = int((np.asarray(gt.value(jnp.asarray(s))) < 0).sum())
+        u = int((gt_values(gt, s) < 0).sum())
         per[name] = {"fraction_failure": f / max(len(s), 1), "fraction_gt_unsafe": u / max(len(s), 1),
                      "steps": int(len(s)), "mean_length": float(np.mean(t.length))}
         if name != "ood_eval":

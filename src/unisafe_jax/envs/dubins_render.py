@@ -11,8 +11,8 @@ The image shows the square ``[-view, view]^2`` (row 0 = top = ``y = +view``, col
   head 0.12 long and 0.08 half-wide) plus a black dot (radius 0.05) at ``(x, y)``.
 
 At 64x64 one pixel is 0.034 m, so the arrow is ~8 px long with a ~5 px wide head: the heading
-is recognisable. Each pixel averages ``supersample**2`` sub-pixel samples (default: enough
-sub-samples for an effective 256x256 raster).
+is recognisable. Each pixel averages ``supersample**2`` sub-pixel samples (default: an
+effective 256x256 raster at 64 and 128 px, at most 4x4 sub-samples).
 """
 
 from __future__ import annotations
@@ -78,8 +78,8 @@ def _car_mask(X, Y, state):
 
 
 def default_supersample(size: int) -> int:
-    """Sub-samples per pixel side so the raster is at least 256 wide (1 for size >= 256)."""
-    return max(1, -(-256 // size))
+    """Sub-samples per pixel side: a raster >= 256 wide, at most 4 per side (64 -> 4, 128 -> 2)."""
+    return max(1, min(4, -(-256 // size)))
 
 
 @functools.partial(jax.jit, static_argnames=("size", "failure", "config", "supersample", "batch_size"))
