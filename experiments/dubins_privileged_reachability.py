@@ -104,12 +104,15 @@ def main(argv=None) -> dict:
     m = binary_classification(v > 0, true_safe)
     m_raw = binary_classification(raw > 0, true_safe)
     updates = int(state.updates)
+    resumed_from = int(history[0]["resumed_from"]) if history else updates
+    run_updates = updates - resumed_from          # updates done by THIS invocation (after a resume)
     results = {
         "solver": args.solver, "preset": args.preset, "seed": args.seed,
         "balanced_accuracy": m["balanced_accuracy"], "tpr": m["tpr"], "tnr": m["tnr"], "fpr": m["fpr"],
         "accuracy": m["accuracy"], "f1": m["f1"], "precision": m["precision"],
         "raw_balanced_accuracy": m_raw["balanced_accuracy"], "raw_tpr": m_raw["tpr"], "raw_tnr": m_raw["tnr"],
-        "updates": updates, "seconds": seconds, "updates_per_second": updates / max(seconds, 1e-9),
+        "updates": updates, "seconds": seconds, "resumed_from": resumed_from,
+        "updates_per_second": run_updates / max(seconds, 1e-9) if run_updates else None,
         "imagined_transitions": updates * config.num_envs // getattr(config, "updates_per_step", 1),
         "gt_seconds": gt_seconds, "gt_safe_fraction": float(true_safe.mean()), "gt_info": gt.info,
         "eval_grid": list(EVAL_GRID), "final_metrics": history[-1] if history else {},

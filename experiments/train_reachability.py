@@ -10,6 +10,8 @@ DATA_DIR a trajectory dataset (``data.trajectories``) whose encoded posteriors a
 start pool and, for CQL, the training transitions. Actions that are one-hot in the data select
 DDQN over that discrete set, otherwise SAC. ``--privileged-box`` (Dubins) switches the OOD term
 off outside the box |x|, |y| <= 1 using the dataset's true states, advanced by the true dynamics.
+SafeOnly keeps only the dataset's failure-free trajectories (give it a world model and ensemble
+trained on success-only data too) and uses the margin kappa (eps - u) alone.
 CQL / COMBO choose the filter threshold delta on ``--calibration-data`` (default: DATA_DIR):
 a step is labelled safe when no failure label occurs from it to the end of its trajectory.
 
@@ -111,6 +113,13 @@ def main(argv=None) -> dict:
     key = jax.random.PRNGKey(args.seed)
     wm_config, wm_params = load_world_model(args.world_model)
     traj = load_trajectories(args.data)
+    if variant.name == "safeonly":
+        # success-only data: drop every trajectory with a failure label (WM_DIR and UQ_DIR must
+        # likewise come from success-only training; that is upstream's job)
+        ok = ~np.any((np.asarray(traj.label) < 0) & traj.valid_mask(), axis=1)
+        if not ok.any():
+            raise ValueError(f"{args.data}: no trajectory without failures for the safeonly variant")
+        traj = traj.select(np.nonzero(ok)[0])
     valid = traj.valid_mask()
     discrete = one_hot_actions(traj.action, valid)
     solver = ("ddqn" if discrete else "sac") if args.solver == "auto" else args.solver
@@ -188,17 +197,21 @@ def main(argv=None) -> dict:
         delta, delta_bacc = select_value_threshold(v, future_safe_labels(cal)[cm])
 
     updates = int(state.updates)
+    resumed_from = int(history[0]["resumed_from"]) if history else updates
+    run_updates = updates - resumed_from          # updates done by THIS invocation (after a resume)
     per_update_transitions = config.num_envs / getattr(config, "updates_per_step", 1)
     result = {
         "variant": variant.name, "variant_note": variant.note, "solver": solver, "preset": args.preset,
-        "updates": updates, "seconds": seconds, "updates_per_second": updates / max(seconds, 1e-9),
+        "updates": updates, "seconds": seconds, "resumed_from": resumed_from,
+        "updates_per_second": run_updates / max(seconds, 1e-9) if run_updates else None,
         "imagined_transitions_per_second": 0.0 if dataset is not None else
-        updates * per_update_transitions / max(seconds, 1e-9),
+        (run_updates * per_update_transitions / max(seconds, 1e-9) if run_updates else None),
         "final_losses": history[-1] if history else {}, "epsilon": epsilon, "kappa": args.kappa,
         "uncertainty_method": args.method if variant.use_ood else None, "delta": delta,
         "delta_balanced_accuracy": delta_bacc, "horizon": horizon, "start_pool": int(pool.deter.shape[0]),
         "privileged_box": args.privileged_box, "config": dataclasses.asdict(config), "device": device_info(),
-        "note": "seconds = wall time of the training chunks incl. compilation",
+        "note": "seconds = wall time of this invocation's training chunks incl. compilation; rates count "
+                "only this invocation's updates (a resumed run continues from resumed_from)",
     }
     write_json(out / "reachability.json", result)
     print(f"{variant.name}/{solver}: {updates} updates in {seconds:.1f} s -> {out}/reachability.json")

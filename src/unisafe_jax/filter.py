@@ -22,6 +22,7 @@ world model; :func:`world_model_fns` wires the RSSM, a DDQN or SAC solver and an
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import Any, Callable, Mapping
 
 import jax
@@ -56,7 +57,7 @@ class FilterConfig:
     epsilon: float = 0.0       # calibrated OOD threshold (same units as the uncertainty)
 
     def __post_init__(self):
-        if not (jnp.isfinite(self.delta) and jnp.isfinite(self.epsilon)):
+        if not (math.isfinite(self.delta) and math.isfinite(self.epsilon)):
             raise ValueError(f"FilterConfig: delta and epsilon must be finite, got {self.delta}, {self.epsilon}")
 
 
@@ -89,10 +90,12 @@ def decide(fns: FilterFns, config: FilterConfig, params, state: FilterState, obs
     z = fns.feat(latent)
     a_task_vec = fns.action_vec(a_task)
     q_task = fns.q(params, z, a_task)
-    u_task = fns.uncertainty(params, z, a_task_vec)
     a_safe = fns.safe_action(params, z)
     a_safe_vec = fns.action_vec(a_safe)
-    u_safe = fns.uncertainty(params, z, a_safe_vec)
+    # one uncertainty pass over [task; fallback] (one ensemble call instead of two)
+    u_both = fns.uncertainty(params, jnp.concatenate([z, z], 0),
+                             jnp.concatenate([a_task_vec.astype(jnp.float32), a_safe_vec.astype(jnp.float32)], 0))
+    u_task, u_safe = u_both[:b], u_both[b:]
     v = fns.q(params, z, a_safe)
     valid = (_finite_rows(obs, b) & _finite_rows(a_task_vec, b) & _finite_rows(z, b) & jnp.isfinite(q_task)
              & jnp.isfinite(u_task) & jnp.isfinite(u_safe) & jnp.isfinite(v))

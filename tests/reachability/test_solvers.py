@@ -26,7 +26,8 @@ def test_ddqn_privileged_beats_chance(gt, tmp_path):
     env = privileged.dubins_env("obstacle", discrete=True, horizon=20)
     cfg = dataclasses.replace(ddqn.PRESETS["smoke"], num_updates=3000, chunk_updates=1500, batch_size=128,
                               num_envs=64, eps_decay_fraction=0.3)
-    state, hist, _ = ddqn.ddqn_train(cfg, env, jax.random.PRNGKey(0), ckpt_dir=tmp_path / "ck", progress=False)
+    state, hist, _ = ddqn.ddqn_train(cfg, env, jax.random.PRNGKey(0), ckpt_dir=tmp_path / "ck", progress=False,
+                                       ckpt_interval_s=0.0)
     assert int(state.updates) == 3000 and np.isfinite(hist[-1]["loss"])
     s = _grid_states(gt)
     v = ddqn.value(cfg, 3, state.params, privileged.features(s))
@@ -37,7 +38,8 @@ def test_ddqn_privileged_beats_chance(gt, tmp_path):
     # resume: drop the final checkpoint; training restarts from update 1500, runs one chunk
     import shutil
     shutil.rmtree(tmp_path / "ck" / "3000")
-    state2, hist2, _ = ddqn.ddqn_train(cfg, env, jax.random.PRNGKey(0), ckpt_dir=tmp_path / "ck", progress=False)
+    state2, hist2, _ = ddqn.ddqn_train(cfg, env, jax.random.PRNGKey(0), ckpt_dir=tmp_path / "ck", progress=False,
+                                       ckpt_interval_s=0.0)
     assert int(state2.updates) == 3000 and len(hist2) == 1 and hist2[0]["updates"] == 3000
 
 

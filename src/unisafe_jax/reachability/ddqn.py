@@ -233,7 +233,7 @@ def ddqn_train_chunk(config: DDQNConfig, env: ImaginationEnv, state: DDQNState, 
 
 def ddqn_train(config: DDQNConfig, env: ImaginationEnv, key: jax.Array, ckpt_dir: Path | None = None,
                log_path: Path | None = None, progress: bool = True,
-               dataset: Transition | None = None) -> tuple[DDQNState, list[dict], float]:
+               dataset: Transition | None = None, ckpt_interval_s: float = 120.0) -> tuple[DDQNState, list[dict], float]:
     """Full training (resumable with ``ckpt_dir``) -> (state, per-chunk metrics, seconds).
 
     ``dataset``: train on these transitions only (CQL) instead of the imagined replay buffer.
@@ -241,7 +241,8 @@ def ddqn_train(config: DDQNConfig, env: ImaginationEnv, key: jax.Array, ckpt_dir
     ups = config.updates_per_step
     chunk = lambda s, n: ddqn_train_chunk(config, env, s, max(1, n // ups), dataset)
     return run_training(lambda: ddqn_init(config, env, key), chunk, config.num_updates,
-                        config.chunk_updates, ckpt_dir, log_path, progress, desc="ddqn")
+                        config.chunk_updates, ckpt_dir, log_path, progress, desc="ddqn",
+                        ckpt_interval_s=ckpt_interval_s)
 
 
 def value(config: DDQNConfig, num_actions: int, params, obs) -> jax.Array:

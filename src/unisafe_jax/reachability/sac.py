@@ -268,11 +268,12 @@ def sac_train_chunk(config: SACConfig, env: ImaginationEnv, state: SACState, num
 
 def sac_train(config: SACConfig, env: ImaginationEnv, key: jax.Array, ckpt_dir: Path | None = None,
               log_path: Path | None = None, progress: bool = True,
-              dataset: Transition | None = None) -> tuple[SACState, list[dict], float]:
+              dataset: Transition | None = None, ckpt_interval_s: float = 120.0) -> tuple[SACState, list[dict], float]:
     """Full training (resumable with ``ckpt_dir``) -> (state, per-chunk metrics, seconds)."""
     return run_training(lambda: sac_init(config, env, key),
                         lambda s, n: sac_train_chunk(config, env, s, n, dataset),
-                        config.num_updates, config.chunk_updates, ckpt_dir, log_path, progress, desc="sac")
+                        config.num_updates, config.chunk_updates, ckpt_dir, log_path, progress, desc="sac",
+                        ckpt_interval_s=ckpt_interval_s)
 
 
 __all__ = ["SACConfig", "PRESETS", "SACState", "sac_init", "sac_train_chunk", "sac_train", "twin_q", "q_value",
