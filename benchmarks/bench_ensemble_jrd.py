@@ -20,29 +20,54 @@ import numpy as np
 
 from unisafe_jax.cli import base_parser, ensure_out_dir, select_preset
 from unisafe_jax.io import device_info, write_json
-from unisafe_jax.uncertainty.ensemble import EnsembleConfig, ensemble_apply_logvar, init_ensemble
+from unisafe_jax.uncertainty.ensemble import (EnsembleConfig, ensemble_apply_logvar, inference_params,
+                                              init_ensemble, pad_ensemble)
 from unisafe_jax.uncertainty.jrd import log_jrd_from_logvar
 
 PRESETS = {
     "smoke": dict(num_members=2, d_in=32, d_out=16, batches=(1, 64), acc_batch=64, min_time=0.2,
                   train_steps=200),
     "quick": dict(num_members=5, d_in=1536 + 7, d_out=512, batches=(1, 64, 256), acc_batch=128, min_time=1.0,
-                  train_steps=100),
+                  train_steps=0),  # training at paper sizes is GPU work
     "paper": dict(num_members=5, d_in=1536 + 7, d_out=512, batches=(1, 256, 4096, 16384, 65536),
                   acc_batch=4096, min_time=2.0, train_steps=3000),
 }
-MODES = ("f32", "tf32", "bf16")
+MODES = ("f32", "tf32", "bf16", "tf32_pad64", "bf16_pad64")
 _PRECISION = {"f32": "highest", "tf32": "tensorfloat32", "bf16": "default"}
 
 
-def make_query(config: EnsembleConfig, mode: str):
-    cfg = dataclasses.replace(config, compute_dtype="bfloat16" if mode == "bf16" else "float32")
+class Query:
+    """``q(params, x) -> log JRD (B,)`` for one mode; ``*_pad64`` zero-pads d_in and the hidden
+    widths to multiples of 64 first (exactly the same function, see ``pad_ensemble``)."""
 
-    def query(params, x):
-        with jax.default_matmul_precision(_PRECISION[mode]):
-            mean, logvar = ensemble_apply_logvar(params, cfg, x)
-            return log_jrd_from_logvar(mean, logvar)
-    return jax.jit(query)
+    def __init__(self, config: EnsembleConfig, mode: str):
+        base = mode.split("_")[0]
+        self.pad = mode.endswith("_pad64")
+        self.config = dataclasses.replace(config, compute_dtype="bfloat16" if base == "bf16" else "float32")
+        precision = _PRECISION[base]
+        cfg = dataclasses.replace(self.config, pad_multiple=64) if self.pad else self.config
+
+        def query(params, x):
+            with jax.default_matmul_precision(precision):
+                mean, logvar = ensemble_apply_logvar(params, cfg, x)
+                return log_jrd_from_logvar(mean, logvar)
+        self.jitted = jax.jit(query)
+        self._cache = {}
+
+    def prepare(self, params):
+        """Padded (``*_pad64``) and bf16-stored kernels (bf16 modes), cached per params object."""
+        pid = id(params)
+        if pid not in self._cache:
+            prepared = pad_ensemble(params, self.config, 64)[0] if self.pad else params
+            self._cache[pid] = (params, inference_params(prepared, self.config))
+        return self._cache[pid][1]
+
+    def __call__(self, params, x):
+        return self.jitted(self.prepare(params), x)
+
+
+def make_query(config: EnsembleConfig, mode: str) -> Query:
+    return Query(config, mode)
 
 
 def perturbed_members(config: EnsembleConfig, key, spread: float):
@@ -92,7 +117,7 @@ def time_latency(fn, params, x, reps: int) -> dict:
 
 def accuracy(config: EnsembleConfig, key, batch: int) -> list[dict]:
     """log-JRD of each mode vs float32-HIGHEST for random members = base + spread x noise."""
-    fns = {m: make_query(config, m) for m in MODES}
+    fns = {m: make_query(config, m) for m in MODES}  # noqa: the pad modes double-check exactness
     rows = []
     for spread in (1e-3, 1e-2, 1e-1, 1.0):
         params = perturbed_members(config, key, spread)
@@ -110,7 +135,9 @@ def _compare(fns, params, x, ref_thr=None) -> tuple[dict, float]:
     row = {"ref_log_jrd_median": float(np.median(ref)),
            "ref_log_jrd_p05_p95": [float(np.quantile(ref, 0.05)), float(np.quantile(ref, 0.95))]}
     above = ref > np.log(1e-6) + 1.0  # away from the floor (negative / ~0 JRD)
-    for m in ("tf32", "bf16"):
+    for m in fns:
+        if m == "f32":
+            continue
         got = np.asarray(fns[m](params, x), np.float64)
         err = np.abs(got - ref)
         row[m] = {"max_abs_err": float(err.max()), "median_abs_err": float(np.median(err)),
@@ -151,7 +178,8 @@ def main(argv=None):
     parser = base_parser(__doc__.splitlines()[0], default_preset="quick")
     parser.add_argument("--peak-bf16", type=float, default=989e12, help="dense bf16 matmul peak, FLOP/s (H100 SXM)")
     parser.add_argument("--peak-tf32", type=float, default=494e12, help="dense TF32 matmul peak, FLOP/s (H100 SXM)")
-    parser.add_argument("--modes", nargs="+", default=list(MODES), choices=MODES)
+    parser.add_argument("--modes", nargs="+", default=list(MODES), choices=MODES,
+                        help="f32 = float32 HIGHEST (slow on GPU; the accuracy reference)")
     parser.add_argument("--batches", nargs="+", type=int, default=None)
     parser.add_argument("--latency-reps", type=int, default=300)
     parser.add_argument("--skip-trained", action="store_true", help="skip the trained-ensemble accuracy check")
@@ -165,6 +193,7 @@ def main(argv=None):
     batches = tuple(args.batches or p["batches"])
     on_gpu = jax.default_backend() == "gpu"
     peak = {"f32": args.peak_tf32 / 8 if on_gpu else None, "tf32": args.peak_tf32, "bf16": args.peak_bf16}
+    peak.update({"tf32_pad64": peak["tf32"], "bf16_pad64": peak["bf16"]})
     results = {"device": device_info(), "preset": args.preset, "config": dataclasses.asdict(config),
                "flops_per_query": flops, "gflop_per_query": flops / 1e9,
                "peaks_flop_per_s": {"bf16": args.peak_bf16, "tf32": args.peak_tf32,
@@ -172,7 +201,7 @@ def main(argv=None):
     for mode in args.modes:
         fn = make_query(config, mode)
         x1 = jax.random.normal(key, (1, config.d_in))
-        hlo = fn.lower(params, x1).compile().as_text()
+        hlo = fn.jitted.lower(fn.prepare(params), x1).compile().as_text()
         entry = {"hlo_matmuls": _dot_count(hlo), "throughput": [],
                  "batch1_latency": time_latency(fn, params, x1, args.latency_reps)}
         for b in batches:
@@ -183,8 +212,8 @@ def main(argv=None):
             if peak[mode] and on_gpu:
                 t["fraction_of_peak"] = t["tflop_per_s"] * 1e12 / peak[mode]
             entry["throughput"].append(t)
-            print(f"{mode:5s} batch {b:6d}: {t['queries_per_s']:12.1f} q/s  {t['tflop_per_s']:7.2f} TFLOP/s", flush=True)
-        print(f"{mode:5s} batch-1 latency {entry['batch1_latency']['median_ms']:.3f} ms", flush=True)
+            print(f"{mode:10s} batch {b:6d}: {t['queries_per_s']:12.1f} q/s  {t['tflop_per_s']:7.2f} TFLOP/s", flush=True)
+        print(f"{mode:10s} batch-1 latency {entry['batch1_latency']['median_ms']:.3f} ms", flush=True)
         results["modes"][mode] = entry
         write_json(out / "bench_ensemble_jrd.json", results)
     results["accuracy_vs_f32"] = accuracy(config, jax.random.fold_in(key, 1), p["acc_batch"])

@@ -12,6 +12,10 @@ class-conditional conformal) on the calibration trajectories minus a held-out ``
 of them, and on ``ood_eval`` report AUROC / TPR of band-entering transitions vs the held-out ID
 transitions and the ID false-positive rate at ``epsilon_hat``. Writes ``OUT/params/``,
 ``OUT/uncertainty.json`` and ``OUT/scores.npz``.
+
+Methods: jrd (log max(JRD, 1e-6)), jrd_abs (log |JRD|, what the authors' code computes), total
+(variance of member means; add ``--unit-variance`` for the paper's MSE-trained ensemble),
+max_aleatoric, density_z, density_za (spline flows), ensemble_rssm (world model's K prior heads).
 """
 
 from __future__ import annotations
@@ -111,6 +115,8 @@ def main(argv=None):
     parser.add_argument("--method", choices=METHODS, required=True)
     parser.add_argument("--num-members", type=int, default=None, help="K (default: 10 for Dubins, else 5)")
     parser.add_argument("--steps", type=int, default=None, help="override training steps")
+    parser.add_argument("--unit-variance", action="store_true",
+                        help="train the ensemble by MSE (the paper's TotalUncertainty baseline; use with --method total)")
     parser.add_argument("--compute-dtype", choices=("float32", "bfloat16"), default="float32")
     parser.add_argument("--alpha-trans", type=float, default=0.05)
     parser.add_argument("--alpha-cal", type=float, default=0.05)
@@ -142,10 +148,11 @@ def main(argv=None):
     progress = not args.no_progress
     method = args.method
     train_metrics: dict = {}
-    if method in ("jrd", "total", "max_aleatoric"):
+    if method in ("jrd", "jrd_abs", "total", "max_aleatoric"):
         k = args.num_members or (10 if env.startswith("dubins") else 5)
         config = override(EnsembleConfig(num_members=k, d_in=f_dim + a_dim, d_out=d_out,
                                          hidden_mults=p["hidden_mults"], compute_dtype=args.compute_dtype,
+                                         unit_variance=args.unit_variance,
                                          **p["ensemble"]), num_steps=args.steps)
         params, train_metrics = train_ensemble(config, k_train, inputs.reshape(-1, inputs.shape[-1]),
                                                targets.reshape(-1, d_out), mask.reshape(-1),

@@ -128,3 +128,40 @@ def test_bad_inputs():
         ensemble_apply(init_ensemble(CFG, jax.random.PRNGKey(0)), CFG, np.zeros((3, 5)))
     with pytest.raises(ValueError, match="compute_dtype"):
         EnsembleConfig(compute_dtype="float16")
+
+
+def test_padding_is_exact():
+    from unisafe_jax.uncertainty.ensemble import pad_ensemble
+
+    cfg = EnsembleConfig(num_members=3, d_in=13, d_out=4)
+    p = init_ensemble(cfg, jax.random.PRNGKey(0))
+    p = p.replace(members=jax.tree.map(lambda a: a + 0.1 * jax.random.normal(jax.random.PRNGKey(5), a.shape),
+                                       p.members))  # non-trivial LayerNorm scales / biases
+    pp, cfg_p = pad_ensemble(p, cfg, 8)
+    assert pp.members["Dense_0"]["kernel"].shape == (3, 16, 16)
+    assert pp.members["Dense_2"]["kernel"].shape == (3, 32, 40)
+    x = jax.random.normal(jax.random.PRNGKey(1), (6, 13))
+    m, v = ensemble_apply(p, cfg, x)
+    mp, vp = ensemble_apply(pp, cfg_p, x)
+    np.testing.assert_allclose(mp, m, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(vp, v, rtol=1e-5)
+
+
+def test_unit_variance_training_fits_means():
+    cfg = dataclasses.replace(CFG, num_members=2, hidden_mults=(8, 8, 8, 8), num_steps=300, chunk_steps=300,
+                              unit_variance=True)
+    x, y = _toy(np.random.default_rng(0), 2000)
+    p, m = train_ensemble(cfg, jax.random.PRNGKey(0), x, y, progress=False)
+    mean, _ = ensemble_apply(p, cfg, x)
+    assert np.mean((np.asarray(mean).mean(1) - y) ** 2) < 0.5 * np.var(y)
+
+
+def test_inference_params_bf16_same_outputs():
+    from unisafe_jax.uncertainty.ensemble import inference_params
+
+    cfg = EnsembleConfig(num_members=2, d_in=5, d_out=3, compute_dtype="bfloat16")
+    p = init_ensemble(cfg, jax.random.PRNGKey(0))
+    q = inference_params(p, cfg)
+    assert q.members["Dense_0"]["kernel"].dtype == jnp.bfloat16
+    x = jax.random.normal(jax.random.PRNGKey(1), (4, 5))
+    np.testing.assert_array_equal(ensemble_apply(q, cfg, x)[0], ensemble_apply(p, cfg, x)[0])

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from unisafe_jax.uncertainty import (METHODS, EnsembleConfig, FlowConfig, ensemble_apply, flow_log_prob,
-                                     init_ensemble, init_flow, log_jrd, make_uncertainty_fn,
+                                     init_ensemble, init_flow, jrd, log_jrd, make_uncertainty_fn,
                                      make_uncertainty_fn_all_actions, max_aleatoric, total_variance, train_flow)
 
 L = np.array([[1.0, 0.0], [0.8, 0.5]])
@@ -71,7 +71,7 @@ def test_interface_ensemble_methods_and_all_actions():
     acts = np.eye(3, dtype=np.float32)
     x = np.concatenate([z[:, None].repeat(3, 1), acts[None].repeat(5, 0)], -1).reshape(15, 6)
     mean, var = ensemble_apply(p, ECFG, x)
-    refs = {"jrd": log_jrd(mean, var), "total": np.var(np.asarray(mean), axis=1).mean(-1),
+    refs = {"jrd": log_jrd(mean, var), "jrd_abs": np.log(np.maximum(np.abs(jrd(mean, var)), 1e-6)), "total": np.var(np.asarray(mean), axis=1).mean(-1),
             "max_aleatoric": np.max(np.linalg.norm(np.asarray(var), axis=-1), axis=1)}
     for method, ref in refs.items():
         u_all = make_uncertainty_fn_all_actions(method, p, ECFG)(z, acts)
@@ -104,7 +104,7 @@ def test_interface_errors():
         make_uncertainty_fn("jrd", p, FlowConfig(dim=2))
     with pytest.raises(ValueError, match="same B"):
         make_uncertainty_fn("jrd", p, ECFG)(np.zeros((4, 3)), np.zeros((5, 3)))
-    assert set(METHODS) == {"jrd", "total", "max_aleatoric", "density_z", "density_za", "ensemble_rssm"}
+    assert set(METHODS) == {"jrd", "jrd_abs", "total", "max_aleatoric", "density_z", "density_za", "ensemble_rssm"}
 
 
 def test_interface_ensemble_rssm():

@@ -49,6 +49,9 @@ def test_negative_case_matches_monte_carlo():
     assert closed < 0
     assert abs(closed - mc) <= 0.02 * abs(mc)
     assert float(log_jrd(mean, var)) == pytest.approx(np.log(1e-6), rel=1e-6)
+    assert float(log_jrd(mean, var, negative="abs")) == pytest.approx(np.log(-closed), rel=1e-5)
+    with pytest.raises(ValueError, match="negative"):
+        log_jrd(mean, var, negative="clip")
 
 
 def test_identical_members_give_zero_and_floor():
@@ -116,9 +119,10 @@ def test_properties(seed, k, d, shift):
     perm = rng.permutation(k)
     assert float(jrd(m[perm], v[perm])) == pytest.approx(base, rel=1e-4, abs=1e-6)
     assert float(jrd(m + shift, v)) == pytest.approx(base, rel=1e-3, abs=1e-4)
-    # a shared covariance makes JRD non-negative
+    # a shared covariance makes JRD non-negative; JRD <= log K always
     v_shared = np.broadcast_to(v[:1], v.shape)
-    assert float(jrd(m, v_shared)) >= -1e-6
+    assert -1e-6 <= float(jrd(m, v_shared)) <= np.log(k) + 1e-5
+    assert base <= np.log(k) + 1e-5
     # float64 reference of the textbook formula
     phi = v[:, None] + v[None]
     log_d = -0.5 * np.sum(np.log(2 * np.pi * phi) + (m[:, None] - m[None]) ** 2 / phi, -1)

@@ -50,6 +50,8 @@ class EnsembleConfig:
     chunk_steps: int = 500
     bootstrap: bool = True  # each member trains on its own bootstrap resample of the data
     compute_dtype: str = "float32"  # or "bfloat16" (matmul operands; accumulation stays f32)
+    pad_multiple: int = 0  # > 0: pad d_in and hidden widths up to a multiple (see pad_ensemble)
+    unit_variance: bool = False  # train means only (MSE, the paper's TotalUncertainty ensemble)
 
     def __post_init__(self):
         if self.num_members < 1 or self.d_in < 1 or self.d_out < 1:
@@ -60,10 +62,16 @@ class EnsembleConfig:
             raise ValueError("min_logvar must be < max_logvar")
         if self.batch_size < 1 or self.num_steps < 0 or self.chunk_steps < 1:
             raise ValueError("batch_size, chunk_steps must be >= 1 and num_steps >= 0")
+        if self.pad_multiple < 0:
+            raise ValueError("pad_multiple must be >= 0")
 
     @property
     def hidden(self) -> tuple[int, ...]:
         return tuple(m * self.d_in for m in self.hidden_mults)
+
+    def padded(self, n: int) -> int:
+        m = self.pad_multiple
+        return n if m <= 1 else -(-n // m) * m
 
     def flops_per_query(self) -> int:
         """Matmul FLOPs (2 x multiply-adds) of all K members for one input."""
@@ -71,24 +79,53 @@ class EnsembleConfig:
         return 2 * self.num_members * sum(a * b for a, b in zip(dims[:-1], dims[1:]))
 
 
+class MaskedLayerNorm(nn.Module):
+    """LayerNorm over the first ``width`` features of a zero-padded vector; pads stay 0."""
+
+    width: int
+    epsilon: float = 1e-6
+
+    @nn.compact
+    def __call__(self, h):
+        n = h.shape[-1]
+        mask = (jnp.arange(n) < self.width).astype(h.dtype)
+        scale = self.param("scale", nn.initializers.ones, (n,))
+        bias = self.param("bias", nn.initializers.zeros, (n,))
+        mean = jnp.sum(h * mask, -1, keepdims=True) / self.width
+        c = (h - mean) * mask
+        var = jnp.sum(c * c, -1, keepdims=True) / self.width
+        return (c * jax.lax.rsqrt(var + self.epsilon) * scale + bias) * mask
+
+
 class GaussianMLP(nn.Module):
-    """One member: x (B, d_in) -> (mean, logvar) each (B, d_out), in standardised units."""
+    """One member: x (B, d_in) -> (mean, logvar) each (B, d_out), in standardised units.
+
+    With ``padded`` widths larger than ``hidden`` (tensor-core-friendly sizes) the extra units
+    are exactly zero and LayerNorm statistics use the real units only: the same function.
+    """
 
     hidden: tuple[int, ...]
     d_out: int
     min_logvar: float
     max_logvar: float
     dtype: Any = jnp.float32
+    padded: tuple[int, ...] | None = None
 
     @nn.compact
     def __call__(self, x):
         dot = functools.partial(jax.lax.dot_general, preferred_element_type=jnp.float32)
         h = x
-        for width in self.hidden:
-            h = nn.Dense(width, dtype=self.dtype, dot_general=dot)(h)
-            h = nn.LayerNorm(dtype=jnp.float32)(h.astype(jnp.float32))
+        widths = self.hidden if self.padded is None else self.padded
+        for i, (width, real) in enumerate(zip(widths, self.hidden)):
+            h = nn.Dense(width, dtype=self.dtype, dot_general=dot, name=f"Dense_{i}")(h)
+            h = h.astype(jnp.float32)
+            if width == real:
+                h = nn.LayerNorm(dtype=jnp.float32, name=f"LayerNorm_{i}")(h)
+            else:
+                h = MaskedLayerNorm(real, name=f"LayerNorm_{i}")(h)
             h = nn.relu(h)
-        out = nn.Dense(2 * self.d_out, dtype=self.dtype, dot_general=dot)(h).astype(jnp.float32)
+        out = nn.Dense(2 * self.d_out, dtype=self.dtype, dot_general=dot,
+                       name=f"Dense_{len(widths)}")(h).astype(jnp.float32)
         mean, raw = jnp.split(out, 2, axis=-1)
         logvar = self.max_logvar - jax.nn.softplus(self.max_logvar - raw)
         logvar = self.min_logvar + jax.nn.softplus(logvar - self.min_logvar)
@@ -104,8 +141,47 @@ class EnsembleParams:
 
 
 def _module(config: EnsembleConfig) -> GaussianMLP:
+    padded = tuple(config.padded(w) for w in config.hidden) if config.pad_multiple > 1 else None
     return GaussianMLP(config.hidden, config.d_out, config.min_logvar, config.max_logvar,
-                       _DTYPES[config.compute_dtype])
+                       _DTYPES[config.compute_dtype], padded)
+
+
+def _pad_input(config: EnsembleConfig, x):
+    extra = config.padded(config.d_in) - config.d_in
+    return x if extra == 0 else jnp.pad(x, [(0, 0)] * (x.ndim - 1) + [(0, extra)])
+
+
+def inference_params(params: "EnsembleParams", config: EnsembleConfig) -> "EnsembleParams":
+    """Store the matmul kernels in the compute dtype (bf16 halves the weight bytes a query reads:
+    603 MB -> 301 MB at K = 5, d_in = 1543, the bound on batch-1 latency). Same outputs as the
+    float32 params under ``config`` (the kernels are cast to bf16 before each matmul anyway)."""
+    if config.compute_dtype == "float32":
+        return params
+    dt = _DTYPES[config.compute_dtype]
+    members = {k: ({**v, "kernel": v["kernel"].astype(dt)} if k.startswith("Dense_") else v)
+               for k, v in params.members.items()}
+    return params.replace(members=members)
+
+
+def pad_ensemble(params: "EnsembleParams", config: EnsembleConfig, multiple: int = 64):
+    """Zero-pad d_in and hidden widths up to ``multiple`` (e.g. 1543 -> 1600): identical outputs,
+    tensor-core-friendly matmul shapes. Returns (padded params, config with pad_multiple)."""
+    if config.pad_multiple > 1:
+        raise ValueError("params are already padded")
+    new = dataclasses.replace(config, pad_multiple=multiple)
+    dims_in = [new.padded(config.d_in)] + [new.padded(w) for w in config.hidden]
+    dims_out = [new.padded(w) for w in config.hidden] + [2 * config.d_out]
+    members = dict(params.members)
+    for i, (din, dout) in enumerate(zip(dims_in, dims_out)):
+        d = members[f"Dense_{i}"]
+        kern, bias = d["kernel"], d["bias"]
+        members[f"Dense_{i}"] = {
+            "kernel": jnp.pad(kern, [(0, 0), (0, din - kern.shape[1]), (0, dout - kern.shape[2])]),
+            "bias": jnp.pad(bias, [(0, 0), (0, dout - bias.shape[1])])}
+        if i < len(config.hidden):
+            ln = members[f"LayerNorm_{i}"]
+            members[f"LayerNorm_{i}"] = {k: jnp.pad(v, [(0, 0), (0, dout - v.shape[1])]) for k, v in ln.items()}
+    return params.replace(members=members), new
 
 
 def identity_norm(config: EnsembleConfig) -> dict:
@@ -116,7 +192,7 @@ def identity_norm(config: EnsembleConfig) -> dict:
 @functools.partial(jax.jit, static_argnums=0)
 def _init_members(config: EnsembleConfig, key):
     keys = jax.random.split(key, config.num_members)
-    x = jnp.zeros((1, config.d_in), jnp.float32)
+    x = jnp.zeros((1, config.padded(config.d_in)), jnp.float32)
     return jax.vmap(lambda k: _module(config).init(k, x)["params"])(keys)
 
 
@@ -133,7 +209,7 @@ def _check_x(x, d, name):
 
 def ensemble_apply_std(params: EnsembleParams, config: EnsembleConfig, x):
     """Standardised-space outputs: x (B, d_in) -> mean, logvar (K, B, d_out)."""
-    x = (x - params.norm["in_mean"]) / params.norm["in_std"]
+    x = _pad_input(config, (x - params.norm["in_mean"]) / params.norm["in_std"])
     module = _module(config)
     return jax.vmap(lambda p: module.apply({"params": p}, x))(params.members)
 
@@ -217,11 +293,13 @@ def _ensemble_loss(config: EnsembleConfig, members, norm, data, key):
     else:  # member k draws from its own bootstrap resample
         pos = jax.random.randint(key, (k_members, config.batch_size), 0, m)
         idx = jnp.take_along_axis(boot_idx, pos, axis=1)
-    x = (inputs[idx] - norm["in_mean"]) / norm["in_std"]  # (K, B, d_in)
+    x = _pad_input(config, (inputs[idx] - norm["in_mean"]) / norm["in_std"])  # (K, B, d_in)
     y = (targets[idx] - norm["out_mean"]) / norm["out_std"]
 
     def member_loss(p, xk, yk):
         mean, logvar = module.apply({"params": p}, xk)
+        if config.unit_variance:
+            return 0.5 * jnp.mean(jnp.square(yk - mean))
         return gaussian_nll(mean, logvar, yk)
 
     return jnp.sum(jax.vmap(member_loss)(members, x, y))

@@ -3,7 +3,8 @@
 ``make_uncertainty_fn(method, params, config)`` closes over trained parameters and returns a
 jitted function; higher means more uncertain (more OOD). Methods and what they need:
 
-    jrd            EnsembleParams, EnsembleConfig   log JRD of the K member Gaussians (the paper's)
+    jrd            EnsembleParams, EnsembleConfig   log max(JRD, 1e-6) of the K member Gaussians
+    jrd_abs        EnsembleParams, EnsembleConfig   log max(|JRD|, 1e-6): the authors' released code
     total          EnsembleParams, EnsembleConfig   variance of member means, averaged over dims
     max_aleatoric  EnsembleParams, EnsembleConfig   max_k ||Sigma_k||_F
     density_z      FlowParams, FlowConfig(dim=F)    -log p(z) under a neural spline flow
@@ -28,7 +29,8 @@ from unisafe_jax.uncertainty.ensemble import EnsembleConfig, ensemble_apply_logv
 from unisafe_jax.uncertainty.flows import FlowConfig, flow_log_prob
 from unisafe_jax.uncertainty.jrd import log_jrd_from_logvar
 
-METHODS = ("jrd", "total", "max_aleatoric", "density_z", "density_za", "ensemble_rssm")
+METHODS = ("jrd", "jrd_abs", "total", "max_aleatoric", "density_z", "density_za", "ensemble_rssm")
+_ENSEMBLE_METHODS = ("jrd", "jrd_abs", "total", "max_aleatoric")
 
 
 def _check_za(z, a):
@@ -39,15 +41,15 @@ def _check_za(z, a):
 def _raw_fn(method: str, params: Any, config: Any) -> Callable:
     if method not in METHODS:
         raise ValueError(f"unknown uncertainty method {method!r}; choose one of {list(METHODS)}")
-    if method in ("jrd", "total", "max_aleatoric"):
+    if method in _ENSEMBLE_METHODS:
         if not isinstance(config, EnsembleConfig):
             raise TypeError(f"method {method!r} needs an EnsembleConfig, got {type(config).__name__}")
 
         def fn(z, a):
             x = jnp.concatenate([z, a.astype(z.dtype)], -1)
             mean, logvar = ensemble_apply_logvar(params, config, x)
-            if method == "jrd":
-                return log_jrd_from_logvar(mean, logvar)
+            if method in ("jrd", "jrd_abs"):
+                return log_jrd_from_logvar(mean, logvar, negative="abs" if method == "jrd_abs" else "floor")
             if method == "total":
                 return total_variance(mean)
             return max_aleatoric_from_logvar(logvar)
@@ -119,7 +121,7 @@ def load_uncertainty(out_dir, world_model_dir=None) -> dict[str, Any]:
     out_dir = Path(out_dir)
     info = read_json(out_dir / "uncertainty.json")
     method = info["method"]
-    if method in ("jrd", "total", "max_aleatoric"):
+    if method in _ENSEMBLE_METHODS:
         params, config = load_ensemble(out_dir / "params")
     elif method in ("density_z", "density_za"):
         params, config = load_flow(out_dir / "params")

@@ -31,12 +31,16 @@ lowest-uncertainty transitions into one value; it can never raise a score above 
 Log-variances are clipped to ``[-LOGVAR_LIMIT, LOGVAR_LIMIT]`` (variances in [1e-30, 1e30]) so that
 every intermediate stays finite in float32.
 
-Saturation: with a shared covariance JRD lies in [0, log K] and reaches log K once the members
-are mutually far apart (relative to their spread); differing covariances can push it higher.
+Bounds: JRD <= log K always (the off-diagonal terms only add to the mixture's collision
+probability, and logsumexp(delta) >= log K since sum(delta) = 0); with a shared covariance it lies
+in [0, log K] and reaches log K once the members are mutually far apart. In high dimension a
+small per-dim disagreement of the members' log-variances (e.g. 0.05 over 512 dims) already makes
+JRD negative, i.e. floored.
 """
 
 from __future__ import annotations
 
+import functools
 import math
 
 import jax
@@ -115,24 +119,36 @@ def _jrd_var(mean, var):
     return _jrd_core(mean, jnp.log(jnp.maximum(var, tiny)))
 
 
-def log_jrd_from_logvar(mean, logvar, floor: float = DEFAULT_FLOOR):
-    """``log(max(JRD, floor))`` from log-variances; (..., K, D) -> (...)."""
+NEGATIVE = ("floor", "abs")
+
+
+def _check_opts(floor, negative):
     if not floor > 0:
         raise ValueError(f"floor must be > 0, got {floor}")
-    return _floor_log(jrd_from_logvar(mean, logvar), floor)
+    if negative not in NEGATIVE:
+        raise ValueError(f"negative must be one of {NEGATIVE}, got {negative!r}")
 
 
-def log_jrd(mean, var, floor: float = DEFAULT_FLOOR):
-    """``log(max(JRD, floor))`` of K diagonal Gaussians (the authors' OOD score).
+def log_jrd_from_logvar(mean, logvar, floor: float = DEFAULT_FLOOR, negative: str = "floor"):
+    """:func:`log_jrd` from log-variances; (..., K, D) -> (...)."""
+    _check_opts(floor, negative)
+    return _floor_log(jrd_from_logvar(mean, logvar), floor, negative == "abs")
+
+
+def log_jrd(mean, var, floor: float = DEFAULT_FLOOR, negative: str = "floor"):
+    """``log(max(JRD, floor))`` of K diagonal Gaussians (the OOD score).
 
     mean, var: (..., K, D) member means and variances (any leading batch dims, e.g.
     samples x candidate actions). Returns (...). See the module docstring for the floor.
+    ``negative='abs'`` returns ``log(max(|JRD|, floor))`` instead, as the authors' released code
+    does (``jrd.abs()`` then log): there a negative JRD (members disagreeing about their
+    *variances*) also counts as uncertainty; a positive JRD never exceeds log K, so the authors'
+    log-space thresholds of ~3.5-4 can only come from that negative branch.
     """
-    if not floor > 0:
-        raise ValueError(f"floor must be > 0, got {floor}")
-    return _floor_log(jrd(mean, var), floor)
+    _check_opts(floor, negative)
+    return _floor_log(jrd(mean, var), floor, negative == "abs")
 
 
-@jax.jit
-def _floor_log(x, floor):
-    return jnp.log(jnp.maximum(x, floor))
+@functools.partial(jax.jit, static_argnums=2)
+def _floor_log(x, floor, use_abs: bool):
+    return jnp.log(jnp.maximum(jnp.abs(x) if use_abs else x, floor))
