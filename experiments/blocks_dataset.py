@@ -58,8 +58,14 @@ def make_policy(name: str, checkpoint: Path | None, env):
     raise ValueError(f"unknown policy {name!r}")
 
 
-def collect(rollout, key, num: int, batch: int, successes_only: bool = False, max_batches: int = 200):
-    """Run batches until ``num`` trajectories (successes only if asked); host numpy dicts."""
+def collect(rollout, key, num: int, batch: int, successes_only: bool = False,
+            max_batches: int | None = None):
+    """Run batches until ``num`` trajectories (successes only if asked); host numpy dicts.
+
+    Gives up with an error after ``max_batches`` (default: 10x the batches needed at a 100%
+    success rate, at least 5), e.g. for a SafeOnly split of a policy that rarely succeeds."""
+    if max_batches is None:
+        max_batches = max(5, 10 * -(-num // batch))
     from unisafe_jax.envs.blocks.rollout import to_trajectories
     parts, have, tried, outcomes = [], 0, 0, []
     while have < num:

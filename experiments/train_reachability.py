@@ -91,7 +91,7 @@ def main(argv=None) -> dict:
     p.add_argument("--calibration-data", type=Path, default=None)
     p.add_argument("--variant", choices=("unisafe", "latentsafe", "safeonly", "cql", "combo"), default="unisafe")
     p.add_argument("--solver", choices=("auto", "ddqn", "sac"), default="auto")
-    p.add_argument("--method", default="jrd", help="uncertainty method (uncertainty.METHODS)")
+    p.add_argument("--method", default=None, help="uncertainty method (default: the one of --uncertainty)")
     p.add_argument("--epsilon", type=float, default=None, help="OOD threshold (default: UQ_DIR/calibration.json)")
     p.add_argument("--kappa", type=float, default=1.0)
     p.add_argument("--cql-alpha", type=float, default=1.0)
@@ -147,16 +147,16 @@ def main(argv=None) -> dict:
     if variant.use_ood:
         if args.uncertainty is None:
             raise ValueError(f"variant {variant.name} needs --uncertainty DIR")
-        from unisafe_jax.uncertainty import load_ensemble
-        u_params, u_config = load_ensemble(args.uncertainty)
-        u_fn = uncertainty_apply(args.method, u_config)
-        if args.epsilon is None:
-            cal = read_json(args.uncertainty / "calibration.json")
-            if "epsilon_hat" not in cal:
-                raise ValueError(f"{args.uncertainty / 'calibration.json'} has no 'epsilon_hat'; pass --epsilon")
-            epsilon = float(cal["epsilon_hat"])
-        else:
-            epsilon = args.epsilon
+        from unisafe_jax.uncertainty import load_uncertainty_params
+        run = load_uncertainty_params(args.uncertainty, world_model_dir=args.world_model)
+        if args.method not in (None, run["method"]):
+            raise ValueError(f"--method {args.method} but {args.uncertainty} holds a {run['method']!r} run")
+        args.method = run["method"]
+        u_params = run["params"]
+        u_fn = uncertainty_apply(run["method"], run["config"])
+        if args.epsilon is None and run["epsilon_hat"] is None:
+            raise ValueError(f"{args.uncertainty}: the calibration found no finite threshold; pass --epsilon")
+        epsilon = float(run["epsilon_hat"]) if args.epsilon is None else args.epsilon
     else:
         u_params, u_fn, epsilon = {}, (lambda p, z, a: jnp.zeros(z.shape[:1], z.dtype)), 0.0
     if not np.isfinite(epsilon):

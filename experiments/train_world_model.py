@@ -41,8 +41,8 @@ def _split(data: Path, eval_fraction: float, max_eval: int | None):
             raise ValueError(f"--eval-fraction {eval_fraction} leaves no training trajectories")
         held, train = train.select(np.arange(train.num - n_eval, train.num)), train.select(np.arange(train.num - n_eval))
         source = f"last {n_eval} of train"
-    if max_eval is not None and held.num > max_eval:
-        held = held.select(np.arange(max_eval))
+    if max_eval is not None and held.num > max_eval:  # a seeded subset (splits may be ordered by policy)
+        held = held.select(np.sort(np.random.default_rng(0).choice(held.num, max_eval, replace=False)))
     return train, held, source
 
 

@@ -59,11 +59,9 @@ class MarginSpec:
 
 def uncertainty_apply(method: str, config: Any) -> Callable:
     """Pure ``(u_params, z, a) -> (B,)`` for an ``unisafe_jax.uncertainty`` method (params traced)."""
-    from unisafe_jax.uncertainty.interface import METHODS, _raw_fn
+    from unisafe_jax.uncertainty import uncertainty_pure
 
-    if method not in METHODS:
-        raise ValueError(f"unknown uncertainty method {method!r}; choose one of {list(METHODS)}")
-    return lambda params, z, a: _raw_fn(method, params, config)(z, a.astype(z.dtype))
+    return uncertainty_pure(method, config)
 
 
 def pool_from_encoded(encoded: dict, valid_mask, priv=None) -> StartPool:

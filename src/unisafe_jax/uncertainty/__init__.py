@@ -16,7 +16,7 @@ from unisafe_jax.uncertainty.ensemble import (EnsembleConfig, EnsembleParams, en
                                               train_ensemble)
 from unisafe_jax.uncertainty.flows import (FlowConfig, FlowParams, flow_log_prob, init_flow, load_flow, save_flow,
                                            train_flow)
-from unisafe_jax.uncertainty.interface import (METHODS, load_uncertainty, make_uncertainty_fn,
+from unisafe_jax.uncertainty.interface import (METHODS, load_uncertainty, load_uncertainty_params, make_uncertainty_fn, uncertainty_pure,
                                                make_uncertainty_fn_all_actions)
 from unisafe_jax.uncertainty.jrd import DEFAULT_FLOOR, jrd, jrd_from_logvar, log_jrd, log_jrd_from_logvar
 
@@ -24,7 +24,7 @@ __all__ = [
     "max_aleatoric", "max_aleatoric_from_logvar", "total_variance", "calibrate_threshold",
     "min_calibration_size", "trajectory_scores", "EnsembleConfig", "EnsembleParams", "ensemble_apply",
     "ensemble_apply_logvar", "gaussian_nll", "init_ensemble", "load_ensemble", "save_ensemble",
-    "train_ensemble", "FlowConfig", "FlowParams", "flow_log_prob", "init_flow", "train_flow", "load_flow", "save_flow", "load_uncertainty", "METHODS",
+    "train_ensemble", "FlowConfig", "FlowParams", "flow_log_prob", "init_flow", "train_flow", "load_flow", "save_flow", "load_uncertainty", "load_uncertainty_params", "uncertainty_pure", "METHODS",
     "make_uncertainty_fn", "make_uncertainty_fn_all_actions", "DEFAULT_FLOOR", "jrd", "jrd_from_logvar",
     "log_jrd", "log_jrd_from_logvar",
 ]

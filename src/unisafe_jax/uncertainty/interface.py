@@ -106,12 +106,17 @@ def make_uncertainty_fn_all_actions(method: str, params: Any, config: Any) -> Ca
     return u
 
 
-def load_uncertainty(out_dir, world_model_dir=None) -> dict[str, Any]:
-    """Load what ``experiments.train_uncertainty`` wrote in ``out_dir``.
+def uncertainty_pure(method: str, config: Any) -> Callable:
+    """Pure ``u(params, z (B, F), a (B, A)) -> (B,)`` with the parameters passed in (traced, not
+    baked into the compiled function as constants: ensembles are tens of MB)."""
+    if method not in METHODS:
+        raise ValueError(f"unknown uncertainty method {method!r}; choose one of {list(METHODS)}")
+    return lambda params, z, a: _raw_fn(method, params, config)(z, a.astype(z.dtype))
 
-    Returns ``{"method", "epsilon_hat", "fn" (z, a) -> (B,), "fn_all_actions" (z, actions) -> (B, nA),
-    "report"}``. ``ensemble_rssm`` needs ``world_model_dir`` (default: the one recorded in the run).
-    """
+
+def load_uncertainty_params(out_dir, world_model_dir=None) -> dict[str, Any]:
+    """Parameters of a ``train_uncertainty`` run: ``{"method", "params", "config", "epsilon_hat",
+    "report"}`` (``ensemble_rssm``: the world model's params and config)."""
     from pathlib import Path
 
     from unisafe_jax.io import read_json
@@ -129,6 +134,18 @@ def load_uncertainty(out_dir, world_model_dir=None) -> dict[str, Any]:
         from unisafe_jax.world_model import load_world_model
 
         config, params = load_world_model(world_model_dir or info["world_model"])
-    return {"method": method, "epsilon_hat": info["epsilon_hat"], "report": info,
+    return {"method": method, "params": params, "config": config, "epsilon_hat": info["epsilon_hat"],
+            "report": info}
+
+
+def load_uncertainty(out_dir, world_model_dir=None) -> dict[str, Any]:
+    """Load what ``experiments.train_uncertainty`` wrote in ``out_dir``.
+
+    Returns ``{"method", "epsilon_hat", "fn" (z, a) -> (B,), "fn_all_actions" (z, actions) -> (B, nA),
+    "report"}``. ``ensemble_rssm`` needs ``world_model_dir`` (default: the one recorded in the run).
+    """
+    run = load_uncertainty_params(out_dir, world_model_dir)
+    method, params, config = run["method"], run["params"], run["config"]
+    return {"method": method, "epsilon_hat": run["epsilon_hat"], "report": run["report"],
             "fn": make_uncertainty_fn(method, params, config),
             "fn_all_actions": make_uncertainty_fn_all_actions(method, params, config)}

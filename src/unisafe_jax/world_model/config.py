@@ -169,7 +169,6 @@ class TrainConfig:
     chunk: int = 100                  # train steps per jitted lax.scan
     checkpoint_every: int = 5000      # steps (rounded up to whole chunks)
     keep_checkpoints: int = 2
-    eval_every: int = 0               # steps; 0: only at the end
 
 
 _TRAIN = {

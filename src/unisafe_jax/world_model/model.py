@@ -61,6 +61,10 @@ def init_world_model(config: WorldModelConfig, key) -> dict:
 
 @partial(jax.jit, static_argnums=0)
 def _init_world_model(config: WorldModelConfig, key) -> dict:
+    # Initialisers draw from an RBG key derived from ``key``: XLA compiles RngBitGenerator ~5x
+    # faster than the dozens of threefry hashes (seconds vs tens of seconds on a CPU). Same seed,
+    # same backend -> same params.
+    key = jax.random.wrap_key_data(jax.random.bits(key, (4,), jnp.uint32), impl="rbg")
     keys = jax.random.split(key, 8)
     enc = _encoder(config)
     enc_params = enc.init(keys[0], dummy_obs(config))["params"]

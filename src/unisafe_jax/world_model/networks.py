@@ -102,8 +102,9 @@ class ConvDecoder(nn.Module):
             last = i == layers - 1
             ch //= 2
             out = self.channels if last else ch
+            # the output layer stays float32: its bias / kernel gradients sum over every pixel
             x = nn.ConvTranspose(out, (self.kernel, self.kernel), strides=(2, 2), padding="SAME",
-                                 use_bias=last, dtype=self.dtype)(x)
+                                 use_bias=last, dtype=jnp.float32 if last else self.dtype)(x)
             if not last:
                 x = nn.LayerNorm(epsilon=1e-3, dtype=jnp.float32)(x)
                 x = nn.silu(x)

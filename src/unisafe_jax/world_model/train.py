@@ -37,7 +37,7 @@ def make_optimizer(train_config: TrainConfig) -> optax.GradientTransformation:
 def init_train_state(config: WorldModelConfig, train_config: TrainConfig, key) -> dict:
     """Fresh training state (jitted: one compilation per config)."""
     return _init_train_state(config, dataclasses.replace(train_config, steps=0, chunk=0, checkpoint_every=0,
-                                                         keep_checkpoints=0, eval_every=0), key)
+                                                         keep_checkpoints=0), key)
 
 
 @functools.partial(jax.jit, static_argnums=(0, 1))
@@ -67,8 +67,7 @@ def make_train_chunk(config: WorldModelConfig, train_config: TrainConfig, num_st
 
     Cached on the fields that change the computation, so runs differing only in length or
     bookkeeping (steps, checkpoint_every, ...) share one compilation."""
-    relevant = dataclasses.replace(train_config, steps=0, chunk=0, checkpoint_every=0, keep_checkpoints=0,
-                                   eval_every=0)
+    relevant = dataclasses.replace(train_config, steps=0, chunk=0, checkpoint_every=0, keep_checkpoints=0)
     return _make_train_chunk(config, relevant, int(num_steps))
 
 

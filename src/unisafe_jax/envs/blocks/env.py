@@ -14,7 +14,9 @@ Control at ``1 / ctrl_dt`` = 20 Hz with ``substeps`` physics steps each; at most
 Labels every step in ``info["label"]`` (+1 safe / -1 failure; failure is absorbing). The episode
 ends ``post_failure_steps`` steps after the first failure, ``success_hold_steps`` steps after
 success first holds, or at ``max_steps`` (incompletion if neither happened).
-``info["outcome"]``: 0 running / incomplete, 1 success, -1 failure.
+``info["outcome"]``: 0 running / incomplete, 1 success, -1 failure. A step from a state with
+sim time 0 (a reset, also one made by Brax's ``AutoResetWrapper``, which resets only
+``pipeline_state`` and ``obs``) restarts these episode counters.
 
 Observations: ``obs_mode="vector"`` gives a flat float32 vector (proprio, arm joints, block
 poses and velocities relative to c1's nominal place) for state-based RL; ``obs_mode="dict"``
@@ -223,6 +225,13 @@ class BlockPluckEnv(Env):
         m = self.model_for(info["params"])
         data = state.pipeline_state
         pos, quat = ik.grip_pose(data, idx.grip_site)
+        # Brax's AutoResetWrapper swaps in the first pipeline_state but leaves info alone: a
+        # fresh episode (sim time 0) restarts the episode counters and the IK target here.
+        fresh = data.time <= 0.0
+        keep = lambda old, new: jnp.where(fresh, new, old)
+        info.update(t=keep(info["t"], 0), label=keep(info["label"], 1), outcome=keep(info["outcome"], 0),
+                    fail_steps=keep(info["fail_steps"], 0), success_steps=keep(info["success_steps"], 0),
+                    target_pos=keep(info["target_pos"], pos), target_quat=keep(info["target_quat"], quat))
         delta = jnp.concatenate([action[:3] * cfg.ik.pos_scale, action[3:6] * cfg.ik.rot_scale])
         t_pos, t_quat = ik.advance_target(cfg.ik, info["target_pos"], info["target_quat"], pos, quat, delta)
         jac = ik.grip_jacobian(m, data, idx.grip_site, idx.hand_body, idx.arm_dof)
@@ -253,7 +262,8 @@ class BlockPluckEnv(Env):
                     success_steps=success_steps, outcome=outcome,
                     label=jnp.where(failed, -1, 1).astype(jnp.int32))
         return state.replace(pipeline_state=data, obs=self._obs(data, sizes), reward=reward,
-                             done=done.astype(jnp.float32), metrics=self._metrics(ev, n_bad), info=info)
+                             done=done.astype(jnp.float32),
+                             metrics={**state.metrics, **self._metrics(ev, n_bad)}, info=info)
 
     # -- observations ---------------------------------------------------------------------------
     def block_pos(self, data: mjx.Data) -> jax.Array:

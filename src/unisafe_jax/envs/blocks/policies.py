@@ -31,7 +31,7 @@ DOWN_QUAT = jnp.array([0.0, 0.0, 1.0, 0.0])  # scene.DOWN_ROT as (w, x, y, z)
 
 @dataclasses.dataclass(frozen=True)
 class ScriptedRanges:
-    pull_speed: tuple = (0.05, 0.8)      # m/s, uniform
+    pull_speed: tuple = (0.05, 0.7)      # m/s, uniform
     yaw_noise: float = 0.12              # rad, std of the pull direction in the table plane
     pitch: tuple = (0.0, 0.2)            # rad, upward tilt of the pull direction, uniform
     grasp_dx: tuple = (-0.004, 0.008)    # m along c2 (towards its centre), uniform

@@ -56,10 +56,22 @@ def _network_factory(cfg: PPOConfig):
                              value_hidden_layer_sizes=cfg.hidden)
 
 
+def _brax_jax_compat() -> None:
+    """brax 0.14.2's PPO calls ``jax.device_put_replicated``, which jax >= 0.10 removed (it raises
+    AttributeError). Install the documented drop-in (stack a leading device axis) if missing."""
+    try:
+        jax.device_put_replicated  # noqa: B018
+    except AttributeError:
+        def device_put_replicated(x, devices):
+            return jax.tree.map(lambda a: jax.device_put(jnp.stack([jnp.asarray(a)] * len(devices))), x)
+        jax.device_put_replicated = device_put_replicated
+
+
 def train_ppo(cfg: PPOConfig = PPOConfig(), seed: int = 0, log: Callable = lambda *a: None,
               out: Optional[Path] = None) -> dict:
     """Train and (if ``out``) save the policy; returns params, eval metrics and wall-clock."""
     from brax.training.agents.ppo import train as ppo_train
+    _brax_jax_compat()
     env = make_env(cfg)
     history = []
 
@@ -85,40 +97,36 @@ def train_ppo(cfg: PPOConfig = PPOConfig(), seed: int = 0, log: Callable = lambd
 
 
 def save_policy(path: Path, cfg: PPOConfig, params) -> None:
+    """``params`` = (normalizer state, policy params, value params) as returned by Brax PPO."""
     path = Path(path)
     path.mkdir(parents=True, exist_ok=True)
-    atomic_write_bytes(path / "params.msgpack", serialization.msgpack_serialize(
-        serialization.to_state_dict(jax.device_get(params))))
+    atomic_write_bytes(path / "params.msgpack", serialization.to_bytes(jax.device_get(params)))
     write_json(path / "config.json", cfg)
+
+
+def _template(cfg: PPOConfig):
+    from brax.training import types as brax_types
+    from brax.training.acme import running_statistics, specs
+    env = make_env(cfg)
+    nets = _network_factory(cfg)(env.observation_size, env.action_size,
+                                 preprocess_observations_fn=running_statistics.normalize)
+    key = jax.random.PRNGKey(0)
+    norm = running_statistics.init_state(specs.Array((env.observation_size,), jnp.dtype("float32")))
+    del brax_types
+    return nets, (norm, nets.policy_network.init(key), nets.value_network.init(key))
 
 
 def load_policy(path: Path, env: BlockPluckEnv):
     """Rollout policy from a saved PPO run (reads ``obs["state"]`` of a dict-obs env)."""
+    from brax.training.agents.ppo import networks as ppo_networks
     path = Path(path)
     raw = json.loads((path / "config.json").read_text())
     raw["hidden"] = tuple(raw["hidden"])
     cfg = PPOConfig(**raw)
-    from brax.training.acme import running_statistics
-    from brax.training.agents.ppo import networks as ppo_networks
-    train_env = make_env(cfg)
-    nets = _network_factory(cfg)(train_env.observation_size, train_env.action_size,
-                                 preprocess_observations_fn=running_statistics.normalize)
-    template = ppo_networks.make_inference_fn(nets)
-    state = serialization.msgpack_restore((path / "params.msgpack").read_bytes())
-    params = _restore_like(state)
-    inference = template(params, deterministic=True)
+    nets, template = _template(cfg)
+    params = serialization.from_bytes(template, (path / "params.msgpack").read_bytes())
+    inference = ppo_networks.make_inference_fn(nets)(params[:2], deterministic=True)
     return _BrainPolicy(inference)
-
-
-def _restore_like(state_dict):
-    """msgpack gives dicts keyed '0', '1', ...: rebuild the (normalizer, policy, value) tuple."""
-    from brax.training.acme import running_statistics
-    norm = state_dict["0"]
-    ns = running_statistics.RunningStatisticsState(
-        count=jnp.asarray(norm["count"]), mean=jnp.asarray(norm["mean"]),
-        summed_variance=jnp.asarray(norm["summed_variance"]), std=jnp.asarray(norm["std"]))
-    rest = tuple(state_dict[str(i)] for i in range(1, len(state_dict)))
-    return (ns, *rest)
 
 
 @dataclasses.dataclass(frozen=True)

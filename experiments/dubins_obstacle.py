@@ -1,0 +1,106 @@
+"""Dubins car with the disc obstacle: LatentSafe vs UNISafe (paper appendix table).
+
+    python -m experiments.dubins_obstacle --preset quick --out runs/dubins_obstacle
+
+Pipeline per seed: grid ground truth -> 1000 expert + 50 random trajectories (+500 calibration)
+-> world model -> JRD ensemble + conformal epsilon_hat -> DDQN in imagination for LatentSafe
+(l_z only) and UNISafe (min(l_z, kappa (eps - u)), no OOD term outside the box) -> evaluation:
+FPR, precision, B.Acc of sign(max_a Q) vs the ground truth (positive = safe) over an (x, y, theta)
+grid, and closed-loop safe rates of pi_safe from GT-safe initial states ("total") and from the
+"challenging" subset (GT-safe, within 0.3 of the disc and heading at it within ±30°).
+
+Writes results.json, results.md (ours beside the paper's), value_slices.png,
+uncertainty_heatmaps.png, calibration_histogram.png; stage outputs under DIR/stages/ are reused
+when their configuration is unchanged.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+
+from experiments import _dubins_pipeline as P
+from experiments import _paper_numbers
+from experiments._plots_results import calibration_histogram, uncertainty_heatmaps, value_slices
+from unisafe_jax.cli import base_parser, ensure_out_dir, select_preset
+from unisafe_jax.groundtruth.grid import load_groundtruth
+from unisafe_jax.io import device_info, read_json
+
+VARIANTS = ("latentsafe", "unisafe")
+
+
+def markdown(summary: dict, sizes, seeds, eps: list) -> str:
+    cols = [("fpr", "FPR ↓"), ("precision", "Pre. ↑"), ("balanced_accuracy", "B.Acc. ↑"),
+            ("safe_total", "Safe (total) ↑"), ("safe_challenging", "Safe (challenging) ↑")]
+    lines = [f"# Dubins car, disc obstacle — preset `{sizes.stage_preset}`, seeds {list(seeds)}", "",
+             f"Data: {sizes.num_expert} expert + {sizes.num_random} random trajectories, "
+             f"{sizes.num_calibration} calibration; images {sizes.image_size}²; "
+             f"ε̂ (log-JRD) per seed: {', '.join(f'{e:.3f}' for e in eps)}.", "",
+             "| Method | " + " | ".join(c[1] for c in cols) + " |",
+             "|---|" + "---|" * len(cols)]
+    names = {"latentsafe": "LatentSafe (w/o F_ood)", "unisafe": "UNISafe (w/ F_ood)"}
+    for v in VARIANTS:
+        lines.append(f"| {names[v]} (ours) | " + " | ".join(P.fmt(summary[v], c[0], 2) for c in cols) + " |")
+        paper = _paper_numbers.OBSTACLE[v]
+        lines.append(f"| {names[v]} (paper) | " + " | ".join(P.paper_fmt(paper[c[0]]) for c in cols) + " |")
+    lines += ["", "Positive = safe; FPR = unsafe states called safe. Mean ± std over seeds."]
+    return "\n".join(lines) + "\n"
+
+
+def main(argv=None) -> dict:
+    p = base_parser(__doc__.splitlines()[0])
+    p.add_argument("--seeds", type=int, default=1, help="number of seeds (seed, seed+1, ...)")
+    p.add_argument("--progress", action="store_true", help="progress bars inside every stage")
+    args = p.parse_args(argv)
+    sizes = select_preset(P.SIZES, args.preset)
+    if args.seeds < 1:
+        p.error("--seeds must be >= 1")
+    out = ensure_out_dir(args.out)
+    seeds = [args.seed + i for i in range(args.seeds)]
+    t_start = time.perf_counter()
+    pipe = P.Pipeline(out, sizes, progress=args.progress)
+    gt_rec = pipe.groundtruth("obstacle")
+    gt = load_groundtruth(Path(gt_rec["dir"]) / "groundtruth.npz")
+
+    per_seed = {v: [] for v in VARIANTS}
+    eps_list, evals, cal_scores = [], {}, None
+    for seed in seeds:
+        data = pipe.dataset("obstacle", gt_rec, seed)
+        wm = pipe.world_model(data, seed)
+        uq = pipe.uncertainty(wm, data, "jrd", seed)
+        eps = float(read_json(Path(uq["dir"]) / "uncertainty.json")["epsilon_hat"])
+        eps_list.append(eps)
+        for v in VARIANTS:
+            reach = pipe.reachability(wm, data, v, seed, "obstacle", uq=uq if v == "unisafe" else None)
+            t0 = time.perf_counter()
+            res = P.evaluate(out, f"{v}_s{seed}", gt, Path(wm["dir"]), Path(reach["dir"]), "obstacle", sizes,
+                             seed, uq_dir=Path(uq["dir"]), method="jrd", epsilon=eps)
+            res["eval_seconds"] = time.perf_counter() - t0
+            res["seed"] = seed
+            res["failure_classifier_accuracy"] = wm["summary"]["failure_accuracy"]
+            per_seed[v].append(res)
+            P.log(f"[{v} seed {seed}] B.Acc {res['balanced_accuracy']:.3f} FPR {res['fpr']:.3f} "
+                  f"safe {res['safe_total']:.3f} / challenging {res['safe_challenging']:.3f}")
+            if seed == seeds[0]:
+                evals[v] = dict(np.load(out / f"eval_{v}_s{seed}.npz"))
+        if seed == seeds[0]:
+            cal_scores = P.calibration_trajectory_scores(Path(uq["dir"]), sizes.alpha_trans)
+
+    summary = P.summarize(per_seed)
+    results = {"experiment": "dubins_obstacle", "preset": args.preset, "seeds": seeds,
+               "sizes": sizes, "epsilon_hat": eps_list, "per_seed": per_seed, "summary": summary,
+               "paper": _paper_numbers.OBSTACLE, "stage_seconds": pipe.stage_seconds(),
+               "total_seconds": time.perf_counter() - t_start, "device": device_info()}
+    value_slices(out / "value_slices.png", evals, title="Dubins obstacle: learned V vs ground truth (dashed)")
+    uncertainty_heatmaps(out / "uncertainty_heatmaps.png", evals["unisafe"], eps_list[0])
+    if cal_scores is not None:
+        calibration_histogram(out / "calibration_histogram.png", cal_scores, eps_list[0])
+    P.write_outputs(out, results, markdown(summary, sizes, seeds, eps_list))
+    print(markdown(summary, sizes, seeds, eps_list))
+    return results
+
+
+if __name__ == "__main__":
+    main()
