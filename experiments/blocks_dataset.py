@@ -70,7 +70,8 @@ def collect(rollout, key, num: int, batch: int, successes_only: bool = False,
     parts, have, tried, outcomes = [], 0, 0, []
     while have < num:
         if tried >= max_batches:
-            raise RuntimeError(f"collected only {have}/{num} trajectories after {tried} batches")
+            print(f"[blocks_dataset] WARNING: only {have}/{num} trajectories after {tried} batches")
+            break
         key, sub = jax.random.split(key)
         out = jax.device_get(rollout(jax.random.split(sub, batch)))
         tried += 1
@@ -81,6 +82,8 @@ def collect(rollout, key, num: int, batch: int, successes_only: bool = False,
             traj = to_trajectories(out).select(keep)
             parts.append((traj, np.asarray(out["outcome"])[keep]))
             have += len(keep)
+    if not parts:
+        return None, np.zeros(0, np.int32), np.concatenate(outcomes)
     traj = concatenate([p[0] for p in parts])
     t_max = int(traj.length.max())
     traj = _trim(traj, t_max)
@@ -158,9 +161,14 @@ def main(argv=None):
                                ("safe_only", k_safe, preset.num_safe, True)):
         t0 = time.time()
         traj, kept_outcome, all_outcome = collect(rollout, k, num, preset.batch, successes_only=safe)
+        if traj is None:
+            summary["splits"][name] = dict(count=0, requested=num, policy_rates=rates(all_outcome),
+                                           seconds=time.time() - t0)
+            print(f"[blocks_dataset] {name}: nothing collected (policy rates {rates(all_outcome)})")
+            continue
         traj = dataclasses.replace(traj, meta=dict(meta, split=name))
         save_trajectories(out / name, traj)
-        summary["splits"][name] = dict(count=traj.num, steps=traj.num_steps,
+        summary["splits"][name] = dict(count=traj.num, requested=num, steps=traj.num_steps,
                                        rates_kept=rates(kept_outcome),
                                        policy_rates=rates(all_outcome),
                                        failure_label_steps=int(np.sum(traj.label == -1)),

@@ -105,14 +105,12 @@ def save_policy(path: Path, cfg: PPOConfig, params) -> None:
 
 
 def _template(cfg: PPOConfig):
-    from brax.training import types as brax_types
     from brax.training.acme import running_statistics, specs
     env = make_env(cfg)
     nets = _network_factory(cfg)(env.observation_size, env.action_size,
                                  preprocess_observations_fn=running_statistics.normalize)
     key = jax.random.PRNGKey(0)
     norm = running_statistics.init_state(specs.Array((env.observation_size,), jnp.dtype("float32")))
-    del brax_types
     return nets, (norm, nets.policy_network.init(key), nets.value_network.init(key))
 
 
