@@ -5,7 +5,8 @@
 ``paper`` = the Dubins configuration of the paper (128x128 RGB, deter 512, Gaussian stoch 32, CNN
 depth 32, batch 16 x 32, 3 one-hot actions). Data are random images of the right shape (speed
 does not depend on content). Training: steps/s of jitted ``lax.scan`` chunks of K steps (after a
-compiling warm-up chunk), and of K = 1 (one host dispatch per step) for the ratio. Imagination:
+compiling warm-up chunk), once as one ``lax.scan`` per chunk and once as a host loop over a
+jitted step (the CPU default), for the ratio. Imagination:
 open-loop (given actions) and closed-loop (a linear argmax policy on feat), 20 steps, 4096 start
 latents, median wall time of repeated calls. Writes DIR/bench_world_model.json.
 """
@@ -100,7 +101,8 @@ def main(argv=None):
     p = base_parser(__doc__.splitlines()[0], default_preset="smoke")
     p.add_argument("--dtypes", default=None, help="comma-separated compute dtypes (default: float32 on CPU, "
                                                    "float32,bfloat16 on GPU)")
-    p.add_argument("--no-single-step", action="store_true", help="skip the K = 1 comparison")
+    p.add_argument("--no-compare", action="store_true",
+                   help="time only the default chunk mode (lax.scan on GPU, host loop on CPU)")
     args = p.parse_args(argv)
     pre = select_preset(PRESETS, args.preset)
     out = ensure_out_dir(args.out)
@@ -119,10 +121,13 @@ def main(argv=None):
         weights = jnp.asarray(failure_class_weights(config, traj.label))
         run = {"config": {"deter": config.deter, "stoch": config.stoch, "discrete": config.discrete,
                           "cnn_depth": config.cnn_depth, "hidden": config.hidden, "compute_dtype": dt}}
-        run["train"] = bench_training(config, tcfg, data, starts, weights, pre["chunk"], pre["chunks"])
-        if not args.no_single_step:
-            run["train_single_step"] = bench_training(config, tcfg, data, starts, weights, 1, pre["chunk"])
-            run["chunk_speedup"] = run["train"]["steps_per_second"] / run["train_single_step"]["steps_per_second"]
+        for mode in ("scan", "loop") if not args.no_compare else ("auto",):
+            run[f"train_{mode}"] = bench_training(config, dataclasses.replace(tcfg, scan_chunk=mode), data, starts,
+                                                  weights, pre["chunk"], pre["chunks"])
+        if not args.no_compare:
+            run["scan_over_loop_speedup"] = run["train_scan"]["steps_per_second"] / run["train_loop"]["steps_per_second"]
+        auto = "scan" if jax.default_backend() != "cpu" else "loop"
+        run["train"] = run.get(f"train_{auto}", run.get("train_auto"))
         params = init_train_state(config, tcfg, jax.random.PRNGKey(0))["params"]
         run["imagine"] = bench_imagination(config, params, pre["latents"], pre["repeats"])
         results["runs"][dt] = run

@@ -1,5 +1,7 @@
 """RSSM and model functions: shapes, dtypes, resets, straight-through gradients, closed forms."""
 
+import dataclasses
+
 import distrax
 import jax
 import jax.numpy as jnp
@@ -221,3 +223,20 @@ def test_config_errors():
         wm.world_model_preset("huge", spec, 2)
     with pytest.raises(ValueError, match="dtype"):
         wm.WorldModelConfig(obs_spec=(("v", (3,), "float64"),), action_dim=2)
+
+
+def test_bfloat16_compute_keeps_loss_and_gradients(multi):
+    """bf16 convs / dense layers in encoder and decoder: loss within 0.1 %, every parameter group's
+    gradient within 5 % (relative L2) of the float32 computation on the same params and batch."""
+    traj, cfg, params = multi
+    cfg16 = dataclasses.replace(cfg, compute_dtype="bfloat16")
+    batch = {"obs": _obs(traj), "action": jnp.asarray(traj.action), "is_first": jnp.asarray(traj.is_first),
+             "label": jnp.asarray(traj.label, jnp.int32), "mask": jnp.asarray(traj.valid_mask(), jnp.float32)}
+    f = jax.jit(jax.value_and_grad(lambda p, c: wm.world_model_loss(p, c, batch, jax.random.PRNGKey(1),
+                                                                    jnp.ones(2))[0]), static_argnums=1)
+    (l32, g32), (l16, g16) = f(params, cfg), f(params, cfg16)
+    assert abs(float(l16) - float(l32)) < 1e-3 * abs(float(l32))
+    flat = lambda g: np.concatenate([np.ravel(x) for x in jax.tree_util.tree_leaves(g)])
+    for name in g32:
+        a, b = flat(g32[name]), flat(g16[name])
+        assert b.dtype == np.float32 and np.linalg.norm(a - b) < 0.05 * np.linalg.norm(a), name

@@ -131,3 +131,16 @@ def test_bad_datasets_are_rejected(cfg, dot_train):
             dot_train.action.shape[:2] + (3,), np.float32)), progress=False)
     with pytest.raises(ValueError, match="missing"):
         wm.train_world_model(vcfg, _short(10), key, dot_train, progress=False)
+
+
+def test_scan_chunk_matches_host_loop(cfg, dot_train):
+    """The lax.scan chunk (GPU default) and the host loop of jitted steps (CPU default) agree."""
+    key = jax.random.PRNGKey(7)
+    runs = {}
+    for mode in ("scan", "loop"):
+        tc = dataclasses.replace(TRAIN, steps=10, scan_chunk=mode)
+        runs[mode] = wm.train_world_model(cfg, tc, key, dot_train, progress=False)
+    for a, b in zip(jax.tree_util.tree_leaves(runs["scan"][0]), jax.tree_util.tree_leaves(runs["loop"][0])):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-3, atol=1e-4)
+    np.testing.assert_allclose(runs["scan"][1]["history"][-1]["loss"], runs["loop"][1]["history"][-1]["loss"],
+                               rtol=1e-4)

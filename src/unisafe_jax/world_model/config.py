@@ -166,14 +166,24 @@ class TrainConfig:
     lr: float = 1e-4
     adam_eps: float = 1e-8
     grad_clip: float = 1000.0         # global-norm clipping (DreamerV3 model_grad_clip)
-    chunk: int = 100                  # train steps per jitted lax.scan
+    chunk: int = 100                  # train steps per host iteration (one jitted lax.scan)
+    scan_chunk: str = "auto"          # "auto": lax.scan on GPU / TPU, a host loop of jitted steps
+                                      # on CPU (XLA:CPU runs convs ~8x slower inside while loops);
+                                      # "scan" | "loop" force one
     checkpoint_every: int = 5000      # steps (rounded up to whole chunks)
     keep_checkpoints: int = 2
 
 
+    def __post_init__(self):
+        if self.scan_chunk not in ("auto", "scan", "loop"):
+            raise ValueError(f"scan_chunk must be 'auto', 'scan' or 'loop', got {self.scan_chunk!r}")
+        if min(self.steps, self.batch_size, self.seq_len, self.chunk) < 1 and self.steps != 0:
+            raise ValueError("steps, batch_size, seq_len and chunk must be >= 1")
+
+
 _TRAIN = {
     "smoke": TrainConfig(steps=20, batch_size=4, seq_len=8, lr=1e-3, chunk=10, checkpoint_every=10),
-    "quick": TrainConfig(steps=3000, batch_size=16, seq_len=16, lr=3e-4, chunk=50,
+    "quick": TrainConfig(steps=2000, batch_size=8, seq_len=16, lr=3e-4, chunk=50,
                          checkpoint_every=500),
     "paper": TrainConfig(),
 }

@@ -1,6 +1,10 @@
 """World-model training: jitted ``lax.scan`` chunks of Adam steps, a thin host loop with tqdm,
 JSONL metrics and resumable orbax checkpoints.
 
+On CPU the K steps of a chunk run as a host loop over one jitted step instead (``scan_chunk``):
+XLA:CPU executes convolutions inside a while loop ~8x slower (measured: 6.5 s vs 0.84 s per
+step, quick config, 64x64, batch 16 x 16). Both give identical results.
+
 Training state (a dict pytree, checkpointed whole): ``params``, ``opt_state``, ``step`` (int32),
 ``key`` (uint32 PRNG key). Each step splits ``key`` into a window-sampling key, an ensemble
 member (EnsembleRSSM only) and a model-sampling key, so a resumed run continues the same RNG
@@ -63,16 +67,37 @@ def train_step(config: WorldModelConfig, train_config: TrainConfig, state: dict,
 
 
 def make_train_chunk(config: WorldModelConfig, train_config: TrainConfig, num_steps: int):
-    """jitted ``(state, data, starts, class_weights) -> (state, mean metrics)`` of ``num_steps`` steps.
+    """``(state, data, starts, class_weights) -> (state, mean metrics)`` of ``num_steps`` steps: one
+    jitted ``lax.scan`` (GPU / TPU), or on CPU a host loop over one jitted step (see ``scan_chunk``).
 
     Cached on the fields that change the computation, so runs differing only in length or
     bookkeeping (steps, checkpoint_every, ...) share one compilation."""
     relevant = dataclasses.replace(train_config, steps=0, chunk=0, checkpoint_every=0, keep_checkpoints=0)
+    if not _use_scan(relevant):
+        relevant = dataclasses.replace(relevant, scan_chunk="loop")
     return _make_train_chunk(config, relevant, int(num_steps))
+
+
+def _use_scan(train_config: TrainConfig) -> bool:
+    if train_config.scan_chunk == "auto":
+        return jax.default_backend() != "cpu"
+    return train_config.scan_chunk == "scan"
 
 
 @functools.lru_cache(maxsize=16)
 def _make_train_chunk(config: WorldModelConfig, train_config: TrainConfig, num_steps: int):
+    if not _use_scan(train_config):
+        step = _jitted_step(config, train_config)
+
+        def loop(state, data, starts, class_weights):
+            rows = []
+            for _ in range(num_steps):
+                state, m = step(state, data, starts, class_weights)
+                rows.append(m)
+            return state, jax.tree_util.tree_map(lambda *x: jnp.mean(jnp.stack(x)), *rows)
+
+        return loop
+
     def chunk(state, data, starts, class_weights):
         def body(s, _):
             return train_step(config, train_config, s, data, starts, class_weights)
@@ -81,6 +106,11 @@ def _make_train_chunk(config: WorldModelConfig, train_config: TrainConfig, num_s
         return state, jax.tree_util.tree_map(jnp.mean, metrics)
 
     return jax.jit(chunk, donate_argnums=(0,))
+
+
+@functools.lru_cache(maxsize=16)
+def _jitted_step(config: WorldModelConfig, train_config: TrainConfig):
+    return jax.jit(functools.partial(train_step, config, train_config), donate_argnums=(0,))
 
 
 def _truncate_jsonl(path: Path, step: int) -> list[dict]:
