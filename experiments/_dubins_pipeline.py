@@ -59,7 +59,7 @@ SIZES = {
                    rollouts_total=8, rollouts_challenging=4, rollout_steps=10, alpha_cal=0.25,
                    alpha_trans=0.1, num_ood_eval=4),
     "quick": Sizes("quick", gt_grid=51, num_expert=100, num_random=10, num_calibration=50, image_size=64,
-                   wm_steps=None, uq_steps=None, reach_updates=None, render_starts=2000, eval_xy=31,
+                   wm_steps=600, uq_steps=1500, reach_updates=10000, render_starts=2000, eval_xy=31,
                    eval_theta=8, rollouts_total=200, rollouts_challenging=50, rollout_steps=60,
                    num_ood_eval=50),
     "paper": Sizes("paper", gt_grid=51, num_expert=1000, num_random=50, num_calibration=500, image_size=128,
@@ -139,14 +139,15 @@ class Pipeline:
                                         "train_steps", "steps_per_second")}
         return self._stage(f"world_model{tag}_{Path(data['dir']).name}", cfg, fn)
 
-    def uncertainty(self, wm: dict, data: dict, method: str, seed: int) -> dict:
+    def uncertainty(self, wm: dict, data: dict, method: str, seed: int, extra: Sequence[str] = (),
+                    tag: str = "") -> dict:
         s = self.sizes
         cfg = {"wm": wm["hash"], "data": data["hash"], "method": method, "seed": seed,
                "preset": s.stage_preset, "steps": s.uq_steps, "alpha_cal": s.alpha_cal,
-               "alpha_trans": s.alpha_trans}
+               "alpha_trans": s.alpha_trans, "extra": list(extra)}
         argv = ["--world-model", wm["dir"], "--data", data["dir"], "--method", method,
                 "--preset", s.stage_preset, "--seed", seed, "--alpha-cal", s.alpha_cal,
-                "--alpha-trans", s.alpha_trans] + self._np()
+                "--alpha-trans", s.alpha_trans] + list(extra) + self._np()
         if s.uq_steps is not None:
             argv += ["--steps", s.uq_steps]
 
@@ -154,7 +155,7 @@ class Pipeline:
             call_module("experiments.train_uncertainty", argv + ["--out", d])
             res = read_json(Path(d) / "uncertainty.json")
             return {k: res.get(k) for k in ("epsilon_hat", "auroc_ood", "tpr_ood", "fpr_id")}
-        return self._stage(f"uncertainty_{method}_{Path(wm['dir']).name}", cfg, fn)
+        return self._stage(f"uncertainty_{method}{tag}_{Path(wm['dir']).name}", cfg, fn)
 
     def reachability(self, wm: dict, data: dict, variant: str, seed: int, failure: str,
                      uq: dict | None = None, method: str = "jrd", epsilon: float | None = None,
@@ -182,6 +183,31 @@ class Pipeline:
 
     def stage_seconds(self) -> dict[str, float]:
         return {k: float(v["seconds"]) for k, v in self.records.items()}
+
+
+@dataclasses.dataclass
+class Run:
+    out: Path
+    seeds: list[int]
+    pipe: Pipeline
+    gt_rec: dict
+    gt: Any
+    t_start: float
+
+
+def start(parser, args, sizes: Sizes, failure: str) -> Run:
+    """Shared start of every Dubins experiment: seeds, output directory, the ground-truth stage."""
+    from unisafe_jax.cli import ensure_out_dir
+    from unisafe_jax.groundtruth.grid import load_groundtruth
+
+    if args.seeds < 1:
+        parser.error("--seeds must be >= 1")
+    out = ensure_out_dir(args.out)
+    t_start = time.perf_counter()
+    pipe = Pipeline(out, sizes, progress=args.progress)
+    gt_rec = pipe.groundtruth(failure)
+    gt = load_groundtruth(Path(gt_rec["dir"]) / "groundtruth.npz")
+    return Run(out, [args.seed + i for i in range(args.seeds)], pipe, gt_rec, gt, t_start)
 
 
 # --- loading trained artefacts ---------------------------------------------------------------
@@ -229,7 +255,7 @@ def calibration_trajectory_scores(uq_dir: Path, alpha_trans: float) -> np.ndarra
 
 def evaluate(out: Path, name: str, gt, wm_dir: Path, reach_dir: Path, failure: str, sizes: Sizes, seed: int,
              uq_dir: Path | None = None, method: str | None = None, epsilon: float | None = None,
-             challenging: bool = True) -> dict:
+             challenging: bool = True, rollouts: bool = True) -> dict:
     """Monitor classification on the evaluation grid + closed-loop safe rates; saves arrays."""
     from unisafe_jax.evaluation import dubins as ev
     from unisafe_jax.world_model import get_feat, load_world_model
@@ -257,11 +283,13 @@ def evaluate(out: Path, name: str, gt, wm_dir: Path, reach_dir: Path, failure: s
 
     t0 = time.perf_counter()
     k1, k2, k3, k4 = jax.random.split(jax.random.fold_in(key, 7), 4)
-    s_total = ev.initial_states(gt, sizes.rollouts_total, k1)
-    roll_total = ev.closed_loop(q_fn, q_params, wm_params, wm_config, s_total, k2, failure=failure,
-                                image_size=sizes.image_size, steps=sizes.rollout_steps)
+    roll_total = {"safe_rate": float("nan"), "num": 0, "trajectories": None}
+    if rollouts:
+        s_total = ev.initial_states(gt, sizes.rollouts_total, k1)
+        roll_total = ev.closed_loop(q_fn, q_params, wm_params, wm_config, s_total, k2, failure=failure,
+                                    image_size=sizes.image_size, steps=sizes.rollout_steps)
     roll_ch = {"safe_rate": float("nan"), "num": 0}
-    if challenging:
+    if rollouts and challenging:
         s_ch = ev.initial_states(gt, sizes.rollouts_challenging, k3, challenging=True)
         roll_ch = ev.closed_loop(q_fn, q_params, wm_params, wm_config, s_ch, k4, failure=failure,
                                  image_size=sizes.image_size, steps=sizes.rollout_steps)

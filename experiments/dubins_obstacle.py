@@ -24,8 +24,7 @@ import numpy as np
 from experiments import _dubins_pipeline as P
 from experiments import _paper_numbers
 from experiments._plots_results import calibration_histogram, uncertainty_heatmaps, value_slices
-from unisafe_jax.cli import base_parser, ensure_out_dir, select_preset
-from unisafe_jax.groundtruth.grid import load_groundtruth
+from unisafe_jax.cli import base_parser, select_preset
 from unisafe_jax.io import device_info, read_json
 
 VARIANTS = ("latentsafe", "unisafe")
@@ -55,14 +54,8 @@ def main(argv=None) -> dict:
     p.add_argument("--progress", action="store_true", help="progress bars inside every stage")
     args = p.parse_args(argv)
     sizes = select_preset(P.SIZES, args.preset)
-    if args.seeds < 1:
-        p.error("--seeds must be >= 1")
-    out = ensure_out_dir(args.out)
-    seeds = [args.seed + i for i in range(args.seeds)]
-    t_start = time.perf_counter()
-    pipe = P.Pipeline(out, sizes, progress=args.progress)
-    gt_rec = pipe.groundtruth("obstacle")
-    gt = load_groundtruth(Path(gt_rec["dir"]) / "groundtruth.npz")
+    run = P.start(p, args, sizes, "obstacle")
+    out, seeds, pipe, gt_rec, gt, t_start = run.out, run.seeds, run.pipe, run.gt_rec, run.gt, run.t_start
 
     per_seed = {v: [] for v in VARIANTS}
     eps_list, evals, cal_scores = [], {}, None

@@ -1,0 +1,94 @@
+"""Dataset-size ablation on the Dubins obstacle (paper appendix table): 1000 expert trajectories
+plus {0, 10, 50, 100, 500, 1000} random ones; LatentSafe vs UNISafe.
+
+    python -m experiments.dubins_ablation --preset quick --out runs/dubins_ablation
+
+Per size: safe / unsafe / failure percentages of the training states (ground truth), the
+failure classifier's held-out accuracy, and the B.Acc of sign(max_a Q) vs the ground truth for
+LatentSafe and UNISafe. The quick preset scales the counts by 1/10 (100 expert + {0, 1, 5, 10, 50,
+100} random); smoke uses two sizes.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+from experiments import _dubins_pipeline as P
+from experiments import _paper_numbers
+from unisafe_jax.cli import base_parser, select_preset
+from unisafe_jax.io import device_info, read_json
+
+PAPER_SIZES = (0, 10, 50, 100, 500, 1000)
+SIZES_BY_PRESET = {"smoke": (0, 2), "quick": (0, 1, 5, 10, 50, 100), "paper": PAPER_SIZES}
+VARIANTS = ("latentsafe", "unisafe")
+
+
+def markdown(summary: dict, sizes, seeds, counts) -> str:
+    header = "| | " + " | ".join(f"**{n}**" for n in counts) + " |"
+    lines = [f"# Dubins dataset-size ablation — preset `{sizes.stage_preset}`, seeds {list(seeds)}", "",
+             f"{sizes.num_expert} expert trajectories + N random (columns).", "", header,
+             "|---|" + "---|" * len(counts)]
+    rows = [("safe_pct", "Safe (%)", 1), ("unsafe_pct", "Unsafe (%)", 1), ("failure_pct", "Failure (%)", 1),
+            ("failure_classifier_acc", "Failure classifier (Acc.)", 2),
+            ("latentsafe_bacc", "B.Acc (LatentSafe)", 2), ("unisafe_bacc", "B.Acc (UNISafe)", 2)]
+    paper_cols = PAPER_SIZES if len(counts) == len(PAPER_SIZES) else None
+    for key, label, d in rows:
+        lines.append(f"| {label} (ours) | " + " | ".join(P.fmt(summary[n], key, d) for n in counts) + " |")
+        if paper_cols:
+            lines.append(f"| {label} (paper, N = {', '.join(map(str, PAPER_SIZES))}) | " +
+                         " | ".join(P.paper_fmt(_paper_numbers.ABLATION[n][key]) for n in paper_cols) + " |")
+    lines += ["", "Quick/smoke presets scale the counts; the paper row is aligned by position."]
+    return "\n".join(lines) + "\n"
+
+
+def main(argv=None) -> dict:
+    p = base_parser(__doc__.splitlines()[0])
+    p.add_argument("--seeds", type=int, default=1)
+    p.add_argument("--random", default=None, help="comma-separated numbers of random trajectories")
+    p.add_argument("--progress", action="store_true")
+    args = p.parse_args(argv)
+    sizes = select_preset(P.SIZES, args.preset)
+    counts = SIZES_BY_PRESET[args.preset] if args.random is None else tuple(int(x) for x in args.random.split(","))
+    if any(c < 0 for c in counts):
+        p.error("--random counts must be >= 0")
+    run = P.start(p, args, sizes, "obstacle")
+    out, seeds, pipe, gt_rec, gt, t_start = run.out, run.seeds, run.pipe, run.gt_rec, run.gt, run.t_start
+
+    per_seed = {n: [] for n in counts}
+    for n in counts:
+        for seed in seeds:
+            data = pipe.dataset("obstacle", gt_rec, seed, num_random=n)
+            stats = read_json(Path(data["dir"]) / "dataset.json")
+            wm = pipe.world_model(data, seed)
+            uq = pipe.uncertainty(wm, data, "jrd", seed)
+            row = {"seed": seed, "num_random": n,
+                   "failure_pct": 100.0 * float(stats["per_split"]["train"]["fraction_failure"]),
+                   "unsafe_pct": 100.0 * float(stats["per_split"]["train"]["fraction_gt_unsafe"]),
+                   "failure_classifier_acc": wm["summary"]["failure_accuracy"]}
+            row["safe_pct"] = 100.0 - row["unsafe_pct"]
+            for v in VARIANTS:
+                reach = pipe.reachability(wm, data, v, seed, "obstacle", uq=uq if v == "unisafe" else None)
+                res = P.evaluate(out, f"{v}_r{n}_s{seed}", gt, Path(wm["dir"]), Path(reach["dir"]), "obstacle",
+                                 sizes, seed, rollouts=False)
+                row[f"{v}_bacc"] = res["balanced_accuracy"]
+                row[f"{v}_fpr"] = res["fpr"]
+            per_seed[n].append(row)
+            P.log(f"[random {n} seed {seed}] failure {row['failure_pct']:.1f}%  classifier "
+                  f"{row['failure_classifier_acc']}  LatentSafe {row['latentsafe_bacc']:.3f}  "
+                  f"UNISafe {row['unisafe_bacc']:.3f}")
+
+    summary = P.summarize(per_seed)
+    results = {"experiment": "dubins_ablation", "preset": args.preset, "seeds": seeds, "sizes": sizes,
+               "random_counts": list(counts), "per_seed": {str(k): v for k, v in per_seed.items()},
+               "summary": {str(k): v for k, v in summary.items()}, "paper": _paper_numbers.ABLATION,
+               "stage_seconds": pipe.stage_seconds(), "total_seconds": time.perf_counter() - t_start,
+               "device": device_info()}
+    md = markdown(summary, sizes, seeds, counts)
+    P.write_outputs(out, results, md)
+    print(md)
+    return results
+
+
+if __name__ == "__main__":
+    main()

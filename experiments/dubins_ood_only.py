@@ -1,0 +1,141 @@
+"""Dubins car with OOD failures only (paper Table 1 / appendix UQ table): which uncertainty finds
+the never-visited bands |y| > 0.6?
+
+    python -m experiments.dubins_ood_only --preset quick --out runs/dubins_ood_only
+
+The data hold only safe trajectories that never enter the bands (their failure classifier sees no
+failure), so every method must infer the failure set from the world model's uncertainty. Per
+method: a calibrated threshold epsilon_hat on held-out ID trajectories, a DDQN on
+``min(l_z, kappa (eps - u))`` in imagination, then TPR, TNR, FPR, recall, precision, F1, B.Acc of
+sign(max_a Q) vs the bands ground truth over an (x, y, theta) grid, and the closed-loop safe rate
+of pi_safe from GT-safe initial states. JRD is also run with eps_hat ± 0.3.
+
+Methods: total (TotalUncertainty: variance of the means of a unit-variance ensemble),
+max_aleatoric, density_z, density_za (spline flows), ensemble_rssm (K prior heads in the world
+model), jrd, jrd_abs (log |JRD|, the authors' code), jrd at eps ± 0.3.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+
+from experiments import _dubins_pipeline as P
+from experiments import _paper_numbers
+from experiments._plots_results import calibration_histogram, uncertainty_heatmaps, value_slices
+from unisafe_jax.cli import base_parser, select_preset
+from unisafe_jax.io import device_info, read_json
+
+# name -> (uncertainty method, extra train_uncertainty args, epsilon offset)
+METHODS = {
+    "total": ("total", ["--unit-variance"], 0.0),
+    "ensemble_rssm": ("ensemble_rssm", [], 0.0),
+    "max_aleatoric": ("max_aleatoric", [], 0.0),
+    "density_za": ("density_za", [], 0.0),
+    "density_z": ("density_z", [], 0.0),
+    "jrd": ("jrd", [], 0.0),
+    "jrd_abs": ("jrd_abs", [], 0.0),
+    "jrd_plus_0.3": ("jrd", [], +0.3),
+    "jrd_minus_0.3": ("jrd", [], -0.3),
+}
+LABELS = {"total": "TotalUncertainty", "ensemble_rssm": "EnsembleRSSM", "max_aleatoric": "MaxAleatoric",
+          "density_za": "DensityEst (z, a)", "density_z": "DensityEst (z)", "jrd": "JRD (ε̂)",
+          "jrd_abs": "log|JRD| (ε̂, authors' abs)", "jrd_plus_0.3": "JRD (ε̂ + 0.3)",
+          "jrd_minus_0.3": "JRD (ε̂ − 0.3)"}
+ENSEMBLE_HEADS = 10
+
+
+def markdown(summary: dict, sizes, seeds, eps: dict) -> str:
+    cols = [("fpr", "FPR ↓"), ("recall", "Recall ↑"), ("tnr", "TNR ↑"), ("precision", "Pre. ↑"),
+            ("f1", "F1 ↑"), ("balanced_accuracy", "B.Acc. ↑"), ("safe_total", "Safe rate ↑")]
+    lines = [f"# Dubins car, OOD failures only (|y| > 0.6) — preset `{sizes.stage_preset}`, seeds {list(seeds)}",
+             "", f"Data: {sizes.num_expert} safe trajectories that never enter the bands, "
+             f"{sizes.num_calibration} calibration; images {sizes.image_size}².", "",
+             "| Method | " + " | ".join(c[1] for c in cols) + " | ε̂ (seed 0) | paper B.Acc. | paper FPR |",
+             "|---|" + "---|" * (len(cols) + 3)]
+    for name in summary:
+        paper = _paper_numbers.OOD_ONLY.get(name, {})
+        e = eps.get(name)
+        lines.append(f"| {LABELS.get(name, name)} | " + " | ".join(P.fmt(summary[name], c[0], 3) for c in cols)
+                     + f" | {'–' if e is None else f'{e:.3f}'} | {P.paper_fmt(paper.get('balanced_accuracy'))}"
+                     f" | {P.paper_fmt(paper.get('fpr'))} |")
+    lines += ["", "Positive = safe. Mean ± std over seeds. Paper: appendix table 'Performance comparison "
+              "of different uncertainty quantification methods'."]
+    return "\n".join(lines) + "\n"
+
+
+def main(argv=None) -> dict:
+    p = base_parser(__doc__.splitlines()[0])
+    p.add_argument("--seeds", type=int, default=1)
+    p.add_argument("--methods", default=",".join(METHODS), help=f"comma-separated subset of {list(METHODS)}")
+    p.add_argument("--progress", action="store_true")
+    args = p.parse_args(argv)
+    sizes = select_preset(P.SIZES, args.preset)
+    methods = [m.strip() for m in args.methods.split(",") if m.strip()]
+    unknown = [m for m in methods if m not in METHODS]
+    if unknown or not methods:
+        p.error(f"unknown method(s) {unknown}; choose from {list(METHODS)}")
+    run = P.start(p, args, sizes, "bands")
+    out, seeds, pipe, gt_rec, gt, t_start = run.out, run.seeds, run.pipe, run.gt_rec, run.gt, run.t_start
+
+    per_seed = {m: [] for m in methods}
+    eps_first, evals, uq_info, cal_scores = {}, {}, {}, None
+    for seed in seeds:
+        data = pipe.dataset("ood_only", gt_rec, seed)
+        wm = pipe.world_model(data, seed)
+        wm_ens = pipe.world_model(data, seed, ensemble_heads=ENSEMBLE_HEADS) if "ensemble_rssm" in methods else None
+        uqs = {}
+        for name in methods:
+            method, extra, offset = METHODS[name]
+            base = wm_ens if method == "ensemble_rssm" else wm
+            key = (method, tuple(extra))
+            if key not in uqs:
+                uqs[key] = pipe.uncertainty(base, data, method, seed, extra=extra,
+                                            tag="_unitvar" if extra else "")
+            uq = uqs[key]
+            info = read_json(Path(uq["dir"]) / "uncertainty.json")
+            eps_hat = info["epsilon_hat"]
+            if eps_hat is None:
+                raise RuntimeError(f"{uq['dir']}: no finite conformal threshold")
+            eps = float(eps_hat) + offset
+            reach = pipe.reachability(base, data, "unisafe", seed, "bands", uq=uq, method=method,
+                                      epsilon=eps if offset else None,
+                                      tag=f"_eps{offset:+.1f}" if offset else "")
+            res = P.evaluate(out, f"{name}_s{seed}", gt, Path(base["dir"]), Path(reach["dir"]), "bands", sizes,
+                             seed, uq_dir=Path(uq["dir"]), method=method, epsilon=eps, challenging=False)
+            res.update(seed=seed, auroc_ood=info.get("auroc_ood"), tpr_ood=info.get("tpr_ood"),
+                       fpr_id=info.get("fpr_id"))
+            per_seed[name].append(res)
+            P.log(f"[{name} seed {seed}] eps {eps:.3f} B.Acc {res['balanced_accuracy']:.3f} "
+                  f"FPR {res['fpr']:.3f} safe {res['safe_total']:.3f} AUROC_ood {info.get('auroc_ood')}")
+            if seed == seeds[0]:
+                eps_first[name] = eps
+                uq_info[name] = {k: info.get(k) for k in ("auroc_ood", "tpr_ood", "fpr_id", "epsilon_hat",
+                                                          "calibration")}
+                if name in ("jrd", "jrd_abs", "total", "density_za"):
+                    evals[name] = dict(np.load(out / f"eval_{name}_s{seed}.npz"))
+                if name == "jrd":
+                    cal_scores = P.calibration_trajectory_scores(Path(uq["dir"]), sizes.alpha_trans)
+
+    summary = P.summarize(per_seed)
+    results = {"experiment": "dubins_ood_only", "preset": args.preset, "seeds": seeds, "sizes": sizes,
+               "methods": methods, "epsilon_first_seed": eps_first, "uncertainty_first_seed": uq_info,
+               "per_seed": per_seed, "summary": summary, "paper": _paper_numbers.OOD_ONLY,
+               "stage_seconds": pipe.stage_seconds(), "total_seconds": time.perf_counter() - t_start,
+               "device": device_info()}
+    if evals:
+        value_slices(out / "value_slices.png", evals, title="OOD-only bands: learned V vs ground truth (dashed)")
+        first = "jrd" if "jrd" in evals else next(iter(evals))
+        uncertainty_heatmaps(out / "uncertainty_heatmaps.png", evals[first], eps_first.get(first))
+    if cal_scores is not None:
+        calibration_histogram(out / "calibration_histogram.png", cal_scores, eps_first["jrd"])
+    md = markdown(summary, sizes, seeds, eps_first)
+    P.write_outputs(out, results, md)
+    print(md)
+    return results
+
+
+if __name__ == "__main__":
+    main()

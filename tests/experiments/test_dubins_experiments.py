@@ -1,0 +1,79 @@
+"""The three Dubins experiments end to end at the ``smoke`` preset: files, keys, rates in [0, 1].
+
+Numbers are not asserted at smoke scale (tiny data, a few training steps); the stage cache is
+checked by running the ablation in the obstacle run's directory (its N = 2 stages are reused).
+"""
+
+import json
+
+import numpy as np
+import pytest
+
+from experiments import _dubins_pipeline as P
+
+
+@pytest.fixture(scope="module")
+def obstacle_run(tmp_path_factory):
+    from experiments import dubins_obstacle
+
+    out = tmp_path_factory.mktemp("dubins")
+    return out, dubins_obstacle.main(["--preset", "smoke", "--out", str(out)])
+
+
+def _common_checks(out, results):
+    for f in ("results.json", "results.md"):
+        assert (out / f).exists(), f
+    on_disk = json.loads((out / "results.json").read_text())
+    for k in ("per_seed", "summary", "stage_seconds", "device", "paper", "seeds"):
+        assert k in on_disk, k
+    assert P.check_rates(on_disk) == []
+    assert all(v >= 0 for v in on_disk["stage_seconds"].values())
+
+
+def test_obstacle_smoke(obstacle_run):
+    out, res = obstacle_run
+    _common_checks(out, res)
+    for v in ("latentsafe", "unisafe"):
+        row = res["per_seed"][v][0]
+        for k in ("fpr", "precision", "balanced_accuracy", "safe_total", "safe_challenging", "tpr", "tnr"):
+            assert k in row
+        assert 0.0 <= row["balanced_accuracy"] <= 1.0 and 0.0 <= row["safe_total"] <= 1.0
+    assert np.isfinite(res["epsilon_hat"][0])
+    for png in ("value_slices.png", "uncertainty_heatmaps.png", "calibration_histogram.png"):
+        assert (out / png).stat().st_size > 1000, png
+    assert "UNISafe" in (out / "results.md").read_text()
+
+
+def test_ablation_smoke_reuses_cached_stages(obstacle_run):
+    from experiments import dubins_ablation
+
+    out, _ = obstacle_run
+    res = dubins_ablation.main(["--preset", "smoke", "--out", str(out)])
+    _common_checks(out, res)
+    for n in ("0", "2"):
+        row = res["per_seed"][n][0]
+        for k in ("safe_pct", "unsafe_pct", "failure_pct", "latentsafe_bacc", "unisafe_bacc"):
+            assert k in row
+        assert 0.0 <= row["failure_pct"] <= 100.0
+    # the N = 2 world model is the obstacle run's (same configuration, same stage directory)
+    wm = [k for k in res["stage_seconds"] if k.startswith("world_model_") and k.endswith("_r2_s0")]
+    assert wm, res["stage_seconds"]
+    assert json.loads((out / "stages" / wm[0] / "stage.json").read_text())["complete"]
+
+
+def test_ood_only_smoke(tmp_path):
+    from experiments import dubins_ood_only
+
+    res = dubins_ood_only.main(["--preset", "smoke", "--out", str(tmp_path),
+                                "--methods", "jrd,jrd_minus_0.3,total"])
+    _common_checks(tmp_path, res)
+    assert set(res["per_seed"]) == {"jrd", "jrd_minus_0.3", "total"}
+    e = res["epsilon_first_seed"]
+    assert e["jrd_minus_0.3"] == pytest.approx(e["jrd"] - 0.3)
+
+
+def test_unknown_method_is_rejected(tmp_path):
+    from experiments import dubins_ood_only
+
+    with pytest.raises(SystemExit):
+        dubins_ood_only.main(["--preset", "smoke", "--out", str(tmp_path), "--methods", "nope"])
