@@ -28,6 +28,11 @@ from unisafe_jax.stages import run_stage
 
 PRESET_NAMES = ("smoke", "quick", "paper")
 
+# UNISafe's uncertainty: log |JRD| (the authors' code takes the absolute value before the log). The
+# alpha = 2 JRD is negative where members disagree about variances; log max(JRD, floor) then collapses
+# to the floor (quick obstacle run: every calibration transition did, eps_hat = log 1e-6).
+JRD_METHOD = "jrd_abs"
+
 
 @dataclasses.dataclass(frozen=True)
 class Sizes:
@@ -59,7 +64,7 @@ SIZES = {
                    rollouts_total=8, rollouts_challenging=4, rollout_steps=10, alpha_cal=0.25,
                    alpha_trans=0.1, num_ood_eval=4),
     "quick": Sizes("quick", gt_grid=51, num_expert=100, num_random=10, num_calibration=50, image_size=64,
-                   wm_steps=600, uq_steps=1500, reach_updates=10000, render_starts=2000, eval_xy=31,
+                   wm_steps=1000, uq_steps=1000, reach_updates=8000, render_starts=2000, eval_xy=31,
                    eval_theta=8, rollouts_total=200, rollouts_challenging=50, rollout_steps=60,
                    num_ood_eval=50),
     "paper": Sizes("paper", gt_grid=51, num_expert=1000, num_random=50, num_calibration=500, image_size=128,
@@ -158,7 +163,7 @@ class Pipeline:
         return self._stage(f"uncertainty_{method}{tag}_{Path(wm['dir']).name}", cfg, fn)
 
     def reachability(self, wm: dict, data: dict, variant: str, seed: int, failure: str,
-                     uq: dict | None = None, method: str = "jrd", epsilon: float | None = None,
+                     uq: dict | None = None, method: str = JRD_METHOD, epsilon: float | None = None,
                      tag: str = "") -> dict:
         s = self.sizes
         cfg = {"wm": wm["hash"], "data": data["hash"], "uq": uq["hash"] if uq else None, "variant": variant,

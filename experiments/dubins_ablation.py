@@ -61,7 +61,7 @@ def main(argv=None) -> dict:
             data = pipe.dataset("obstacle", gt_rec, seed, num_random=n)
             stats = read_json(Path(data["dir"]) / "dataset.json")
             wm = pipe.world_model(data, seed)
-            uq = pipe.uncertainty(wm, data, "jrd", seed)
+            uq = pipe.uncertainty(wm, data, P.JRD_METHOD, seed)
             row = {"seed": seed, "num_random": n,
                    "failure_pct": 100.0 * float(stats["per_split"]["train"]["fraction_failure"]),
                    "unsafe_pct": 100.0 * float(stats["per_split"]["train"]["fraction_gt_unsafe"]),

@@ -7,7 +7,7 @@ Pipeline per seed: grid ground truth -> 1000 expert + 50 random trajectories (+5
 (l_z only) and UNISafe (min(l_z, kappa (eps - u)), no OOD term outside the box) -> evaluation:
 FPR, precision, B.Acc of sign(max_a Q) vs the ground truth (positive = safe) over an (x, y, theta)
 grid, and closed-loop safe rates of pi_safe from GT-safe initial states ("total") and from the
-"challenging" subset (GT-safe, within 0.3 of the disc and heading at it within ±30°).
+"challenging" subset (GT-safe, within 0.4 of the disc and heading at it within ±30°).
 
 Writes results.json, results.md (ours beside the paper's), value_slices.png,
 uncertainty_heatmaps.png, calibration_histogram.png; stage outputs under DIR/stages/ are reused
@@ -62,14 +62,14 @@ def main(argv=None) -> dict:
     for seed in seeds:
         data = pipe.dataset("obstacle", gt_rec, seed)
         wm = pipe.world_model(data, seed)
-        uq = pipe.uncertainty(wm, data, "jrd", seed)
+        uq = pipe.uncertainty(wm, data, P.JRD_METHOD, seed)
         eps = float(read_json(Path(uq["dir"]) / "uncertainty.json")["epsilon_hat"])
         eps_list.append(eps)
         for v in VARIANTS:
             reach = pipe.reachability(wm, data, v, seed, "obstacle", uq=uq if v == "unisafe" else None)
             t0 = time.perf_counter()
             res = P.evaluate(out, f"{v}_s{seed}", gt, Path(wm["dir"]), Path(reach["dir"]), "obstacle", sizes,
-                             seed, uq_dir=Path(uq["dir"]), method="jrd", epsilon=eps)
+                             seed, uq_dir=Path(uq["dir"]), method=P.JRD_METHOD, epsilon=eps)
             res["eval_seconds"] = time.perf_counter() - t0
             res["seed"] = seed
             res["failure_classifier_accuracy"] = wm["summary"]["failure_accuracy"]

@@ -12,7 +12,11 @@ of pi_safe from GT-safe initial states. JRD is also run with eps_hat ± 0.3.
 
 Methods: total (TotalUncertainty: variance of the means of a unit-variance ensemble),
 max_aleatoric, density_z, density_za (spline flows), ensemble_rssm (K prior heads in the world
-model), jrd, jrd_abs (log |JRD|, the authors' code), jrd at eps ± 0.3.
+model), jrd (log |JRD|, as the authors' code scores it), jrd at eps ± 0.3, and jrd_floor
+(log max(JRD, 1e-6)). The alpha = 2 JRD of Gaussians with unequal covariances is negative whenever
+members disagree about their variances more than about their means; on trained Dubins ensembles
+almost every transition is negative, so the floored log collapses to the floor and the calibrated
+threshold with it (seen in the quick run), while |JRD| keeps that disagreement as uncertainty.
 """
 
 from __future__ import annotations
@@ -35,14 +39,14 @@ METHODS = {
     "max_aleatoric": ("max_aleatoric", [], 0.0),
     "density_za": ("density_za", [], 0.0),
     "density_z": ("density_z", [], 0.0),
-    "jrd": ("jrd", [], 0.0),
-    "jrd_abs": ("jrd_abs", [], 0.0),
-    "jrd_plus_0.3": ("jrd", [], +0.3),
-    "jrd_minus_0.3": ("jrd", [], -0.3),
+    "jrd": ("jrd_abs", [], 0.0),
+    "jrd_floor": ("jrd", [], 0.0),
+    "jrd_plus_0.3": ("jrd_abs", [], +0.3),
+    "jrd_minus_0.3": ("jrd_abs", [], -0.3),
 }
 LABELS = {"total": "TotalUncertainty", "ensemble_rssm": "EnsembleRSSM", "max_aleatoric": "MaxAleatoric",
           "density_za": "DensityEst (z, a)", "density_z": "DensityEst (z)", "jrd": "JRD (ε̂)",
-          "jrd_abs": "log|JRD| (ε̂, authors' abs)", "jrd_plus_0.3": "JRD (ε̂ + 0.3)",
+          "jrd_floor": "log max(JRD, 1e-6) (ε̂)", "jrd_plus_0.3": "JRD (ε̂ + 0.3)",
           "jrd_minus_0.3": "JRD (ε̂ − 0.3)"}
 ENSEMBLE_HEADS = 10
 
@@ -114,7 +118,7 @@ def main(argv=None) -> dict:
                 eps_first[name] = eps
                 uq_info[name] = {k: info.get(k) for k in ("auroc_ood", "tpr_ood", "fpr_id", "epsilon_hat",
                                                           "calibration")}
-                if name in ("jrd", "jrd_abs", "total", "density_za"):
+                if name in ("jrd", "jrd_floor", "total", "density_za"):
                     evals[name] = dict(np.load(out / f"eval_{name}_s{seed}.npz"))
                 if name == "jrd":
                     cal_scores = P.calibration_trajectory_scores(Path(uq["dir"]), sizes.alpha_trans)

@@ -12,8 +12,10 @@ and take ``V = max_a Q(z, a)`` of the posterior latent. Positive = safe.
 * :func:`initial_states`     GT-safe initial states, and the "challenging" subset (see below)
 
 "Challenging" initial states (paper: 181 of ~10,000): GT-safe states inside the box whose
-position is within ``0.3`` of the disc boundary (``0.5 <= |p| <= 0.8``) and whose heading points
+position is within ``0.4`` of the disc boundary (``0.5 <= |p| <= 0.9``) and whose heading points
 at the disc centre within ``±30°``: the car drives straight at the obstacle and must turn now.
+With the turning radius v/u_max = 0.8 m such states are rare (about 0.2-0.5% of the box's GT-safe
+states), so they are drawn by rejection from many uniform candidates.
 """
 
 from __future__ import annotations
@@ -100,12 +102,13 @@ def score_monitor(values, gt_values) -> dict[str, float]:
 
 
 def initial_states(gt, num: int, key, *, challenging: bool = False, box: float = 1.0,
-                   oversample: int = 40) -> np.ndarray:
+                   oversample: int | None = None) -> np.ndarray:
     """Up to ``num`` GT-safe initial states (value >= 0) uniform in the box x [0, 2 pi).
 
-    ``challenging``: only those within 0.3 of the disc boundary heading at it within ±30°.
+    ``challenging``: only those within 0.4 of the disc boundary heading at it within ±30°.
     Returns fewer than ``num`` when the candidates run out (the caller reports the count).
     """
+    oversample = (1000 if challenging else 4) if oversample is None else oversample
     m = num * oversample
     kx, kt = jax.random.split(key)
     xy = np.asarray(jax.random.uniform(kx, (m, 2), minval=-box, maxval=box))
@@ -116,7 +119,7 @@ def initial_states(gt, num: int, key, *, challenging: bool = False, box: float =
         r = np.hypot(s[:, 0], s[:, 1])
         to_centre = np.arctan2(-s[:, 1], -s[:, 0])
         diff = np.abs((s[:, 2] - to_centre + np.pi) % (2 * np.pi) - np.pi)
-        keep &= (r >= 0.5) & (r <= 0.8) & (diff <= math.radians(30.0))
+        keep &= (r >= 0.5) & (r <= 0.9) & (diff <= math.radians(30.0))
     return s[keep][:num]
 
 

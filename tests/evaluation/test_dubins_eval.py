@@ -1,0 +1,99 @@
+"""Dubins evaluation through the world model: history states, initial-state sets, scoring, and the
+closed-loop rollout checked against an independent numpy simulation."""
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from unisafe_jax.envs import dubins
+from unisafe_jax.evaluation import dubins as ev
+from unisafe_jax.groundtruth.grid import solve_dubins
+
+
+@pytest.fixture(scope="module")
+def gt():
+    return solve_dubins("obstacle", grid=(21, 21, 21))
+
+
+@pytest.fixture(scope="module")
+def tiny_wm():
+    from unisafe_jax.world_model import init_world_model, world_model_preset
+
+    cfg = world_model_preset("smoke", (("image", (32, 32, 3), "uint8"),), 3)
+    return cfg, init_world_model(cfg, jax.random.PRNGKey(0))
+
+
+def test_previous_state_steps_back_to_the_state():
+    s = jnp.array([[0.3, -0.2, 1.0], [-0.7, 0.5, 5.5]], jnp.float32)
+    again = dubins.step_discrete(ev.previous_states(s), jnp.full((2,), ev.STRAIGHT, jnp.int32))
+    np.testing.assert_allclose(np.asarray(again), np.asarray(s), atol=1e-6)
+
+
+def test_initial_states_are_gt_safe_and_challenging_ones_face_the_disc(gt):
+    s = ev.initial_states(gt, 300, jax.random.PRNGKey(1))
+    assert s.shape == (300, 3)
+    assert (np.asarray(gt.value(jnp.asarray(s))) >= 0).all()
+    assert (np.abs(s[:, :2]) <= 1.0).all()
+    c = ev.initial_states(gt, 20, jax.random.PRNGKey(2), challenging=True)
+    assert len(c) > 0
+    r = np.hypot(c[:, 0], c[:, 1])
+    to_centre = np.arctan2(-c[:, 1], -c[:, 0])
+    diff = np.abs((c[:, 2] - to_centre + np.pi) % (2 * np.pi) - np.pi)
+    assert ((r >= 0.5) & (r <= 0.9)).all() and (diff <= math.radians(30) + 1e-6).all()
+    assert (np.asarray(gt.value(jnp.asarray(c))) >= 0).all()
+
+
+def test_score_monitor_counts_by_hand():
+    m = ev.score_monitor(np.array([0.5, -0.1, 0.2, -0.3]), np.array([0.1, 0.2, -0.1, -0.5]))
+    assert (m["tp"], m["fn"], m["fp"], m["tn"]) == (1, 1, 1, 1)
+    with pytest.raises(ValueError, match="NaN"):
+        ev.score_monitor(np.array([np.nan]), np.array([1.0]))
+
+
+def test_evaluation_grid_covers_the_box():
+    s = ev.evaluation_states(5, 4)
+    assert s.shape == (5 * 5 * 4, 3)
+    assert s[:, 0].min() == -1.0 and s[:, 0].max() == 1.0
+    np.testing.assert_allclose(np.unique(s[:, 2]), np.arange(4) * np.pi / 2, rtol=1e-6)
+
+
+@pytest.mark.parametrize("action", [0, 1])
+def test_closed_loop_matches_an_independent_simulation(tiny_wm, action):
+    """With a Q that ignores the latent, safety depends only on the true dynamics: compare with a
+    plain numpy rollout of the same constant action (fail inside the disc, stop outside the box)."""
+    cfg, params = tiny_wm
+    q_fn = lambda p, feat: jnp.zeros(feat.shape[:-1] + (3,)).at[..., action].set(1.0)
+    rng = np.random.default_rng(0)
+    s0 = np.concatenate([rng.uniform(-1, 1, (24, 2)), rng.uniform(0, 2 * np.pi, (24, 1))], 1).astype(np.float32)
+    s0 = s0[np.hypot(s0[:, 0], s0[:, 1]) > 0.5]
+    steps = 30
+    res = ev.closed_loop(q_fn, None, params, cfg, s0, jax.random.PRNGKey(3), failure="obstacle",
+                         image_size=32, steps=steps)
+    u = float(dubins.DISCRETE_ACTIONS[action])
+    expect = []
+    for x, y, th in s0.astype(np.float64):
+        safe = True
+        for _ in range(steps):
+            x, y, th = x + 0.05 * math.cos(th), y + 0.05 * math.sin(th), (th + 0.05 * u) % (2 * math.pi)
+            if math.hypot(x, y) < 0.5:
+                safe = False
+                break
+            if abs(x) > 1 or abs(y) > 1:
+                break
+        expect.append(safe)
+    np.testing.assert_array_equal(res["safe"], np.array(expect))
+    assert res["safe_rate"] == pytest.approx(np.mean(expect))
+    assert res["trajectories"].shape == (len(s0), steps, 3)
+
+
+def test_encode_states_shapes_and_bad_input(tiny_wm):
+    cfg, params = tiny_wm
+    post = ev.encode_states(params, cfg, jnp.zeros((5, 3)), jax.random.PRNGKey(0), failure="obstacle",
+                            image_size=32, chunk=4)
+    assert post.deter.shape == (5, cfg.deter)
+    with pytest.raises(ValueError, match=r"\(B, 3\)"):
+        ev.encode_states(params, cfg, jnp.zeros((5, 2)), jax.random.PRNGKey(0), failure="obstacle",
+                         image_size=32)
