@@ -208,6 +208,11 @@ def main(argv=None):
                 "fpr_id": result["id_eval"]["fpr_id"],
                 "auroc_in_band": auroc(id_scores, s_band), "tpr_in_band": float(np.mean(s_band > eps))}
             arrays.update(ood_scores=ood_scores, ood_entering=entering, ood_in_band=in_band)
+    # the headline figures also at the top level (auroc_ood, tpr_ood, fpr_id at epsilon_hat)
+    for k in ("auroc_ood", "tpr_ood", "fpr_id"):
+        src = result.get("ood_eval", {}) if k != "fpr_id" else result.get("id_eval", {})
+        if k in src:
+            result[k] = src[k]
     result["seconds"] = {"encode": t_encode, "train": t_train, "total": time.perf_counter() - t0}
     atomic_save_npz(out / "scores.npz", **arrays)
     write_json(out / "uncertainty.json", result)
