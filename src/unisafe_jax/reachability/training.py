@@ -17,29 +17,22 @@ from typing import Any, Callable
 import jax
 import numpy as np
 
+from unisafe_jax.checkpoints import checkpoint_manager, restore_state, save_state
+
 
 def _manager(ckpt_dir: Path):
-    import orbax.checkpoint as ocp
-
-    opts = ocp.CheckpointManagerOptions(max_to_keep=2, create=True)
-    return ocp.CheckpointManager(Path(ckpt_dir).absolute(), options=opts)
+    return checkpoint_manager(ckpt_dir)
 
 
 def _save(mngr, step: int, state: Any) -> None:
-    import orbax.checkpoint as ocp
-
-    mngr.save(step, args=ocp.args.StandardSave(state), force=True)
-    mngr.wait_until_finished()
+    save_state(mngr, step, state)
 
 
 def _restore(mngr, like: Any) -> tuple[Any, int] | None:
-    import orbax.checkpoint as ocp
-
     step = mngr.latest_step()
     if step is None:
         return None
-    abstract = jax.tree_util.tree_map(ocp.utils.to_shape_dtype_struct, like)
-    return mngr.restore(step, args=ocp.args.StandardRestore(abstract)), int(step)
+    return restore_state(mngr, like, step), int(step)
 
 
 def save_checkpoint(ckpt_dir: Path, step: int, state: Any) -> None:

@@ -14,29 +14,22 @@ from typing import Any, Callable
 import jax
 import numpy as np
 
+from unisafe_jax.checkpoints import checkpoint_manager, restore_state, save_state
+
 
 def _manager(ckpt_dir: Path):
-    import orbax.checkpoint as ocp
-
-    options = ocp.CheckpointManagerOptions(max_to_keep=2, create=True,
-                                           enable_async_checkpointing=False)
-    return ocp.CheckpointManager(ckpt_dir.absolute(), options=options)
+    return checkpoint_manager(ckpt_dir)
 
 
 def restore_latest(ckpt_dir: Path, template: Any) -> Any | None:
     """The newest checkpoint in ``ckpt_dir`` restored into the structure of ``template``."""
-    import orbax.checkpoint as ocp
-
     if not Path(ckpt_dir).is_dir():
         return None
     mgr = _manager(Path(ckpt_dir))
-    step = mgr.latest_step()
-    if step is None:
-        return None
-    abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, template)
-    restored = mgr.restore(step, args=ocp.args.StandardRestore(abstract))
-    mgr.close()
-    return restored
+    try:
+        return restore_state(mgr, template)
+    finally:
+        mgr.close()
 
 
 def run_chunks(state: Any, chunk_fn: Callable, total_steps: int, chunk_steps: int,
@@ -61,7 +54,6 @@ def run_chunks(state: Any, chunk_fn: Callable, total_steps: int, chunk_steps: in
             resumed = int(state.step)
         mgr = _manager(out_dir / "checkpoints")
         log_file = open(out_dir / "train_log.jsonl", "a")
-    import orbax.checkpoint as ocp
     from tqdm.auto import tqdm
 
     start = int(state.step)
@@ -83,7 +75,7 @@ def run_chunks(state: Any, chunk_fn: Callable, total_steps: int, chunk_steps: in
                                            "time": time.perf_counter() - t0}) + "\n")
                 log_file.flush()
             if mgr is not None:
-                mgr.save(int(state.step), args=ocp.args.StandardSave(state))
+                save_state(mgr, int(state.step), state)
     finally:
         bar.close()
         if log_file is not None:

@@ -15,31 +15,16 @@ from pathlib import Path
 import jax
 import orbax.checkpoint as ocp
 
+from unisafe_jax.checkpoints import checkpoint_manager as _shared_manager
+from unisafe_jax.checkpoints import restore_state, save_state  # noqa: F401  (re-exported)
 from unisafe_jax.io import read_json, write_json
 from unisafe_jax.world_model.config import (TrainConfig, WorldModelConfig, config_from_dict,
                                             config_to_dict)
 
 
 def checkpoint_manager(out_dir, keep: int = 2) -> ocp.CheckpointManager:
-    path = (Path(out_dir) / "checkpoints").absolute()
-    opts = ocp.CheckpointManagerOptions(max_to_keep=keep, create=True, enable_async_checkpointing=False)
-    return ocp.CheckpointManager(path, options=opts)
-
-
-def save_state(manager: ocp.CheckpointManager, step: int, state) -> None:
-    manager.save(int(step), args=ocp.args.StandardSave(state), force=True)
-    manager.wait_until_finished()
-
-
-def restore_state(manager: ocp.CheckpointManager, target, step: int | None = None):
-    """Restore into the structure of ``target`` (arrays or ShapeDtypeStructs; the latest step by
-    default); None if nothing was saved."""
-    step = manager.latest_step() if step is None else step
-    if step is None:
-        return None
-    abstract = jax.tree_util.tree_map(
-        lambda x: x if isinstance(x, jax.ShapeDtypeStruct) else ocp.utils.to_shape_dtype_struct(x), target)
-    return manager.restore(step, args=ocp.args.StandardRestore(abstract))
+    """Manager of ``out_dir/checkpoints``."""
+    return _shared_manager(Path(out_dir) / "checkpoints", keep)
 
 
 def write_configs(out_dir, config: WorldModelConfig, train_config: TrainConfig) -> None:
