@@ -276,7 +276,7 @@ def evaluate(out: Path, name: str, gt, wm_dir: Path, reach_dir: Path, failure: s
     q = np.asarray(jax.jit(q_fn)(q_params, feat))
     v = q.max(-1)
     from unisafe_jax.world_model import failure_margin
-    lz = np.asarray(jax.jit(lambda f: failure_margin(wm_params, wm_config, f))(feat))
+    lz = np.asarray(jax.jit(lambda p, f: failure_margin(p, wm_config, f))(wm_params, feat))
     gt_v = np.asarray(gt.value(jnp.asarray(states)))
     metrics = ev.score_monitor(v, gt_v)
     metrics_min = ev.score_monitor(np.minimum(v, lz), gt_v)

@@ -77,40 +77,44 @@ def _raw_fn(method: str, params: Any, config: Any) -> Callable:
 
 
 def make_uncertainty_fn(method: str, params: Any, config: Any) -> Callable:
-    """Jitted ``u(z (B, F), a (B, A)) -> (B,)`` for ``method`` (see the module docstring)."""
-    fn = _raw_fn(method, params, config)
+    """Jitted ``u(z (B, F), a (B, A)) -> (B,)`` for ``method`` (see the module docstring).
 
-    @jax.jit
+    The parameters are passed to the compiled function as arguments, not baked in as constants."""
+    pure = uncertainty_pure(method, config)
+    jitted = jax.jit(pure)
+
     def u(z, a):
         z = jnp.asarray(z, jnp.float32)
         a = jnp.asarray(a, jnp.float32)
         _check_za(z, a)
-        return fn(z, a)
+        return jitted(params, z, a)
     return u
 
 
 def make_uncertainty_fn_all_actions(method: str, params: Any, config: Any) -> Callable:
     """Jitted ``u(z (B, F), actions (nA, A)) -> (B, nA)``: every candidate action for every z."""
-    fn = _raw_fn(method, params, config)
+    pure = uncertainty_pure(method, config)
 
     @jax.jit
+    def all_actions(p, z, actions):
+        b, na = z.shape[0], actions.shape[0]
+        zz = jnp.broadcast_to(z[:, None, :], (b, na, z.shape[1])).reshape(b * na, -1)
+        aa = jnp.broadcast_to(actions[None], (b, na, actions.shape[1])).reshape(b * na, -1)
+        return pure(p, zz, aa).reshape(b, na)
+
     def u(z, actions):
         z = jnp.asarray(z, jnp.float32)
         actions = jnp.asarray(actions, jnp.float32)
         if z.ndim != 2 or actions.ndim != 2:
             raise ValueError(f"need z (B, F) and actions (nA, A), got {z.shape} and {actions.shape}")
-        b, na = z.shape[0], actions.shape[0]
-        zz = jnp.broadcast_to(z[:, None, :], (b, na, z.shape[1])).reshape(b * na, -1)
-        aa = jnp.broadcast_to(actions[None], (b, na, actions.shape[1])).reshape(b * na, -1)
-        return fn(zz, aa).reshape(b, na)
+        return all_actions(params, z, actions)
     return u
 
 
 def uncertainty_pure(method: str, config: Any) -> Callable:
     """Pure ``u(params, z (B, F), a (B, A)) -> (B,)`` with the parameters passed in (traced, not
     baked into the compiled function as constants: ensembles are tens of MB)."""
-    if method not in METHODS:
-        raise ValueError(f"unknown uncertainty method {method!r}; choose one of {list(METHODS)}")
+    _raw_fn(method, None, config)  # validates the method and the config type now, not at first call
     return lambda params, z, a: _raw_fn(method, params, config)(z, a.astype(z.dtype))
 
 
