@@ -98,6 +98,9 @@ def main(argv=None):
         BlocksConfig(obs_mode="dict", image_size=pr.image_size))
     key = jax.random.PRNGKey(args.seed)
     rows = []
+    result = dict(preset=args.preset, device=device_info(), image_size=pr.image_size, rows=rows,
+                  solver=dict(iterations=env.cfg.scene.iterations, ls_iterations=env.cfg.scene.ls_iterations,
+                              timestep=env.cfg.timestep))
     for n in pr.batches:
         row = dict(num_envs=n, steps=pr.steps, substeps=env.cfg.substeps)
         for name, fn, e in (("bare", bench_bare, env), ("env", bench_env, env),
@@ -113,9 +116,7 @@ def main(argv=None):
         if "env_cams_steps_per_s" in row:
             row["cams_over_bare"] = row["env_cams_steps_per_s"] / row["bare_steps_per_s"]
         rows.append(row)
-    result = dict(preset=args.preset, device=device_info(), image_size=pr.image_size, rows=rows,
-                  solver=dict(iterations=env.cfg.scene.iterations, ls_iterations=env.cfg.scene.ls_iterations,
-                              timestep=env.cfg.timestep))
+        write_json(out / "bench_blocks_env.json", result)   # partial results survive a time-out
     if args.ppo and pr.ppo_timesteps:
         from unisafe_jax.envs.blocks import ppo
         t0 = time.perf_counter()

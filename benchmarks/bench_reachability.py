@@ -115,9 +115,15 @@ def bench_ddqn_latent(env, n_updates) -> dict:
             "imagined_transitions_per_second": n_updates * cfg.num_envs / t, "num_envs": cfg.num_envs}
 
 
-def bench_filter(wcfg, wparams, ecfg, eparams, batch, reps) -> dict:
+def bench_filter(wcfg, wparams, ecfg, eparams, batch, reps, dtype: str = "float32") -> dict:
+    """Filter decision latency / throughput; ``dtype='bfloat16'`` runs the world model's convs and
+    dense layers and the ensemble's matmuls with bf16 operands (f32 accumulation, f32 JRD)."""
+    import dataclasses
     from unisafe_jax.filter import FilterConfig, decide, init_filter_state, world_model_fns
     from unisafe_jax.reachability import ddqn
+
+    wcfg = dataclasses.replace(wcfg, compute_dtype=dtype)
+    ecfg = dataclasses.replace(ecfg, compute_dtype=dtype)
     from unisafe_jax.reachability.imagination import uncertainty_apply
     from unisafe_jax.reachability.networks import QNetwork
     from unisafe_jax.world_model import feat_dim, initial_state
@@ -143,13 +149,15 @@ def bench_filter(wcfg, wparams, ecfg, eparams, batch, reps) -> dict:
 def main(argv=None) -> dict:
     p = base_parser(__doc__.splitlines()[0])
     p.add_argument("--skip", nargs="*", default=[], choices=["ddqn", "imagination", "latent_ddqn", "filter"])
+    p.add_argument("--filter-dtypes", nargs="+", default=["float32"], choices=["float32", "bfloat16"])
     args = p.parse_args(argv)
     out = ensure_out_dir(args.out)
     sz = select_preset(SIZES, args.preset)
     res = {"preset": args.preset, "sizes": sz, "device": device_info()}
     if "ddqn" not in args.skip:
         res["ddqn_privileged"] = bench_ddqn_privileged(sz["ddqn_updates"])
-        print("ddqn_privileged", res["ddqn_privileged"])
+        print("ddqn_privileged", res["ddqn_privileged"], flush=True)
+        write_json(out / "bench_reachability.json", res)
     wcfg, wparams, ecfg, eparams = make_world(sz)
     res["world_model"] = {"deter": wcfg.deter, "stoch": wcfg.stoch, "hidden": wcfg.hidden, "image": wcfg.image_size,
                           "ensemble_members": ecfg.num_members, "ensemble_flops_per_query": ecfg.flops_per_query()}
@@ -161,8 +169,11 @@ def main(argv=None) -> dict:
         res["ddqn_latent"] = bench_ddqn_latent(env, sz["latent_updates"])
         print("ddqn_latent", res["ddqn_latent"])
     if "filter" not in args.skip:
-        res["filter"] = bench_filter(wcfg, wparams, ecfg, eparams, sz["filter_batch"], sz["filter_reps"])
-        print("filter", res["filter"])
+        for dt in args.filter_dtypes:
+            key = "filter" if dt == "float32" else f"filter_{dt}"
+            res[key] = bench_filter(wcfg, wparams, ecfg, eparams, sz["filter_batch"], sz["filter_reps"], dt)
+            print(key, res[key], flush=True)
+            write_json(out / "bench_reachability.json", res)
     write_json(out / "bench_reachability.json", res)
     return res
 

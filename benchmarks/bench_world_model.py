@@ -131,6 +131,7 @@ def main(argv=None):
         params = init_train_state(config, tcfg, jax.random.PRNGKey(0))["params"]
         run["imagine"] = bench_imagination(config, params, pre["latents"], pre["repeats"])
         results["runs"][dt] = run
+        write_json(out / "bench_world_model.json", results)   # partial results survive a time-out
         print(f"[{dt}] train {run['train']['steps_per_second']:.2f} steps/s; imagine {HORIZON} x {pre['latents']}: "
               f"{1e3 * run['imagine']['open_loop']['median_s']:.1f} ms (open loop), "
               f"{1e3 * run['imagine']['policy']['median_s']:.1f} ms (policy)", flush=True)
