@@ -149,6 +149,22 @@ def test_hard_randomisation_within_bounds():
     np.testing.assert_allclose(normal.sample_params(keys[0])["sizes"], NOMINAL, rtol=1e-6)
 
 
+def test_hard_cameras_draw_the_randomised_sizes():
+    """In Hard the renderer gets this episode's block half-sizes (the renderer's own test checks
+    that a geom_size override draws exactly like a resized model)."""
+    from mujoco import mjx
+    env = BlockPluckEnv(BlocksConfig(setting="hard", obs_mode="dict", image_size=64))
+    seen = {}
+    env._render = lambda data, geom_size=None: seen.update(geom_size=geom_size) or {}
+    one = env.sample_params(jax.random.PRNGKey(3))
+    env._obs(mjx.make_data(env.mj_model), one["sizes"])
+    g = list(env.idx.block_geom)
+    got = np.asarray(seen["geom_size"])
+    np.testing.assert_allclose(got[g], 0.5 * np.asarray(one["sizes"]), rtol=1e-6)
+    others = np.setdiff1d(np.arange(env.mj_model.ngeom), g)
+    np.testing.assert_allclose(got[others], env.mj_model.geom_size[others], rtol=1e-6)
+
+
 def test_actions_clipped_and_nan_zeroed(sim):
     a = jnp.array([[2.0, -3.0, 0.5, jnp.nan, 0.0, jnp.inf, 1.5]])
     clean, n_bad = sanitize_action(a)

@@ -337,3 +337,25 @@ def test_vmap_equals_one_by_one(scene):
         for k in CAMS:
             assert batched[k].shape == (len(QPOS), N, N, 3)
             np.testing.assert_array_equal(np.asarray(batched[k][b]), np.asarray(single[k]))
+
+
+def test_geom_size_override_matches_a_resized_model(scene):
+    """``render(data, geom_size)`` with enlarged/shrunk primitives equals rendering a MuJoCo model
+    whose geom_size was edited (independent: a new model and renderer), and differs from nominal."""
+    m = scene["m"]
+    scale = np.ones((m.ngeom, 3), np.float32)
+    for name, f in (("box", 1.4), ("ball", 0.6), ("cyl", 1.3)):
+        scale[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, name)] = f
+    m2 = mujoco.MjModel.from_xml_string(primitives_xml())
+    m2.geom_size[:] = m.geom_size * scale
+    mujoco.mj_setConst(m2, mujoco.MjData(m2))
+    mx2 = mjx.put_model(m2)
+    data = mjx.forward(mx2, mjx.make_data(mx2).replace(qpos=jnp.asarray(QPOS[1])))
+    ref = jax.jit(R.make_renderer(m2, CAMS, N))(data)
+    got = jax.jit(lambda d, s: R.make_renderer(m, CAMS, N)(d, s))(data, jnp.asarray(m2.geom_size))
+    nominal = scene["render"](data)
+    for name in CAMS:
+        assert np.mean(np.asarray(got[name]) == np.asarray(ref[name])) >= 0.999, name
+    assert any(np.any(np.asarray(nominal[c]) != np.asarray(got[c])) for c in CAMS), "override had no effect"
+    with pytest.raises(ValueError, match="geom_size has shape"):
+        R.make_renderer(m, CAMS, N)(data, jnp.zeros((2, 3)))

@@ -293,7 +293,10 @@ class BlockPluckEnv(Env):
             return vec
         obs = {"proprio": self.proprio(data), "state": vec, "privileged": self.privileged_state(data)}
         if self._render is not None:
-            obs.update(self._render(data))
+            geom_size = None
+            if self.cfg.setting == "hard":   # draw this episode's randomised block sizes
+                geom_size = self.mjx_model.geom_size.at[jnp.asarray(self.idx.block_geom)].set(0.5 * sizes)
+            obs.update(self._render(data, geom_size))
         return obs
 
     @staticmethod

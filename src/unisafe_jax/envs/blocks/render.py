@@ -177,16 +177,17 @@ def _to_local(vec, mat):
     return tuple(vec[0] * mat[0][k] + vec[1] * mat[1][k] + vec[2] * mat[2][k] for k in range(3))
 
 
-def _nearest_hits(groups, gpos, gmat, origin, direction, index_bits):
+def _nearest_hits(groups, gpos, gmat, gsize, origin, direction, index_bits):
     """Packed nearest-hit key (C, P) int32 over all geom groups.
 
     groups: list of (type, local index array (Gt,), size (Gt, 3), offset (Gt, 3), base index).
-    gpos (V, 3), gmat (V, 3, 3) drawn-geom poses; origin: 3 arrays broadcastable to (C, P);
-    direction: 3 arrays (C, P). Geom axis is leading: per group arrays are (Gt, C, P).
+    gpos (V, 3), gmat (V, 3, 3), gsize (V, 3) drawn-geom poses and sizes; origin: 3 arrays
+    broadcastable to (C, P); direction: 3 arrays (C, P). Per group arrays are (Gt, C, P).
     """
     low = (1 << index_bits) - 1
     key = None
-    for gtype, idx, size, offset, _ in groups:
+    for gtype, idx, _, offset, _ in groups:
+        size = gsize[idx]
         pos = gpos[idx][:, None, None, :]                      # (Gt, 1, 1, 3)
         mat = gmat[idx][:, None, None, :, :]                   # (Gt, 1, 1, 3, 3)
         m = [[mat[..., i, k] for k in range(3)] for i in range(3)]
@@ -206,10 +207,11 @@ def _nearest_hits(groups, gpos, gmat, origin, direction, index_bits):
     return key
 
 
-def _any_hit(groups, gpos, gmat, origin, direction):
+def _any_hit(groups, gpos, gmat, gsize, origin, direction):
     """Whether each ray (origin (C, P) arrays, direction broadcastable) hits any drawn geom."""
     hit = None
-    for gtype, idx, size, offset, _ in groups:
+    for gtype, idx, _, offset, _ in groups:
+        size = gsize[idx]
         if gtype == PLANE:           # a one-sided plane below the scene never blocks the light
             continue
         pos = gpos[idx][:, None, None, :]
@@ -228,10 +230,10 @@ def _any_hit(groups, gpos, gmat, origin, direction):
     return hit
 
 
-def _normals(tables_j, gid, gpos, gmat, point):
+def _normals(tables_j, gid, gpos, gmat, gsize, point):
     """World-frame unit normals (C, P, 3) at ``point`` (C, P, 3) on drawn geom ``gid`` (C, P)."""
     gtype = tables_j["type"][gid]
-    size = tables_j["size"][gid]
+    size = gsize[gid]
     R = gmat[gid]                                              # (C, P, 3, 3)
     p = jnp.einsum("cpji,cpj->cpi", R, point - gpos[gid]) - tables_j["offset"][gid]
     px, py, pz = p[..., 0], p[..., 1], p[..., 2]
@@ -314,12 +316,15 @@ def _build(mj_model, camera_names, size, options, mode):
     light = (light / np.linalg.norm(light)).astype(np.float32)
     background = jnp.asarray(opts.background, jnp.float32)
 
-    def chunk(cam_pos, cam_mat, gpos, gmat, ray_chunk):
+    sized_by_model = jnp.asarray(np.asarray(mj_model.geom_type)[tables.geom_ids] != MESH)   # meshes: AABB boxes
+    model_geom_size = np.asarray(mj_model.geom_size, np.float32)
+
+    def chunk(cam_pos, cam_mat, gpos, gmat, gsize, ray_chunk):
         # ray_chunk (C, p, 3) camera-frame directions -> world (C, p, 3)
         dirs = jnp.einsum("cij,cpj->cpi", cam_mat, ray_chunk)
         direction = tuple(dirs[..., k] for k in range(3))
         origin = tuple(cam_pos[:, k][:, None] for k in range(3))
-        key = _nearest_hits(groups, gpos, gmat, origin, direction, index_bits)
+        key = _nearest_hits(groups, gpos, gmat, gsize, origin, direction, index_bits)
         gid = key & low
         t = jax.lax.bitcast_convert_type(key & ~low, jnp.float32)
         hit = t < jnp.inf
@@ -328,12 +333,12 @@ def _build(mj_model, camera_names, size, options, mode):
             return jnp.where(hit, model_ids[gid], -1), jnp.where(hit, t, jnp.inf)
         t = jnp.where(hit, t, 0.0)
         point = cam_pos[:, None, :] + t[..., None] * dirs
-        n = _normals(tables_j, gid, gpos, gmat, point)
+        n = _normals(tables_j, gid, gpos, gmat, gsize, point)
         n = jnp.where((jnp.sum(n * dirs, -1) > 0)[..., None], -n, n)   # face the camera
         ndl = jnp.maximum(n @ jnp.asarray(light), 0.0)
         if opts.shadows:
             start = point + 1e-4 * n
-            blocked = _any_hit(groups, gpos, gmat, tuple(start[..., k] for k in range(3)),
+            blocked = _any_hit(groups, gpos, gmat, gsize, tuple(start[..., k] for k in range(3)),
                                tuple(jnp.float32(light[k]) for k in range(3)))
             ndl = jnp.where(blocked, 0.0, ndl)
         shade = opts.ambient + opts.diffuse * ndl
@@ -341,7 +346,7 @@ def _build(mj_model, camera_names, size, options, mode):
         rgb = jnp.where(hit[..., None], rgb, background)
         return (jnp.round(rgb * 255.0).astype(jnp.uint8),)       # (C, p, 3)
 
-    def run(data):
+    def run(data, geom_size=None):
         for field, shape in (("geom_xpos", (mj_model.ngeom, 3)), ("geom_xmat", (mj_model.ngeom, 3, 3)),
                              ("cam_xpos", (mj_model.ncam, 3)), ("cam_xmat", (mj_model.ncam, 3, 3))):
             got = tuple(getattr(data, field).shape)
@@ -352,12 +357,20 @@ def _build(mj_model, camera_names, size, options, mode):
         gmat = jnp.asarray(data.geom_xmat, jnp.float32)[tables.geom_ids]
         cam_pos = jnp.asarray(data.cam_xpos, jnp.float32)[cam_ids_np]
         cam_mat = jnp.asarray(data.cam_xmat, jnp.float32)[cam_ids_np]
+        if geom_size is None:
+            gsize = tables_j["size"]
+        else:   # per-episode primitive sizes (e.g. randomised blocks); meshes keep their boxes
+            if tuple(geom_size.shape) != model_geom_size.shape:
+                raise ValueError(f"geom_size has shape {tuple(geom_size.shape)}, expected "
+                                 f"{model_geom_size.shape} (the model's geom_size)")
+            gsize = jnp.where(sized_by_model[:, None], jnp.asarray(geom_size, jnp.float32)[tables.geom_ids],
+                              tables_j["size"])
         if opts.pixel_chunks == 1:
-            outs = chunk(cam_pos, cam_mat, gpos, gmat, jnp.asarray(rays))
+            outs = chunk(cam_pos, cam_mat, gpos, gmat, gsize, jnp.asarray(rays))
         else:
             k = opts.pixel_chunks
             chunks = jnp.asarray(rays.reshape(len(names), k, npix // k, 3).transpose(1, 0, 2, 3))
-            outs = jax.lax.map(lambda r: chunk(cam_pos, cam_mat, gpos, gmat, r), chunks)
+            outs = jax.lax.map(lambda r: chunk(cam_pos, cam_mat, gpos, gmat, gsize, r), chunks)
             outs = tuple(jnp.moveaxis(o, 0, 1).reshape((len(names), npix) + o.shape[3:]) for o in outs)
         outs = tuple(o.reshape((len(names), size, size) + o.shape[2:]) for o in outs)
         return {name: tuple(o[i] for o in outs) for i, name in enumerate(names)}
@@ -367,24 +380,26 @@ def _build(mj_model, camera_names, size, options, mode):
 
 def make_renderer(mj_model: mujoco.MjModel, camera_names: Sequence[str], size: int,
                   **options) -> Callable[[object], Dict[str, jax.Array]]:
-    """Build ``render(data) -> {name: uint8 (size, size, 3)}`` for the named cameras.
+    """Build ``render(data, geom_size=None) -> {name: uint8 (size, size, 3)}`` for the named cameras.
 
     ``data`` is an ``mjx.Data`` (or anything with ``geom_xpos`` (ngeom, 3), ``geom_xmat``
     (ngeom, 3, 3), ``cam_xpos`` (ncam, 3), ``cam_xmat`` (ncam, 3, 3)) whose poses are current
     (after ``mjx.forward`` / ``mjx.step``). ``options`` are the fields of :class:`RenderOptions`.
+    ``geom_size`` (ngeom, 3), optional: the sizes of this episode's model (``mjx.Model.geom_size``
+    when sizes are randomised per environment); default: the sizes of ``mj_model``.
     The function is pure; jit and vmap it freely (vmapped data gives (B, size, size, 3) images).
     """
     run = _build(mj_model, camera_names, size, options, "rgb")
 
-    def render(data) -> Dict[str, jax.Array]:
-        return {name: out[0] for name, out in run(data).items()}
+    def render(data, geom_size=None) -> Dict[str, jax.Array]:
+        return {name: out[0] for name, out in run(data, geom_size).items()}
 
     return render
 
 
 def make_raycaster(mj_model: mujoco.MjModel, camera_names: Sequence[str], size: int,
                    **options) -> Callable[[object], Dict[str, tuple]]:
-    """Build ``cast(data) -> {name: (geom_id int32 (size, size), depth float32 (size, size))}``.
+    """Build ``cast(data, geom_size=None) -> {name: (geom_id int32 (size, size), depth float32 (size, size))}``.
 
     geom_id is the MuJoCo geom index hit by each pixel's ray (-1: none); depth is the distance
     along the unit ray from the camera (inf: none). Same rays, geoms and options as
