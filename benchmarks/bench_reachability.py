@@ -141,9 +141,33 @@ def bench_filter(wcfg, wparams, ecfg, eparams, batch, reps, dtype: str = "float3
         state = init_filter_state(initial_state(wcfg, (b,)), 3)
         a = jnp.zeros((b,), jnp.int32)
         ts, _ = _time(step, params, state, obs, a, reps=r)
-        res[f"batch_{b}"] = {"batch": b, "median_ms": 1e3 * float(np.median(ts)), "p90_ms": 1e3 * float(np.percentile(ts, 90)),
-                             "decisions_per_second": b / float(np.median(ts)), "reps": r}
+        row = {"batch": b, "median_ms": 1e3 * float(np.median(ts)), "p90_ms": 1e3 * float(np.percentile(ts, 90)),
+               "decisions_per_second": b / float(np.median(ts)), "reps": r,
+               "flops_per_decision": _flops(step, params, state, obs, a) / b}
+        # where the time goes: each component alone, jitted the same way
+        z = fns.feat(state.latent)
+        parts = {"observe": (jax.jit(lambda p, s, o: fns.feat(fns.observe(p, s.latent, s.prev_action, o, s.is_first))),
+                             (params, state, obs)),
+                 "uncertainty_2_actions": (jax.jit(lambda p, z: fns.uncertainty(p, jnp.concatenate([z, z]),
+                                                                                 jnp.zeros((2 * b, 3)))), (params, z)),
+                 "q_and_safe_action": (jax.jit(lambda p, z: (fns.q(p, z, jnp.zeros((b,), jnp.int32)),
+                                                             fns.safe_action(p, z))), (params, z))}
+        for name, (fn, args) in parts.items():
+            t_part, _ = _time(fn, *args, reps=r)
+            row[f"{name}_median_ms"] = 1e3 * float(np.median(t_part))
+            row[f"{name}_flops"] = _flops(fn, *args) / b
+        res[f"batch_{b}"] = row
     return res
+
+
+def _flops(fn, *args) -> float:
+    """XLA's cost-analysis FLOP count of one call (nan where the backend gives none)."""
+    try:
+        cost = fn.lower(*args).compile().cost_analysis()
+        cost = cost[0] if isinstance(cost, (list, tuple)) else cost
+        return float(cost.get("flops", float("nan")))
+    except Exception:   # noqa: BLE001 - cost analysis is optional and backend-dependent
+        return float("nan")
 
 
 def main(argv=None) -> dict:

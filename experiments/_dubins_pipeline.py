@@ -74,6 +74,27 @@ SIZES = {
 }
 
 
+def add_budget_args(parser) -> None:
+    """Optional overrides of a preset's training lengths (recorded in results.json as ``sizes``)."""
+    g = parser.add_argument_group("training budget (overrides the preset; default: the preset's)")
+    g.add_argument("--wm-steps", type=int, default=None, help="world-model training steps")
+    g.add_argument("--uq-steps", type=int, default=None, help="ensemble / flow training steps")
+    g.add_argument("--reach-updates", type=int, default=None, help="DDQN updates")
+
+
+def sizes_from_args(args) -> Sizes:
+    """The preset's :class:`Sizes` with the budget overrides of :func:`add_budget_args` applied."""
+    from unisafe_jax.cli import select_preset
+
+    sizes = select_preset(SIZES, args.preset)
+    over = {f: getattr(args, a) for f, a in (("wm_steps", "wm_steps"), ("uq_steps", "uq_steps"),
+                                             ("reach_updates", "reach_updates")) if getattr(args, a, None) is not None}
+    for k, v in over.items():
+        if v < 1:
+            raise ValueError(f"--{k.replace('_', '-')} must be >= 1, got {v}")
+    return dataclasses.replace(sizes, **over) if over else sizes
+
+
 def log(msg: str) -> None:
     print(msg, flush=True)
 

@@ -16,7 +16,7 @@ from pathlib import Path
 
 from experiments import _dubins_pipeline as P
 from experiments import _paper_numbers
-from unisafe_jax.cli import base_parser, select_preset
+from unisafe_jax.cli import base_parser
 from unisafe_jax.io import device_info, read_json
 
 PAPER_SIZES = (0, 10, 50, 100, 500, 1000)
@@ -47,8 +47,9 @@ def main(argv=None) -> dict:
     p.add_argument("--seeds", type=int, default=1)
     p.add_argument("--random", default=None, help="comma-separated numbers of random trajectories")
     p.add_argument("--progress", action="store_true")
+    P.add_budget_args(p)
     args = p.parse_args(argv)
-    sizes = select_preset(P.SIZES, args.preset)
+    sizes = P.sizes_from_args(args)
     counts = SIZES_BY_PRESET[args.preset] if args.random is None else tuple(int(x) for x in args.random.split(","))
     if any(c < 0 for c in counts):
         p.error("--random counts must be >= 0")

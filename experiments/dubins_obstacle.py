@@ -24,7 +24,7 @@ import numpy as np
 from experiments import _dubins_pipeline as P
 from experiments import _paper_numbers
 from experiments._plots_results import calibration_histogram, uncertainty_heatmaps, value_slices
-from unisafe_jax.cli import base_parser, select_preset
+from unisafe_jax.cli import base_parser
 from unisafe_jax.io import device_info, read_json
 
 VARIANTS = ("latentsafe", "unisafe")
@@ -52,8 +52,9 @@ def main(argv=None) -> dict:
     p = base_parser(__doc__.splitlines()[0])
     p.add_argument("--seeds", type=int, default=1, help="number of seeds (seed, seed+1, ...)")
     p.add_argument("--progress", action="store_true", help="progress bars inside every stage")
+    P.add_budget_args(p)
     args = p.parse_args(argv)
-    sizes = select_preset(P.SIZES, args.preset)
+    sizes = P.sizes_from_args(args)
     run = P.start(p, args, sizes, "obstacle")
     out, seeds, pipe, gt_rec, gt, t_start = run.out, run.seeds, run.pipe, run.gt_rec, run.gt, run.t_start
 

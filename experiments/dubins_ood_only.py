@@ -29,7 +29,7 @@ import numpy as np
 from experiments import _dubins_pipeline as P
 from experiments import _paper_numbers
 from experiments._plots_results import calibration_histogram, uncertainty_heatmaps, value_slices
-from unisafe_jax.cli import base_parser, select_preset
+from unisafe_jax.cli import base_parser
 from unisafe_jax.io import device_info, read_json
 
 # name -> (uncertainty method, extra train_uncertainty args, epsilon offset)
@@ -75,8 +75,9 @@ def main(argv=None) -> dict:
     p.add_argument("--seeds", type=int, default=1)
     p.add_argument("--methods", default=",".join(METHODS), help=f"comma-separated subset of {list(METHODS)}")
     p.add_argument("--progress", action="store_true")
+    P.add_budget_args(p)
     args = p.parse_args(argv)
-    sizes = select_preset(P.SIZES, args.preset)
+    sizes = P.sizes_from_args(args)
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
     unknown = [m for m in methods if m not in METHODS]
     if unknown or not methods:
