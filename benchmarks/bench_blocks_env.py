@@ -88,6 +88,10 @@ def main(argv=None):
     p = base_parser(__doc__.splitlines()[1])
     p.add_argument("--ppo", action="store_true", help="also time a short PPO training run")
     p.add_argument("--no-cams", action="store_true", help="skip the camera variant")
+    p.add_argument("--batches", type=int, nargs="+", default=None, help="numbers of envs (default: preset's)")
+    p.add_argument("--only", nargs="+", default=None, choices=["bare", "env", "env_cams"],
+                   help="time only these variants (default: all)")
+    p.add_argument("--skip-env", action="store_true", help="skip the env throughput rows (e.g. --ppo alone)")
     args = p.parse_args(argv)
     pr = select_preset(PRESETS, args.preset)
     out = ensure_out_dir(args.out)
@@ -101,19 +105,20 @@ def main(argv=None):
     result = dict(preset=args.preset, device=device_info(), image_size=pr.image_size, rows=rows,
                   solver=dict(iterations=env.cfg.scene.iterations, ls_iterations=env.cfg.scene.ls_iterations,
                               timestep=env.cfg.timestep))
-    for n in pr.batches:
+    for n in () if args.skip_env else (args.batches or pr.batches):
         row = dict(num_envs=n, steps=pr.steps, substeps=env.cfg.substeps)
         for name, fn, e in (("bare", bench_bare, env), ("env", bench_env, env),
                             ("env_cams", bench_env, env_cams)):
-            if e is None:
+            if e is None or (args.only and name not in args.only):
                 continue
             sec, comp = fn(e, n, pr.steps, pr.repeats, key)
             row[f"{name}_steps_per_s"] = n * pr.steps / sec
             row[f"{name}_compile_s"] = comp
             print(f"[bench_blocks_env] n={n} {name}: {n * pr.steps / sec:,.0f} steps/s "
                   f"(compile {comp:.1f}s)", flush=True)
-        row["env_over_bare"] = row["env_steps_per_s"] / row["bare_steps_per_s"]
-        if "env_cams_steps_per_s" in row:
+        if "env_steps_per_s" in row and "bare_steps_per_s" in row:
+            row["env_over_bare"] = row["env_steps_per_s"] / row["bare_steps_per_s"]
+        if "env_cams_steps_per_s" in row and "bare_steps_per_s" in row:
             row["cams_over_bare"] = row["env_cams_steps_per_s"] / row["bare_steps_per_s"]
         rows.append(row)
         write_json(out / "bench_blocks_env.json", result)   # partial results survive a time-out

@@ -117,11 +117,16 @@ def bench_ddqn_latent(env, n_updates) -> dict:
 
 def bench_filter(wcfg, wparams, ecfg, eparams, batch, reps, dtype: str = "float32") -> dict:
     """Filter decision latency / throughput; ``dtype='bfloat16'`` runs the world model's convs and
-    dense layers and the ensemble's matmuls with bf16 operands (f32 accumulation, f32 JRD)."""
+    dense layers and the ensemble's matmuls with bf16 operands (f32 accumulation, f32 JRD);
+    ``'bfloat16_pad64'`` also uses the ensemble's padded inference form (``fast_inference``)."""
     import dataclasses
     from unisafe_jax.filter import FilterConfig, decide, init_filter_state, world_model_fns
     from unisafe_jax.reachability import ddqn
 
+    if dtype == "bfloat16_pad64":
+        from unisafe_jax.uncertainty import fast_inference
+        eparams, ecfg = fast_inference(eparams, ecfg, 64)
+        dtype = "bfloat16"
     wcfg = dataclasses.replace(wcfg, compute_dtype=dtype)
     ecfg = dataclasses.replace(ecfg, compute_dtype=dtype)
     from unisafe_jax.reachability.imagination import uncertainty_apply
@@ -173,7 +178,7 @@ def _flops(fn, *args) -> float:
 def main(argv=None) -> dict:
     p = base_parser(__doc__.splitlines()[0])
     p.add_argument("--skip", nargs="*", default=[], choices=["ddqn", "imagination", "latent_ddqn", "filter"])
-    p.add_argument("--filter-dtypes", nargs="+", default=["float32"], choices=["float32", "bfloat16"])
+    p.add_argument("--filter-dtypes", nargs="+", default=["float32"], choices=["float32", "bfloat16", "bfloat16_pad64"])
     args = p.parse_args(argv)
     out = ensure_out_dir(args.out)
     sz = select_preset(SIZES, args.preset)

@@ -165,3 +165,26 @@ def test_inference_params_bf16_same_outputs():
     assert q.members["Dense_0"]["kernel"].dtype == jnp.bfloat16
     x = jax.random.normal(jax.random.PRNGKey(1), (4, 5))
     np.testing.assert_array_equal(ensemble_apply(q, cfg, x)[0], ensemble_apply(p, cfg, x)[0])
+
+
+def test_fast_inference_matches_float32_on_trained(trained):
+    """Padded-bf16 inference form: shapes padded, kernels bf16, and on the trained ensemble the
+    log-JRD ranks inputs like float32 (Spearman > 0.99) within bf16 rounding of the mean/var."""
+    from scipy.stats import spearmanr
+
+    from unisafe_jax.uncertainty import fast_inference
+    from unisafe_jax.uncertainty.ensemble import ensemble_apply_logvar
+    from unisafe_jax.uncertainty.jrd import log_jrd_from_logvar
+
+    params, _ = trained
+    fp, fcfg = fast_inference(params, CFG, multiple=64)
+    assert fcfg.compute_dtype == "bfloat16" and fcfg.pad_multiple == 64
+    assert fp.members["Dense_0"]["kernel"].shape == (CFG.num_members, 64, 64)
+    assert fp.members["Dense_0"]["kernel"].dtype == jnp.bfloat16
+    x = np.concatenate([_toy(np.random.default_rng(3), 400)[0], 3 * _toy(np.random.default_rng(4), 100)[0]])
+    ref = np.asarray(log_jrd_from_logvar(*ensemble_apply_logvar(params, CFG, x)))
+    got = np.asarray(log_jrd_from_logvar(*ensemble_apply_logvar(fp, fcfg, x)))
+    assert spearmanr(got, ref).statistic > 0.99
+    assert np.median(np.abs(got - ref)) < 0.1
+    with pytest.raises(ValueError, match="dtype must be one of"):
+        fast_inference(params, CFG, dtype="float16")

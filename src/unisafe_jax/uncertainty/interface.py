@@ -118,9 +118,11 @@ def uncertainty_pure(method: str, config: Any) -> Callable:
     return lambda params, z, a: _raw_fn(method, params, config)(z, a.astype(z.dtype))
 
 
-def load_uncertainty_params(out_dir, world_model_dir=None) -> dict[str, Any]:
+def load_uncertainty_params(out_dir, world_model_dir=None, fast: bool = False) -> dict[str, Any]:
     """Parameters of a ``train_uncertainty`` run: ``{"method", "params", "config", "epsilon_hat",
-    "report"}`` (``ensemble_rssm``: the world model's params and config)."""
+    "report"}`` (``ensemble_rssm``: the world model's params and config). ``fast``: ensembles in
+    their padded-bf16 inference form (:func:`~unisafe_jax.uncertainty.ensemble.fast_inference`);
+    epsilon_hat stays the float32 calibration's (check the flips it causes on your data)."""
     from pathlib import Path
 
     from unisafe_jax.io import read_json
@@ -132,6 +134,9 @@ def load_uncertainty_params(out_dir, world_model_dir=None) -> dict[str, Any]:
     method = info["method"]
     if method in _ENSEMBLE_METHODS:
         params, config = load_ensemble(out_dir / "params")
+        if fast:
+            from unisafe_jax.uncertainty.ensemble import fast_inference
+            params, config = fast_inference(params, config)
     elif method in ("density_z", "density_za"):
         params, config = load_flow(out_dir / "params")
     else:
