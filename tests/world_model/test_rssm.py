@@ -240,3 +240,18 @@ def test_bfloat16_compute_keeps_loss_and_gradients(multi):
     for name in g32:
         a, b = flat(g32[name]), flat(g16[name])
         assert b.dtype == np.float32 and np.linalg.norm(a - b) < 0.05 * np.linalg.norm(a), name
+
+
+def test_scan_unroll_gives_the_same_posterior(multi):
+    """Unrolling the observe scan (including a length that does not divide T) is the same function."""
+    traj, cfg, params = multi
+    key = jax.random.PRNGKey(2)
+    args = (_obs(traj), jnp.asarray(traj.action), jnp.asarray(traj.is_first), key)
+    ref, ref_prior = J.observe(params, cfg, *args, sample=True)
+    for u in (3, 64):
+        post, prior = J.observe(params, dataclasses.replace(cfg, scan_unroll=u), *args, sample=True)
+        np.testing.assert_allclose(post.deter, ref.deter, rtol=1e-5, atol=1e-5)
+        np.testing.assert_allclose(post.stoch, ref.stoch, rtol=1e-5, atol=1e-5)
+        np.testing.assert_allclose(prior.mean, ref_prior.mean, rtol=1e-5, atol=1e-5)
+    with pytest.raises(ValueError, match="scan_unroll"):
+        dataclasses.replace(cfg, scan_unroll=0)

@@ -53,6 +53,8 @@ class WorldModelConfig:
     failure_grad_to_model: bool = True    # failure loss shapes the representation (Dreamer heads)
     ensemble_heads: int = 0           # EnsembleRSSM baseline: K prior heads sharing the GRU
     compute_dtype: str = "float32"    # "bfloat16": encoder/decoder convs and dense in bf16
+    scan_unroll: int = 1              # time steps per iteration of the observe scan (lax.scan unroll):
+                                      # fewer, larger GPU kernels per sequence; same results
 
     def __post_init__(self):
         if self.action_dim < 1:
@@ -63,6 +65,8 @@ class WorldModelConfig:
             raise ValueError(f"failure_weighting must be 'balanced' or 'none', got {self.failure_weighting!r}")
         if self.compute_dtype not in ("float32", "bfloat16"):
             raise ValueError(f"compute_dtype must be 'float32' or 'bfloat16', got {self.compute_dtype!r}")
+        if self.scan_unroll < 1:
+            raise ValueError(f"scan_unroll must be >= 1, got {self.scan_unroll}")
         if self.discrete < 0 or self.stoch < 1 or self.deter < 1 or self.ensemble_heads < 0:
             raise ValueError("stoch, deter must be >= 1 and discrete, ensemble_heads >= 0")
         sizes = set()

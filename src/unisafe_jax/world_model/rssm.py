@@ -183,7 +183,8 @@ def observe_embed(params, config: WorldModelConfig, embed, action, is_first, key
         return post, (post, prior)
 
     _, (post, prior) = jax.lax.scan(step, state, (tm(prev_action.astype(jnp.float32)), tm(embed),
-                                                  tm(jnp.asarray(is_first, bool)), keys))
+                                                  tm(jnp.asarray(is_first, bool)), keys),
+                                    unroll=max(1, min(int(config.scan_unroll), t)))
     bm = lambda s: jax.tree_util.tree_map(tm, s)
     return bm(post), bm(prior)
 
