@@ -65,6 +65,8 @@ class BlocksConfig:
     max_steps: int = 300
     obs_mode: str = "vector"
     image_size: Optional[int] = None
+    render_geom_loop: str = "reduce"       # RenderOptions.geom_loop of the cameras ("reduce" | "unroll")
+    render_pixel_chunks: int = 1           # RenderOptions.pixel_chunks (sequential pixel chunks)
     post_failure_steps: int = 10
     success_hold_steps: int = 5
     start_pos: tuple = (0.42, 0.0, 0.20)   # grip-site start above the robot-side end of c2
@@ -126,7 +128,9 @@ class BlockPluckEnv(Env):
         self._render = None
         if config.image_size is not None:
             from unisafe_jax.envs.blocks.render import make_renderer
-            self._render = make_renderer(self.mj_model, scene.CAMERAS, config.image_size)
+            self._render = make_renderer(self.mj_model, scene.CAMERAS, config.image_size,
+                                         geom_loop=config.render_geom_loop,
+                                         pixel_chunks=config.render_pixel_chunks)
         self._obs_size = int(self._vector_obs(mjx.make_data(self.mj_model),
                                               jnp.asarray(self.nominal_sizes)).shape[0])
 
