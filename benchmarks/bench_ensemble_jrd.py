@@ -3,7 +3,8 @@
     python -m benchmarks.bench_ensemble_jrd --preset paper --out results/bench_ensemble_jrd
 
 One query = all K members applied to one input x (d_in) plus the closed-form log JRD of their
-K Gaussians (d_out). Modes: ``f32`` (float32, precision HIGHEST), ``tf32`` (float32 operands,
+K Gaussians (d_out), as log |JRD| (``negative="abs"``, the pipeline's score; the floored form is
+uninformative on trained ensembles, whose JRD is mostly negative). Modes: ``f32`` (float32, precision HIGHEST), ``tf32`` (float32 operands,
 TF32 matmuls on GPUs that have them; same as f32 on CPU) and ``bf16`` (bf16 operands, float32
 accumulation, LayerNorm and JRD). Writes ``bench_ensemble_jrd.json``.
 """
@@ -40,7 +41,7 @@ class Query:
     """``q(params, x) -> log JRD (B,)`` for one mode; ``*_pad64`` zero-pads d_in and the hidden
     widths to multiples of 64 first (exactly the same function, see ``pad_ensemble``)."""
 
-    def __init__(self, config: EnsembleConfig, mode: str):
+    def __init__(self, config: EnsembleConfig, mode: str, negative: str = "abs"):
         base = mode.split("_")[0]
         self.pad = mode.endswith("_pad64")
         self.config = dataclasses.replace(config, compute_dtype="bfloat16" if base == "bf16" else "float32")
@@ -50,7 +51,7 @@ class Query:
         def query(params, x):
             with jax.default_matmul_precision(precision):
                 mean, logvar = ensemble_apply_logvar(params, cfg, x)
-                return log_jrd_from_logvar(mean, logvar)
+                return log_jrd_from_logvar(mean, logvar, negative=negative)
         self.jitted = jax.jit(query)
         self._cache = {}
 
@@ -66,8 +67,11 @@ class Query:
         return self.jitted(self.prepare(params), x)
 
 
+NEGATIVE = "abs"   # log |JRD|, the score UNISafe uses (experiments._dubins_pipeline.JRD_METHOD)
+
+
 def make_query(config: EnsembleConfig, mode: str) -> Query:
-    return Query(config, mode)
+    return Query(config, mode, NEGATIVE)
 
 
 def perturbed_members(config: EnsembleConfig, key, spread: float):
