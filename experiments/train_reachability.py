@@ -102,6 +102,9 @@ def main(argv=None) -> dict:
                    help="Dubins: start pool = N random states in the box rendered with one step of history "
                         "and encoded (the authors' recipe) instead of the dataset posteriors")
     p.add_argument("--failure", default="obstacle", help="Dubins failure drawn by --render-starts")
+    p.add_argument("--fast-uncertainty", action="store_true",
+                   help="ensemble in its padded-bf16 inference form (faster imagination on GPUs; "
+                        "epsilon_hat stays the float32 calibration's)")
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
     out = ensure_out_dir(args.out)
@@ -148,7 +151,8 @@ def main(argv=None) -> dict:
         if args.uncertainty is None:
             raise ValueError(f"variant {variant.name} needs --uncertainty DIR")
         from unisafe_jax.uncertainty import load_uncertainty_params
-        run = load_uncertainty_params(args.uncertainty, world_model_dir=args.world_model)
+        run = load_uncertainty_params(args.uncertainty, world_model_dir=args.world_model,
+                                      fast=args.fast_uncertainty)
         if args.method not in (None, run["method"]):
             raise ValueError(f"--method {args.method} but {args.uncertainty} holds a {run['method']!r} run")
         args.method = run["method"]
@@ -201,7 +205,7 @@ def main(argv=None) -> dict:
     run_updates = updates - resumed_from          # updates done by THIS invocation (after a resume)
     per_update_transitions = config.num_envs / getattr(config, "updates_per_step", 1)
     result = {
-        "variant": variant.name, "variant_note": variant.note, "solver": solver, "preset": args.preset,
+        "variant": variant.name, "variant_note": variant.note, "fast_uncertainty": bool(args.fast_uncertainty), "solver": solver, "preset": args.preset,
         "updates": updates, "seconds": seconds, "resumed_from": resumed_from,
         "updates_per_second": run_updates / max(seconds, 1e-9) if run_updates else None,
         "imagined_transitions_per_second": 0.0 if dataset is not None else

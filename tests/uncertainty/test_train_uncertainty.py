@@ -51,3 +51,13 @@ def test_pipeline(latents, tmp_path, method):
         u_all = loaded["fn_all_actions"](z, np.eye(3, dtype=np.float32))
         np.testing.assert_allclose(loaded["fn"](z, np.eye(3, dtype=np.float32)), np.diag(np.asarray(u_all)),
                                    rtol=1e-5)
+        # the padded-bf16 inference form of the saved ensemble scores like float32
+        from unisafe_jax.uncertainty import load_uncertainty_params, uncertainty_pure
+        slow, fast = load_uncertainty_params(out), load_uncertainty_params(out, fast=True)
+        assert fast["config"].compute_dtype == "bfloat16" and fast["config"].pad_multiple == 64
+        assert fast["epsilon_hat"] == slow["epsilon_hat"]
+        zz = np.random.default_rng(1).normal(size=(64, 6)).astype(np.float32)
+        aa = np.eye(3, dtype=np.float32)[np.arange(64) % 3]
+        u32 = np.asarray(uncertainty_pure(method, slow["config"])(slow["params"], zz, aa))
+        u16 = np.asarray(uncertainty_pure(method, fast["config"])(fast["params"], zz, aa))
+        assert np.median(np.abs(u16 - u32)) < 0.1
