@@ -24,6 +24,7 @@ PPO_PRESETS = {"smoke": dict(num_timesteps=2_000, num_envs=8, batch_size=8, num_
                "quick": dict(num_timesteps=200_000, num_envs=64, batch_size=64, num_minibatches=4,
                              num_evals=2),
                "paper": dict(num_timesteps=50_000_000, num_envs=2048, num_evals=10)}
+EVAL_EPISODES = {"smoke": 4, "quick": 64, "paper": 512}
 BC_PRESETS = {"smoke": dict(num_steps=50, batch_size=64), "quick": dict(num_steps=3000),
               "paper": dict(num_steps=50_000)}
 
@@ -33,6 +34,9 @@ def main(argv=None):
     p.add_argument("--policy", choices=("ppo", "bc"), required=True)
     p.add_argument("--setting", choices=("normal", "hard"), default="normal")
     p.add_argument("--data", type=Path, default=None, help="BC: a Trajectories directory (e.g. DATASET/train)")
+    p.add_argument("--eval-episodes", type=int, default=None,
+                   help="episodes of the trained policy (and of the scripted one, same seeds) to report "
+                        "success / failure / incompletion rates (default: preset's; 0: skip)")
     args = p.parse_args(argv)
     out = ensure_out_dir(args.out)
     summary = dict(policy=args.policy, preset=args.preset, device=device_info())
@@ -54,8 +58,30 @@ def main(argv=None):
         summary.update(config=cfg, loss_first=float(losses[:10].mean()), loss_last=float(losses[-10:].mean()),
                        loss_curve=np.asarray(losses[:: max(1, len(losses) // 100)]))
     summary["wall_s"] = time.perf_counter() - t0
+    n_eval = EVAL_EPISODES[args.preset] if args.eval_episodes is None else args.eval_episodes
+    if n_eval > 0:
+        summary["eval"] = evaluate(args.policy, out / "policy", args.setting, n_eval, args.seed)
+        print(f"[blocks_train_policy] {n_eval} episodes: {args.policy} {summary['eval'][args.policy]}, "
+              f"scripted {summary['eval']['scripted']}", flush=True)
     write_json(out / "train_policy.json", summary)
     return summary
+
+
+def evaluate(policy: str, checkpoint: Path, setting: str, episodes: int, seed: int, batch: int = 256) -> dict:
+    """Outcome rates of the trained policy and of the scripted one on the same reset keys
+    (camera-free env: rates do not depend on rendering)."""
+    from experiments.blocks_dataset import make_policy, rates
+    from unisafe_jax.envs.blocks.env import BlockPluckEnv, BlocksConfig
+    from unisafe_jax.envs.blocks.rollout import make_rollout
+
+    env = BlockPluckEnv(BlocksConfig(setting=setting, obs_mode="dict"))
+    keys = jax.random.split(jax.random.PRNGKey(10_000 + seed), episodes)
+    res = {}
+    for name, ckpt in ((policy, checkpoint), ("scripted", None)):
+        roll = make_rollout(env, make_policy(name, ckpt, env), obs_keys=("proprio",))
+        outcome = np.concatenate([np.asarray(roll(keys[i:i + batch])["outcome"]) for i in range(0, episodes, batch)])
+        res[name] = rates(outcome)
+    return res
 
 
 if __name__ == "__main__":
