@@ -58,8 +58,12 @@ def _flops(fn, *args) -> float:
 def main(argv=None):
     p = base_parser(__doc__.splitlines()[0], default_preset="smoke")
     p.add_argument("--dtype", default="float32", choices=("float32", "bfloat16"))
+    p.add_argument("--unrolls", type=int, nargs="+", default=None, help="scan unrolls to time (default: preset's)")
+    p.add_argument("--skip-train", action="store_true", help="time the parts only, not whole train steps")
     args = p.parse_args(argv)
-    pre = select_preset(PRESETS, args.preset)
+    pre = dict(select_preset(PRESETS, args.preset))
+    if args.unrolls:
+        pre["unrolls"] = tuple(args.unrolls)
     out = ensure_out_dir(args.out)
     b, t, size = pre["batch"], pre["length"], pre["image"]
     config = world_model_preset(pre["arch"], (("image", (size, size, 3), "uint8"),), ACTIONS,
@@ -86,6 +90,16 @@ def main(argv=None):
         r = M.decode(pr, config, f)["image"]
         return jnp.sum((r - o.astype(jnp.float32) / 255.0) ** 2)
     record("decoder_loss_fwd_bwd", jax.jit(jax.grad(dec_loss)), params, feat, imgs)
+    # the same decoder through Flax's nn.ConvTranspose (lhs-dilated convs) instead of the sub-pixel form
+    from unisafe_jax.world_model.networks import ConvDecoder
+    flax_dec = ConvDecoder(config.cnn_depth, size, 3, config.cnn_kernel, config.cnn_min_res, M._dtype(config),
+                           subpixel=False)
+    dparams = flax_dec.init(key, feat[:1, 0])["params"]
+
+    def flax_dec_loss(pr, f, o):
+        r = flax_dec.apply({"params": pr}, f) + 0.5
+        return jnp.sum((r - o.astype(jnp.float32) / 255.0) ** 2)
+    record("decoder_loss_fwd_bwd_flax_convtranspose", jax.jit(jax.grad(flax_dec_loss)), dparams, feat, imgs)
     embed = jax.jit(lambda pr, o: M.encode(pr, config, {"image": o}))(params, imgs)
     for u in pre["unrolls"]:
         cfg_u = dataclasses.replace(config, scan_unroll=u)
@@ -97,7 +111,7 @@ def main(argv=None):
     traj = random_dataset(max(2 * b, 32), max(t + 8, 64), size, args.seed)
     starts = sampler.valid_starts(traj.length)
     weights = jnp.asarray(M.failure_class_weights(config, traj.label))
-    for u in pre["unrolls"]:
+    for u in () if args.skip_train else pre["unrolls"]:
         cfg_u = dataclasses.replace(config, scan_unroll=u)
         tcfg = train_preset("paper", batch_size=b, seq_len=t, scan_chunk="scan")
         data = sampler.device_dataset(cfg_u, traj)

@@ -78,6 +78,44 @@ class ConvEncoder(nn.Module):
         return x.reshape(lead + (-1,))
 
 
+def conv_transpose_2x(x, kernel):
+    """``nn.ConvTranspose(k=4, stride 2, padding "SAME")`` of x (N, H, W, Cin) with kernel
+    (4, 4, Cin, Cout), computed as one stride-1 2x2 convolution with 4 x Cout outputs followed by
+    a pixel shuffle (the sub-pixel identity). Output pixel (2m + a, 2n + b) sees inputs rows
+    {m - 1 + a, m + a} with taps kernel[a::2] (same for columns), so phase (a, b) is the 2x2 conv
+    with kernel[a::2, b::2] read at offset (a, b). Same numbers as the transposed conv; on an H100
+    XLA's lhs-dilated transposed-conv path made the paper decoder's fwd+bwd 10x slower than the
+    encoder's (64 vs 6.4 ms)."""
+    n, h, w, cin = x.shape
+    cout = kernel.shape[-1]
+    phases = jnp.stack([kernel[a::2, b::2] for a in range(2) for b in range(2)], axis=-2)  # (2,2,Cin,4,Cout)
+    y = jax.lax.conv_general_dilated(jnp.pad(x, ((0, 0), (1, 1), (1, 1), (0, 0))),
+                                     phases.reshape(2, 2, cin, 4 * cout), (1, 1), "VALID",
+                                     dimension_numbers=("NHWC", "HWIO", "NHWC"))
+    y = y.reshape(n, h + 1, w + 1, 2, 2, cout)
+    rows = [jnp.stack([y[:, a:a + h, b:b + w, a, b] for b in range(2)], axis=3) for a in range(2)]
+    out = jnp.stack(rows, axis=2)                                   # (N, H, 2, W, 2, Cout)
+    return out.reshape(n, 2 * h, 2 * w, cout)
+
+
+class ConvTranspose2x(nn.Module):
+    """Drop-in for ``nn.ConvTranspose(features, (4, 4), strides=(2, 2), padding="SAME")``: same
+    parameters (``kernel`` (4, 4, Cin, Cout), ``bias``), same outputs, computed by
+    :func:`conv_transpose_2x`."""
+
+    features: int
+    use_bias: bool = True
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, x):
+        kernel = self.param("kernel", nn.initializers.lecun_normal(), (4, 4, x.shape[-1], self.features))
+        y = conv_transpose_2x(x.astype(self.dtype), kernel.astype(self.dtype))
+        if self.use_bias:
+            y = y + self.param("bias", nn.initializers.zeros, (self.features,)).astype(self.dtype)
+        return y
+
+
 class ConvDecoder(nn.Module):
     """(..., F) -> (..., size, size, channels) mean image in [-0.5, 0.5] space (mirror of encoder)."""
 
@@ -87,6 +125,7 @@ class ConvDecoder(nn.Module):
     kernel: int = 4
     min_res: int = 4
     dtype: Any = jnp.float32
+    subpixel: bool = True             # kernel 4: ConvTranspose2x (same function, faster on GPUs)
 
     @nn.compact
     def __call__(self, feat):
@@ -103,8 +142,12 @@ class ConvDecoder(nn.Module):
             ch //= 2
             out = self.channels if last else ch
             # the output layer stays float32: its bias / kernel gradients sum over every pixel
-            x = nn.ConvTranspose(out, (self.kernel, self.kernel), strides=(2, 2), padding="SAME",
-                                 use_bias=last, dtype=jnp.float32 if last else self.dtype)(x)
+            dt = jnp.float32 if last else self.dtype
+            if self.kernel == 4 and self.subpixel:   # same parameters and outputs, faster on GPUs
+                x = ConvTranspose2x(out, use_bias=last, dtype=dt, name=f"ConvTranspose_{i}")(x)
+            else:
+                x = nn.ConvTranspose(out, (self.kernel, self.kernel), strides=(2, 2), padding="SAME",
+                                     use_bias=last, dtype=dt, name=f"ConvTranspose_{i}")(x)
             if not last:
                 x = nn.LayerNorm(epsilon=1e-3, dtype=jnp.float32)(x)
                 x = nn.silu(x)
