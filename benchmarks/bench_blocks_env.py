@@ -118,6 +118,7 @@ def main(argv=None):
             sec, comp = fn(e, n, pr.steps, pr.repeats, key)
             row[f"{name}_steps_per_s"] = n * pr.steps / sec
             row[f"{name}_compile_s"] = comp
+            write_json(out / "bench_blocks_env.json", dict(result, rows=rows + [row]))   # survive a time-out
             print(f"[bench_blocks_env] n={n} {name}: {n * pr.steps / sec:,.0f} steps/s "
                   f"(compile {comp:.1f}s)", flush=True)
         if "env_steps_per_s" in row and "bare_steps_per_s" in row:
