@@ -77,3 +77,18 @@ def test_unknown_method_is_rejected(tmp_path):
 
     with pytest.raises(SystemExit):
         dubins_ood_only.main(["--preset", "smoke", "--out", str(tmp_path), "--methods", "nope"])
+
+
+def test_budget_overrides():
+    from unisafe_jax.cli import base_parser
+
+    p = base_parser("t")
+    P.add_budget_args(p)
+    o = ["--out", "unused"]
+    base = P.sizes_from_args(p.parse_args(["--preset", "quick"] + o))
+    assert base == P.SIZES["quick"]
+    s = P.sizes_from_args(p.parse_args(["--preset", "paper", "--wm-steps", "7", "--reach-updates", "9"] + o))
+    assert (s.wm_steps, s.uq_steps, s.reach_updates) == (7, None, 9)
+    assert s.num_expert == P.SIZES["paper"].num_expert
+    with pytest.raises(ValueError, match="--wm-steps must be >= 1"):
+        P.sizes_from_args(p.parse_args(["--preset", "quick", "--wm-steps", "0"] + o))
