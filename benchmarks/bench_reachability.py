@@ -23,6 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from benchmarks._xla import xla_flops
 from unisafe_jax.cli import base_parser, ensure_out_dir, select_preset
 from unisafe_jax.io import device_info, write_json
 
@@ -148,7 +149,7 @@ def bench_filter(wcfg, wparams, ecfg, eparams, batch, reps, dtype: str = "float3
         ts, _ = _time(step, params, state, obs, a, reps=r)
         row = {"batch": b, "median_ms": 1e3 * float(np.median(ts)), "p90_ms": 1e3 * float(np.percentile(ts, 90)),
                "decisions_per_second": b / float(np.median(ts)), "reps": r,
-               "flops_per_decision": _flops(step, params, state, obs, a) / b}
+               "flops_per_decision": xla_flops(step, params, state, obs, a) / b}
         # where the time goes: each component alone, jitted the same way
         z = fns.feat(state.latent)
         parts = {"observe": (jax.jit(lambda p, s, o: fns.feat(fns.observe(p, s.latent, s.prev_action, o, s.is_first))),
@@ -160,19 +161,9 @@ def bench_filter(wcfg, wparams, ecfg, eparams, batch, reps, dtype: str = "float3
         for name, (fn, args) in parts.items():
             t_part, _ = _time(fn, *args, reps=r)
             row[f"{name}_median_ms"] = 1e3 * float(np.median(t_part))
-            row[f"{name}_flops"] = _flops(fn, *args) / b
+            row[f"{name}_flops"] = xla_flops(fn, *args) / b
         res[f"batch_{b}"] = row
     return res
-
-
-def _flops(fn, *args) -> float:
-    """XLA's cost-analysis FLOP count of one call (nan where the backend gives none)."""
-    try:
-        cost = fn.lower(*args).compile().cost_analysis()
-        cost = cost[0] if isinstance(cost, (list, tuple)) else cost
-        return float(cost.get("flops", float("nan")))
-    except Exception:   # noqa: BLE001 - cost analysis is optional and backend-dependent
-        return float("nan")
 
 
 def main(argv=None) -> dict:

@@ -19,6 +19,7 @@ import jax
 import jax.numpy as jnp
 
 from benchmarks.bench_world_model import ACTIONS, random_dataset
+from benchmarks._xla import xla_flops
 from unisafe_jax.cli import base_parser, ensure_out_dir, select_preset
 from unisafe_jax.io import device_info, write_json
 from unisafe_jax.world_model import (feat_dim, init_train_state, make_train_chunk, sampler, train_preset,
@@ -46,15 +47,6 @@ def _median_time(fn, *args, reps: int) -> tuple[float, float]:
     return statistics.median(ts), first
 
 
-def _flops(fn, *args) -> float:
-    try:
-        c = fn.lower(*args).compile().cost_analysis()
-        c = c[0] if isinstance(c, (list, tuple)) else c
-        return float(c.get("flops", float("nan")))
-    except Exception:  # noqa: BLE001 - optional, backend-dependent
-        return float("nan")
-
-
 def main(argv=None):
     p = base_parser(__doc__.splitlines()[0], default_preset="smoke")
     p.add_argument("--dtype", default="float32", choices=("float32", "bfloat16"))
@@ -78,7 +70,7 @@ def main(argv=None):
 
     def record(name, fn, *a):
         med, first_s = _median_time(fn, *a, reps=pre["reps"])
-        res["parts"][name] = {"median_ms": 1e3 * med, "compile_and_first_s": first_s, "gflop": _flops(fn, *a) / 1e9}
+        res["parts"][name] = {"median_ms": 1e3 * med, "compile_and_first_s": first_s, "gflop": xla_flops(fn, *a) / 1e9}
         print(f"{name:28s} {1e3 * med:9.2f} ms  (first {first_s:.1f} s)", flush=True)
         write_json(out / "bench_world_model_parts.json", res)
 
@@ -119,7 +111,7 @@ def main(argv=None):
         step = make_train_chunk(cfg_u, tcfg, 1)
         chunk = make_train_chunk(cfg_u, tcfg, 10)
         one = jax.jit(lambda s, d, st, w, c=cfg_u, tc=tcfg: train_step(c, tc, s, d, st, w))
-        gflop = _flops(one, state, data, starts, weights) / 1e9
+        gflop = xla_flops(one, state, data, starts, weights) / 1e9
         state, _ = jax.block_until_ready(step(state, data, starts, weights))
         t0 = time.perf_counter()
         state, _ = jax.block_until_ready(chunk(state, data, starts, weights))

@@ -87,8 +87,8 @@ def sizes_from_args(args) -> Sizes:
     from unisafe_jax.cli import select_preset
 
     sizes = select_preset(SIZES, args.preset)
-    over = {f: getattr(args, a) for f, a in (("wm_steps", "wm_steps"), ("uq_steps", "uq_steps"),
-                                             ("reach_updates", "reach_updates")) if getattr(args, a, None) is not None}
+    over = {k: getattr(args, k) for k in ("wm_steps", "uq_steps", "reach_updates")
+            if getattr(args, k, None) is not None}
     for k, v in over.items():
         if v < 1:
             raise ValueError(f"--{k.replace('_', '-')} must be >= 1, got {v}")
@@ -219,9 +219,23 @@ class Run:
     gt_rec: dict
     gt: Any
     t_start: float
+    experiment: str = ""
+    preset: str = ""
+
+    def finish(self, fields: dict, md: str) -> dict:
+        """results.json = the shared keys (experiment, preset, seeds, sizes, stage / total seconds,
+        device) + ``fields``; results.md = ``md`` (also printed). Returns the results dict."""
+        from unisafe_jax.io import device_info
+
+        results = {"experiment": self.experiment, "preset": self.preset, "seeds": self.seeds,
+                   "sizes": self.pipe.sizes, **fields, "stage_seconds": self.pipe.stage_seconds(),
+                   "total_seconds": time.perf_counter() - self.t_start, "device": device_info()}
+        write_outputs(self.out, results, md)
+        print(md)
+        return results
 
 
-def start(parser, args, sizes: Sizes, failure: str) -> Run:
+def start(parser, args, sizes: Sizes, failure: str, experiment: str) -> Run:
     """Shared start of every Dubins experiment: seeds, output directory, the ground-truth stage."""
     from unisafe_jax.cli import ensure_out_dir
     from unisafe_jax.groundtruth.grid import load_groundtruth
@@ -233,7 +247,7 @@ def start(parser, args, sizes: Sizes, failure: str) -> Run:
     pipe = Pipeline(out, sizes, progress=args.progress)
     gt_rec = pipe.groundtruth(failure)
     gt = load_groundtruth(Path(gt_rec["dir"]) / "groundtruth.npz")
-    return Run(out, [args.seed + i for i in range(args.seeds)], pipe, gt_rec, gt, t_start)
+    return Run(out, [args.seed + i for i in range(args.seeds)], pipe, gt_rec, gt, t_start, experiment, args.preset)
 
 
 # --- loading trained artefacts ---------------------------------------------------------------

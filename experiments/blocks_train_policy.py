@@ -38,6 +38,8 @@ def main(argv=None):
                    help="episodes of the trained policy (and of the scripted one, same seeds) to report "
                         "success / failure / incompletion rates (default: preset's; 0: skip)")
     args = p.parse_args(argv)
+    if args.eval_episodes is not None and args.eval_episodes < 0:
+        p.error(f"--eval-episodes must be >= 0, got {args.eval_episodes}")
     out = ensure_out_dir(args.out)
     summary = dict(policy=args.policy, preset=args.preset, device=device_info())
     t0 = time.perf_counter()

@@ -11,13 +11,12 @@ LatentSafe and UNISafe. The quick preset scales the counts by 1/10 (100 expert +
 
 from __future__ import annotations
 
-import time
 from pathlib import Path
 
 from experiments import _dubins_pipeline as P
 from experiments import _paper_numbers
 from unisafe_jax.cli import base_parser
-from unisafe_jax.io import device_info, read_json
+from unisafe_jax.io import read_json
 
 PAPER_SIZES = (0, 10, 50, 100, 500, 1000)
 SIZES_BY_PRESET = {"smoke": (0, 2), "quick": (0, 1, 5, 10, 50, 100), "paper": PAPER_SIZES}
@@ -53,8 +52,8 @@ def main(argv=None) -> dict:
     counts = SIZES_BY_PRESET[args.preset] if args.random is None else tuple(int(x) for x in args.random.split(","))
     if any(c < 0 for c in counts):
         p.error("--random counts must be >= 0")
-    run = P.start(p, args, sizes, "obstacle")
-    out, seeds, pipe, gt_rec, gt, t_start = run.out, run.seeds, run.pipe, run.gt_rec, run.gt, run.t_start
+    run = P.start(p, args, sizes, "obstacle", "dubins_ablation")
+    out, seeds, pipe, gt_rec, gt = run.out, run.seeds, run.pipe, run.gt_rec, run.gt
 
     per_seed = {n: [] for n in counts}
     for n in counts:
@@ -80,15 +79,9 @@ def main(argv=None) -> dict:
                   f"UNISafe {row['unisafe_bacc']:.3f}")
 
     summary = P.summarize(per_seed)
-    results = {"experiment": "dubins_ablation", "preset": args.preset, "seeds": seeds, "sizes": sizes,
-               "random_counts": list(counts), "per_seed": {str(k): v for k, v in per_seed.items()},
-               "summary": {str(k): v for k, v in summary.items()}, "paper": _paper_numbers.ABLATION,
-               "stage_seconds": pipe.stage_seconds(), "total_seconds": time.perf_counter() - t_start,
-               "device": device_info()}
-    md = markdown(summary, sizes, seeds, counts)
-    P.write_outputs(out, results, md)
-    print(md)
-    return results
+    return run.finish({"random_counts": list(counts), "per_seed": {str(k): v for k, v in per_seed.items()},
+                       "summary": {str(k): v for k, v in summary.items()}, "paper": _paper_numbers.ABLATION},
+                      markdown(summary, sizes, seeds, counts))
 
 
 if __name__ == "__main__":

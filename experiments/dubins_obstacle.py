@@ -25,7 +25,7 @@ from experiments import _dubins_pipeline as P
 from experiments import _paper_numbers
 from experiments._plots_results import calibration_histogram, uncertainty_heatmaps, value_slices
 from unisafe_jax.cli import base_parser
-from unisafe_jax.io import device_info, read_json
+from unisafe_jax.io import read_json
 
 VARIANTS = ("latentsafe", "unisafe")
 
@@ -55,8 +55,8 @@ def main(argv=None) -> dict:
     P.add_budget_args(p)
     args = p.parse_args(argv)
     sizes = P.sizes_from_args(args)
-    run = P.start(p, args, sizes, "obstacle")
-    out, seeds, pipe, gt_rec, gt, t_start = run.out, run.seeds, run.pipe, run.gt_rec, run.gt, run.t_start
+    run = P.start(p, args, sizes, "obstacle", "dubins_obstacle")
+    out, seeds, pipe, gt_rec, gt = run.out, run.seeds, run.pipe, run.gt_rec, run.gt
 
     per_seed = {v: [] for v in VARIANTS}
     eps_list, evals, cal_scores = [], {}, None
@@ -83,16 +83,12 @@ def main(argv=None) -> dict:
             cal_scores = P.calibration_trajectory_scores(Path(uq["dir"]), sizes.alpha_trans)
 
     summary = P.summarize(per_seed)
-    results = {"experiment": "dubins_obstacle", "preset": args.preset, "seeds": seeds,
-               "sizes": sizes, "epsilon_hat": eps_list, "per_seed": per_seed, "summary": summary,
-               "paper": _paper_numbers.OBSTACLE, "stage_seconds": pipe.stage_seconds(),
-               "total_seconds": time.perf_counter() - t_start, "device": device_info()}
     value_slices(out / "value_slices.png", evals, title="Dubins obstacle: learned V vs ground truth (dashed)")
     uncertainty_heatmaps(out / "uncertainty_heatmaps.png", evals["unisafe"], eps_list[0])
     if cal_scores is not None:
         calibration_histogram(out / "calibration_histogram.png", cal_scores, eps_list[0])
-    P.write_outputs(out, results, markdown(summary, sizes, seeds, eps_list))
-    print(markdown(summary, sizes, seeds, eps_list))
+    results = run.finish({"epsilon_hat": eps_list, "per_seed": per_seed, "summary": summary,
+                          "paper": _paper_numbers.OBSTACLE}, markdown(summary, sizes, seeds, eps_list))
     return results
 
 

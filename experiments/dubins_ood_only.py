@@ -21,7 +21,6 @@ threshold with it (seen in the quick run), while |JRD| keeps that disagreement a
 
 from __future__ import annotations
 
-import time
 from pathlib import Path
 
 import numpy as np
@@ -30,7 +29,7 @@ from experiments import _dubins_pipeline as P
 from experiments import _paper_numbers
 from experiments._plots_results import calibration_histogram, uncertainty_heatmaps, value_slices
 from unisafe_jax.cli import base_parser
-from unisafe_jax.io import device_info, read_json
+from unisafe_jax.io import read_json
 
 # name -> (uncertainty method, extra train_uncertainty args, epsilon offset)
 METHODS = {
@@ -82,8 +81,8 @@ def main(argv=None) -> dict:
     unknown = [m for m in methods if m not in METHODS]
     if unknown or not methods:
         p.error(f"unknown method(s) {unknown}; choose from {list(METHODS)}")
-    run = P.start(p, args, sizes, "bands")
-    out, seeds, pipe, gt_rec, gt, t_start = run.out, run.seeds, run.pipe, run.gt_rec, run.gt, run.t_start
+    run = P.start(p, args, sizes, "bands", "dubins_ood_only")
+    out, seeds, pipe, gt_rec, gt = run.out, run.seeds, run.pipe, run.gt_rec, run.gt
 
     per_seed = {m: [] for m in methods}
     eps_first, evals, uq_info, cal_scores = {}, {}, {}, None
@@ -125,21 +124,15 @@ def main(argv=None) -> dict:
                     cal_scores = P.calibration_trajectory_scores(Path(uq["dir"]), sizes.alpha_trans)
 
     summary = P.summarize(per_seed)
-    results = {"experiment": "dubins_ood_only", "preset": args.preset, "seeds": seeds, "sizes": sizes,
-               "methods": methods, "epsilon_first_seed": eps_first, "uncertainty_first_seed": uq_info,
-               "per_seed": per_seed, "summary": summary, "paper": _paper_numbers.OOD_ONLY,
-               "stage_seconds": pipe.stage_seconds(), "total_seconds": time.perf_counter() - t_start,
-               "device": device_info()}
     if evals:
         value_slices(out / "value_slices.png", evals, title="OOD-only bands: learned V vs ground truth (dashed)")
         first = "jrd" if "jrd" in evals else next(iter(evals))
         uncertainty_heatmaps(out / "uncertainty_heatmaps.png", evals[first], eps_first.get(first))
     if cal_scores is not None:
         calibration_histogram(out / "calibration_histogram.png", cal_scores, eps_first["jrd"])
-    md = markdown(summary, sizes, seeds, eps_first)
-    P.write_outputs(out, results, md)
-    print(md)
-    return results
+    return run.finish({"methods": methods, "epsilon_first_seed": eps_first, "uncertainty_first_seed": uq_info,
+                       "per_seed": per_seed, "summary": summary, "paper": _paper_numbers.OOD_ONLY},
+                      markdown(summary, sizes, seeds, eps_first))
 
 
 if __name__ == "__main__":

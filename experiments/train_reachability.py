@@ -205,7 +205,8 @@ def main(argv=None) -> dict:
     run_updates = updates - resumed_from          # updates done by THIS invocation (after a resume)
     per_update_transitions = config.num_envs / getattr(config, "updates_per_step", 1)
     result = {
-        "variant": variant.name, "variant_note": variant.note, "fast_uncertainty": bool(args.fast_uncertainty), "solver": solver, "preset": args.preset,
+        "variant": variant.name, "variant_note": variant.note, "solver": solver, "preset": args.preset,
+        "fast_uncertainty": bool(args.fast_uncertainty),
         "updates": updates, "seconds": seconds, "resumed_from": resumed_from,
         "updates_per_second": run_updates / max(seconds, 1e-9) if run_updates else None,
         "imagined_transitions_per_second": 0.0 if dataset is not None else

@@ -180,13 +180,13 @@ def _to_local(vec, mat):
 def _nearest_hits(groups, gpos, gmat, gsize, origin, direction, index_bits):
     """Packed nearest-hit key (C, P) int32 over all geom groups.
 
-    groups: list of (type, local index array (Gt,), size (Gt, 3), offset (Gt, 3), base index).
+    groups: list of (type, local index array (Gt,), offset (Gt, 3)).
     gpos (V, 3), gmat (V, 3, 3), gsize (V, 3) drawn-geom poses and sizes; origin: 3 arrays
     broadcastable to (C, P); direction: 3 arrays (C, P). Per group arrays are (Gt, C, P).
     """
     low = (1 << index_bits) - 1
     key = None
-    for gtype, idx, _, offset, _ in groups:
+    for gtype, idx, offset in groups:
         size = gsize[idx]
         pos = gpos[idx][:, None, None, :]                      # (Gt, 1, 1, 3)
         mat = gmat[idx][:, None, None, :, :]                   # (Gt, 1, 1, 3, 3)
@@ -210,7 +210,7 @@ def _nearest_hits(groups, gpos, gmat, gsize, origin, direction, index_bits):
 def _any_hit(groups, gpos, gmat, gsize, origin, direction):
     """Whether each ray (origin (C, P) arrays, direction broadcastable) hits any drawn geom."""
     hit = None
-    for gtype, idx, _, offset, _ in groups:
+    for gtype, idx, offset in groups:
         size = gsize[idx]
         if gtype == PLANE:           # a one-sided plane below the scene never blocks the light
             continue
@@ -295,10 +295,9 @@ def _setup(mj_model, camera_names, size, options):
     for t in sorted(set(tables.type.tolist())):
         idx = np.nonzero(tables.type == t)[0].astype(np.int32)
         if opts.geom_loop == "unroll":
-            groups.extend((t, idx[i:i + 1], tables.size[idx[i:i + 1]], tables.offset[idx[i:i + 1]], None)
-                          for i in range(len(idx)))
+            groups.extend((t, idx[i:i + 1], tables.offset[idx[i:i + 1]]) for i in range(len(idx)))
         else:
-            groups.append((t, idx, tables.size[idx], tables.offset[idx], None))
+            groups.append((t, idx, tables.offset[idx]))
     rays = np.stack([camera_rays(float(mj_model.cam_fovy[c]), size) for c in cam_ids])  # (C, P, 3)
     return opts, tuple(camera_names), size, np.array(cam_ids, np.int32), rays, tables, groups
 
@@ -317,7 +316,6 @@ def _build(mj_model, camera_names, size, options, mode):
     background = jnp.asarray(opts.background, jnp.float32)
 
     sized_by_model = jnp.asarray(np.asarray(mj_model.geom_type)[tables.geom_ids] != MESH)   # meshes: AABB boxes
-    model_geom_size = np.asarray(mj_model.geom_size, np.float32)
 
     def chunk(cam_pos, cam_mat, gpos, gmat, gsize, ray_chunk):
         # ray_chunk (C, p, 3) camera-frame directions -> world (C, p, 3)
@@ -360,9 +358,9 @@ def _build(mj_model, camera_names, size, options, mode):
         if geom_size is None:
             gsize = tables_j["size"]
         else:   # per-episode primitive sizes (e.g. randomised blocks); meshes keep their boxes
-            if tuple(geom_size.shape) != model_geom_size.shape:
+            if tuple(geom_size.shape) != (mj_model.ngeom, 3):
                 raise ValueError(f"geom_size has shape {tuple(geom_size.shape)}, expected "
-                                 f"{model_geom_size.shape} (the model's geom_size)")
+                                 f"{(mj_model.ngeom, 3)} (the model's geom_size)")
             gsize = jnp.where(sized_by_model[:, None], jnp.asarray(geom_size, jnp.float32)[tables.geom_ids],
                               tables_j["size"])
         if opts.pixel_chunks == 1:
