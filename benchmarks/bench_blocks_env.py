@@ -91,13 +91,14 @@ def main(argv=None):
     p.add_argument("--batches", type=int, nargs="+", default=None, help="numbers of envs (default: preset's)")
     p.add_argument("--only", nargs="+", default=None, choices=["bare", "env", "env_cams"],
                    help="time only these variants (default: all)")
-    p.add_argument("--geom-loop", default="reduce", choices=["reduce", "unroll"], help="camera ray-cast loop")
+    p.add_argument("--geom-loop", default="auto", choices=["auto", "reduce", "unroll"],
+                   help="camera ray-cast loop (auto: unroll on GPU, reduce elsewhere)")
     p.add_argument("--pixel-chunks", type=int, default=1, help="camera pixels in this many sequential chunks")
     p.add_argument("--skip-env", action="store_true", help="skip the env throughput rows (e.g. --ppo alone)")
     args = p.parse_args(argv)
     pr = select_preset(PRESETS, args.preset)
     out = ensure_out_dir(args.out)
-    from unisafe_jax.envs.blocks.env import BlockPluckEnv, BlocksConfig
+    from unisafe_jax.envs.blocks.env import BlockPluckEnv, BlocksConfig, resolve_geom_loop
 
     env = BlockPluckEnv(BlocksConfig())
     env_cams = None if args.no_cams else BlockPluckEnv(
@@ -106,7 +107,7 @@ def main(argv=None):
     key = jax.random.PRNGKey(args.seed)
     rows = []
     result = dict(preset=args.preset, device=device_info(), image_size=pr.image_size, rows=rows,
-                  render=dict(geom_loop=args.geom_loop, pixel_chunks=args.pixel_chunks),
+                  render=dict(geom_loop=resolve_geom_loop(args.geom_loop), pixel_chunks=args.pixel_chunks),
                   solver=dict(iterations=env.cfg.scene.iterations, ls_iterations=env.cfg.scene.ls_iterations,
                               timestep=env.cfg.timestep))
     for n in () if args.skip_env else (args.batches or pr.batches):

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from unisafe_jax.envs.blocks import ik, policies, task
-from unisafe_jax.envs.blocks.env import BlockPluckEnv, BlocksConfig, check_action, sanitize_action
+from unisafe_jax.envs.blocks.env import BlockPluckEnv, BlocksConfig, check_action, resolve_geom_loop, sanitize_action
 
 B = 2
 NOMINAL = np.array([[0.10, 0.10, 0.03], [0.11, 0.025, 0.02], [0.04, 0.06, 0.02]])
@@ -125,6 +125,14 @@ def test_task_rules_on_synthetic_poses():
     assert task.evaluate(slid.at[2, 2].set(0.04), sizes, hard)["slide_off"]
     dropped = done.at[1, 2].set(0.01)
     assert task.evaluate(dropped, sizes, cfg)["c2_drop"] and task.evaluate(dropped, sizes, cfg)["failure"]
+
+
+def test_render_geom_loop_auto_and_bad_value():
+    assert resolve_geom_loop("auto", "gpu") == "unroll"
+    assert resolve_geom_loop("auto", "cpu") == "reduce"
+    assert resolve_geom_loop("reduce", "gpu") == "reduce" and resolve_geom_loop("unroll", "cpu") == "unroll"
+    with pytest.raises(ValueError, match="render_geom_loop"):
+        BlocksConfig(render_geom_loop="scan")
 
 
 def test_hard_randomisation_within_bounds():

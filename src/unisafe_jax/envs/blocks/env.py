@@ -57,6 +57,18 @@ class HardRanges:
     xy_fail: float = 0.07
 
 
+def resolve_geom_loop(geom_loop: str, backend: Optional[str] = None) -> str:
+    """The renderer's geom loop for ``"auto"``: ``"unroll"`` on GPU, ``"reduce"`` elsewhere.
+
+    Measured: on an H200 the camera env with "unroll" compiled in 35 s and ran 55k steps/s at 1024
+    envs, while with "reduce" one fusion took 2 min 25 s to compile on an H100; on the CPU the
+    renderer alone is 2.6x faster with "reduce" (64 envs, 64x64).
+    """
+    if geom_loop != "auto":
+        return geom_loop
+    return "unroll" if (backend or jax.default_backend()) == "gpu" else "reduce"
+
+
 @dataclasses.dataclass(frozen=True)
 class BlocksConfig:
     setting: str = "normal"
@@ -65,7 +77,8 @@ class BlocksConfig:
     max_steps: int = 300
     obs_mode: str = "vector"
     image_size: Optional[int] = None
-    render_geom_loop: str = "reduce"       # RenderOptions.geom_loop of the cameras ("reduce" | "unroll")
+    render_geom_loop: str = "auto"         # RenderOptions.geom_loop of the cameras: "reduce" | "unroll" |
+                                           # "auto" = "unroll" on GPU, "reduce" elsewhere (see resolve_geom_loop)
     render_pixel_chunks: int = 1           # RenderOptions.pixel_chunks (sequential pixel chunks)
     post_failure_steps: int = 10
     success_hold_steps: int = 5
@@ -88,6 +101,8 @@ class BlocksConfig:
             raise ValueError("images need obs_mode='dict'")
         if self.substeps < 1 or self.max_steps < 1:
             raise ValueError("substeps and max_steps must be >= 1")
+        if self.render_geom_loop not in ("auto", "reduce", "unroll"):
+            raise ValueError(f"render_geom_loop must be 'auto', 'reduce' or 'unroll', got {self.render_geom_loop!r}")
 
     @property
     def timestep(self) -> float:
@@ -129,7 +144,7 @@ class BlockPluckEnv(Env):
         if config.image_size is not None:
             from unisafe_jax.envs.blocks.render import make_renderer
             self._render = make_renderer(self.mj_model, scene.CAMERAS, config.image_size,
-                                         geom_loop=config.render_geom_loop,
+                                         geom_loop=resolve_geom_loop(config.render_geom_loop),
                                          pixel_chunks=config.render_pixel_chunks)
         self._obs_size = int(self._vector_obs(mjx.make_data(self.mj_model),
                                               jnp.asarray(self.nominal_sizes)).shape[0])

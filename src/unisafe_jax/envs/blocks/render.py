@@ -32,7 +32,9 @@ second ray per pixel toward the light through the same any-hit machinery (planes
 the light); on the CPU that cost x1.8 (same run, 25 geoms, 64x64). ``pixel_chunks > 1``
 processes the pixels in sequential chunks (``lax.map``), bounding temporary memory if XLA does
 not fuse a group on some backend; ``geom_loop="unroll"`` is an alternative program layout (on
-the CPU 3.7x slower and much slower to compile). Culling by bounding spheres is left out: in this
+the CPU 2.6-3.7x slower and slower to compile; on the GPU the one that compiles quickly: the
+block env's cameras compiled in 35 s with it on an H200, while one "reduce" fusion took 2 min 25 s
+on an H100, so the env picks per backend). Culling by bounding spheres is left out: in this
 dense SIMD layout a culled test costs as much as a real one. bfloat16 is not used: its 8-bit
 mantissa resolves depth to ~0.4%, i.e. ~4 mm at 1 m, which makes touching blocks z-fight.
 
