@@ -131,9 +131,12 @@ def main(argv=None):
     if args.ppo and pr.ppo_timesteps:
         from unisafe_jax.envs.blocks import ppo
         t0 = time.perf_counter()
-        info = ppo.train_ppo(ppo.PPOConfig(num_timesteps=pr.ppo_timesteps), seed=args.seed, log=print)
+        info = ppo.train_ppo(ppo.PPOConfig(num_timesteps=pr.ppo_timesteps), seed=args.seed,
+                             log=lambda m: print(m, flush=True))
+        keep = ("step", "wall_s", "env_steps_per_s", "eval/episode_reward")
         result["ppo"] = dict(num_timesteps=pr.ppo_timesteps, wall_s=time.perf_counter() - t0,
-                             final_reward=info.get("final_reward"))
+                             final_reward=info.get("final_reward"),
+                             reports=[{k: r[k] for k in keep if k in r} for r in info["metrics"]])
     write_json(out / "bench_blocks_env.json", result)
     return result
 

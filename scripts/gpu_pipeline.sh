@@ -1,12 +1,12 @@
 #!/usr/bin/env bash
 # Session-3 GPU calls: run one Dubins experiment at paper sizes in the background (setsid, so it
 # outlives the call while the machine is held), its world-model steps sized to WM_BUDGET_S seconds
-# at the train-step rate call 1 measured; wait up to T_WAIT s, then pack the small outputs to $OUT.
+# at RATE steps/s (default: the train-step rate call 1 measured, else 13); wait up to T_WAIT s, then pack the small outputs to $OUT.
 # If it has finished and EXTRA=1, the camera env and the PPO wall-clock run in what is left.
 set -o pipefail
 T0=$(date +%s); EXP=${EXP:-dubins_obstacle}; R=/tmp/runs/$EXP; mkdir -p $R
 if [ ! -f $R/launched ]; then
-  rate=$(python3 -c "import json;print(json.load(open('/tmp/runs/wmp/bench_world_model_parts.json'))['parts']['train_step_unroll1']['steps_per_second'])" 2>/dev/null || echo 13)
+  rate=${RATE:-$(python3 -c "import json;print(json.load(open('/tmp/runs/wmp/bench_world_model_parts.json'))['parts']['train_step_unroll1']['steps_per_second'])" 2>/dev/null || echo 13)}
   steps=$(python3 -c "print(max(1000, int($rate*${WM_BUDGET_S:-450})//500*500))")
   echo "train-step rate $rate/s -> --wm-steps $steps"; echo $steps > $R/launched
   setsid nohup bash scripts/gpu_run.sh python -m experiments.$EXP --preset ${PRESET:-paper} --out $R --wm-steps $steps \

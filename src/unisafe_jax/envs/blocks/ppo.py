@@ -74,13 +74,19 @@ def train_ppo(cfg: PPOConfig = PPOConfig(), seed: int = 0, log: Callable = lambd
     _brax_jax_compat()
     env = make_env(cfg)
     history = []
+    t0 = time.perf_counter()
 
     def progress(step, metrics):
-        row = {"step": int(step), **{k: float(v) for k, v in metrics.items() if jnp.ndim(v) == 0}}
+        wall = time.perf_counter() - t0
+        row = {"step": int(step), "wall_s": wall,
+               **{k: float(v) for k, v in metrics.items() if jnp.ndim(v) == 0}}
+        if history:  # env steps per second of training + evaluation since the previous report
+            row["env_steps_per_s"] = (row["step"] - history[-1]["step"]) / max(wall - history[-1]["wall_s"], 1e-9)
         history.append(row)
-        log(f"[ppo] step {step}: eval reward {row.get('eval/episode_reward', float('nan')):.2f}")
+        rate = f", {row['env_steps_per_s']:,.0f} env steps/s" if "env_steps_per_s" in row else " (incl. compile)"
+        log(f"[ppo] step {step}: eval reward {row.get('eval/episode_reward', float('nan')):.2f} "
+            f"at {wall:.1f} s{rate}")
 
-    t0 = time.perf_counter()
     make_policy, params, _ = ppo_train.train(
         environment=env, num_timesteps=cfg.num_timesteps, num_envs=cfg.num_envs,
         episode_length=cfg.episode_length, batch_size=cfg.batch_size, unroll_length=cfg.unroll_length,
