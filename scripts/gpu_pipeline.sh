@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Session-3 GPU calls: run one Dubins experiment at paper sizes in the background (setsid, so it
+# GPU calls: run one Dubins experiment at paper sizes in the background (setsid, so it
 # outlives the call while the machine is held), its world-model steps sized to WM_BUDGET_S seconds
 # at RATE steps/s (default: the train-step rate call 1 measured, else 13); wait up to T_WAIT s, then pack the small outputs to $OUT.
 # If it has finished and EXTRA=1, the camera env and the PPO wall-clock run in what is left.

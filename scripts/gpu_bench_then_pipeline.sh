@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Session-3 GPU call 1 (each part time-boxed, JSONs to $OUT): the world-model step after the
+# GPU call (each part time-boxed, JSONs to $OUT): the world-model step after the
 # sub-pixel decoder fix, the filter with the padded-bf16 ensemble (+ CUDA graphs); then the paper-size
 # Dubins obstacle pipeline starts in the background (scripts/gpu_pipeline.sh) and is waited on
 # (PIPE=0: the camera env and the PPO wall-clock instead).
