@@ -32,6 +32,9 @@ PRESET_NAMES = ("smoke", "quick", "paper")
 # alpha = 2 JRD is negative where members disagree about variances; log max(JRD, floor) then collapses
 # to the floor (quick obstacle run: every calibration transition did, eps_hat = log 1e-6).
 JRD_METHOD = "jrd_abs"
+# UNISafe's uncertainty choices for the obstacle / ablation experiments: the paper's (authors') log |JRD|,
+# or the members' pairwise Cauchy-Schwarz divergence (JRD's cross terms without its log K ceiling).
+UQ_METHODS = (JRD_METHOD, "pairwise_cs")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -80,6 +83,11 @@ def add_budget_args(parser) -> None:
     g.add_argument("--wm-steps", type=int, default=None, help="world-model training steps")
     g.add_argument("--uq-steps", type=int, default=None, help="ensemble / flow training steps")
     g.add_argument("--reach-updates", type=int, default=None, help="DDQN updates")
+
+
+def add_uq_method_arg(parser) -> None:
+    parser.add_argument("--uq-method", choices=UQ_METHODS, default=JRD_METHOD,
+                        help="UNISafe's uncertainty: jrd_abs (the paper's log |JRD|) or pairwise_cs")
 
 
 def sizes_from_args(args) -> Sizes:
@@ -188,7 +196,7 @@ class Pipeline:
                      tag: str = "") -> dict:
         s = self.sizes
         cfg = {"wm": wm["hash"], "data": data["hash"], "uq": uq["hash"] if uq else None, "variant": variant,
-               "method": method, "epsilon": epsilon, "seed": seed, "preset": s.stage_preset,
+               "method": method if uq else None, "epsilon": epsilon, "seed": seed, "preset": s.stage_preset,
                "updates": s.reach_updates, "render_starts": s.render_starts, "failure": failure}
         argv = ["--world-model", wm["dir"], "--data", Path(data["dir"]) / "train", "--variant", variant,
                 "--method", method, "--preset", s.stage_preset, "--seed", seed, "--privileged-box",

@@ -47,6 +47,7 @@ def main(argv=None) -> dict:
     p.add_argument("--random", default=None, help="comma-separated numbers of random trajectories")
     p.add_argument("--progress", action="store_true")
     P.add_budget_args(p)
+    P.add_uq_method_arg(p)
     args = p.parse_args(argv)
     sizes = P.sizes_from_args(args)
     counts = SIZES_BY_PRESET[args.preset] if args.random is None else tuple(int(x) for x in args.random.split(","))
@@ -61,14 +62,15 @@ def main(argv=None) -> dict:
             data = pipe.dataset("obstacle", gt_rec, seed, num_random=n)
             stats = read_json(Path(data["dir"]) / "dataset.json")
             wm = pipe.world_model(data, seed)
-            uq = pipe.uncertainty(wm, data, P.JRD_METHOD, seed)
+            uq = pipe.uncertainty(wm, data, args.uq_method, seed)
             row = {"seed": seed, "num_random": n,
                    "failure_pct": 100.0 * float(stats["per_split"]["train"]["fraction_failure"]),
                    "unsafe_pct": 100.0 * float(stats["per_split"]["train"]["fraction_gt_unsafe"]),
                    "failure_classifier_acc": wm["summary"]["failure_accuracy"]}
             row["safe_pct"] = 100.0 - row["unsafe_pct"]
             for v in VARIANTS:
-                reach = pipe.reachability(wm, data, v, seed, "obstacle", uq=uq if v == "unisafe" else None)
+                reach = pipe.reachability(wm, data, v, seed, "obstacle", uq=uq if v == "unisafe" else None,
+                                          method=args.uq_method)
                 res = P.evaluate(out, f"{v}_r{n}_s{seed}", gt, Path(wm["dir"]), Path(reach["dir"]), "obstacle",
                                  sizes, seed, rollouts=False)
                 row[f"{v}_bacc"] = res["balanced_accuracy"]
@@ -79,7 +81,7 @@ def main(argv=None) -> dict:
                   f"UNISafe {row['unisafe_bacc']:.3f}")
 
     summary = P.summarize(per_seed)
-    return run.finish({"random_counts": list(counts), "per_seed": {str(k): v for k, v in per_seed.items()},
+    return run.finish({"uq_method": args.uq_method, "random_counts": list(counts), "per_seed": {str(k): v for k, v in per_seed.items()},
                        "summary": {str(k): v for k, v in summary.items()}, "paper": _paper_numbers.ABLATION},
                       markdown(summary, sizes, seeds, counts))
 

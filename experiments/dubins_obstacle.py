@@ -53,6 +53,7 @@ def main(argv=None) -> dict:
     p.add_argument("--seeds", type=int, default=1, help="number of seeds (seed, seed+1, ...)")
     p.add_argument("--progress", action="store_true", help="progress bars inside every stage")
     P.add_budget_args(p)
+    P.add_uq_method_arg(p)
     args = p.parse_args(argv)
     sizes = P.sizes_from_args(args)
     run = P.start(p, args, sizes, "obstacle", "dubins_obstacle")
@@ -63,14 +64,15 @@ def main(argv=None) -> dict:
     for seed in seeds:
         data = pipe.dataset("obstacle", gt_rec, seed)
         wm = pipe.world_model(data, seed)
-        uq = pipe.uncertainty(wm, data, P.JRD_METHOD, seed)
+        uq = pipe.uncertainty(wm, data, args.uq_method, seed)
         eps = float(read_json(Path(uq["dir"]) / "uncertainty.json")["epsilon_hat"])
         eps_list.append(eps)
         for v in VARIANTS:
-            reach = pipe.reachability(wm, data, v, seed, "obstacle", uq=uq if v == "unisafe" else None)
+            reach = pipe.reachability(wm, data, v, seed, "obstacle", uq=uq if v == "unisafe" else None,
+                                          method=args.uq_method)
             t0 = time.perf_counter()
             res = P.evaluate(out, f"{v}_s{seed}", gt, Path(wm["dir"]), Path(reach["dir"]), "obstacle", sizes,
-                             seed, uq_dir=Path(uq["dir"]), method=P.JRD_METHOD, epsilon=eps)
+                             seed, uq_dir=Path(uq["dir"]), method=args.uq_method, epsilon=eps)
             res["eval_seconds"] = time.perf_counter() - t0
             res["seed"] = seed
             res["failure_classifier_accuracy"] = wm["summary"]["failure_accuracy"]
@@ -87,7 +89,7 @@ def main(argv=None) -> dict:
     uncertainty_heatmaps(out / "uncertainty_heatmaps.png", evals["unisafe"], eps_list[0])
     if cal_scores is not None:
         calibration_histogram(out / "calibration_histogram.png", cal_scores, eps_list[0])
-    results = run.finish({"epsilon_hat": eps_list, "per_seed": per_seed, "summary": summary,
+    results = run.finish({"uq_method": args.uq_method, "epsilon_hat": eps_list, "per_seed": per_seed, "summary": summary,
                           "paper": _paper_numbers.OBSTACLE}, markdown(summary, sizes, seeds, eps_list))
     return results
 

@@ -40,12 +40,14 @@ METHODS = {
     "density_z": ("density_z", [], 0.0),
     "jrd": ("jrd_abs", [], 0.0),
     "jrd_floor": ("jrd", [], 0.0),
+    "pairwise_cs": ("pairwise_cs", [], 0.0),
     "jrd_plus_0.3": ("jrd_abs", [], +0.3),
     "jrd_minus_0.3": ("jrd_abs", [], -0.3),
 }
 LABELS = {"total": "TotalUncertainty", "ensemble_rssm": "EnsembleRSSM", "max_aleatoric": "MaxAleatoric",
           "density_za": "DensityEst (z, a)", "density_z": "DensityEst (z)", "jrd": "JRD (ε̂)",
-          "jrd_floor": "log max(JRD, 1e-6) (ε̂)", "jrd_plus_0.3": "JRD (ε̂ + 0.3)",
+          "jrd_floor": "log max(JRD, 1e-6) (ε̂)",
+          "pairwise_cs": "Pairwise Cauchy–Schwarz (ε̂, not in the paper)", "jrd_plus_0.3": "JRD (ε̂ + 0.3)",
           "jrd_minus_0.3": "JRD (ε̂ − 0.3)"}
 ENSEMBLE_HEADS = 10
 

@@ -13,7 +13,8 @@ of them, and on ``ood_eval`` report AUROC / TPR of band-entering transitions vs 
 transitions and the ID false-positive rate at ``epsilon_hat``. Writes ``OUT/params/``,
 ``OUT/uncertainty.json`` and ``OUT/scores.npz``.
 
-Methods: jrd (log max(JRD, 1e-6)), jrd_abs (log |JRD|, what the authors' code computes), total
+Methods: jrd (log max(JRD, 1e-6)), jrd_abs (log |JRD|, what the authors' code computes), pairwise_cs
+(log smooth-min of the members' pairwise Cauchy-Schwarz divergences: JRD without its ceiling), total
 (variance of member means; add ``--unit-variance`` for the paper's MSE-trained ensemble),
 max_aleatoric, density_z, density_za (spline flows), ensemble_rssm (world model's K prior heads).
 """
@@ -148,7 +149,7 @@ def main(argv=None):
     progress = not args.no_progress
     method = args.method
     train_metrics: dict = {}
-    if method in ("jrd", "jrd_abs", "total", "max_aleatoric"):
+    if method in ("jrd", "jrd_abs", "pairwise_cs", "total", "max_aleatoric"):
         k = args.num_members or (10 if env.startswith("dubins") else 5)
         config = override(EnsembleConfig(num_members=k, d_in=f_dim + a_dim, d_out=d_out,
                                          hidden_mults=p["hidden_mults"], compute_dtype=args.compute_dtype,

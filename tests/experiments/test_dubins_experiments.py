@@ -65,11 +65,19 @@ def test_ood_only_smoke(tmp_path):
     from experiments import dubins_ood_only
 
     res = dubins_ood_only.main(["--preset", "smoke", "--out", str(tmp_path),
-                                "--methods", "jrd,jrd_minus_0.3,total"])
+                                "--methods", "jrd,jrd_minus_0.3,total,pairwise_cs"])
     _common_checks(tmp_path, res)
-    assert set(res["per_seed"]) == {"jrd", "jrd_minus_0.3", "total"}
+    assert set(res["per_seed"]) == {"jrd", "jrd_minus_0.3", "total", "pairwise_cs"}
     e = res["epsilon_first_seed"]
     assert e["jrd_minus_0.3"] == pytest.approx(e["jrd"] - 0.3)
+
+
+def test_unknown_uq_method_is_rejected(tmp_path):
+    from experiments import dubins_obstacle
+
+    with pytest.raises(SystemExit):
+        dubins_obstacle.main(["--preset", "smoke", "--out", str(tmp_path), "--uq-method", "entropy"])
+    assert not (tmp_path / "results.json").exists()
 
 
 def test_unknown_method_is_rejected(tmp_path):

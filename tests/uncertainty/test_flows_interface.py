@@ -64,6 +64,24 @@ def test_flow_bad_inputs():
 ECFG = EnsembleConfig(num_members=3, d_in=6, d_out=4, hidden_mults=(2, 2, 2, 2))
 
 
+def _np_log_pairwise_cs(mean, var):
+    """numpy reference: B_ij = -log int p_i p_j + 1/2 log int p_i^2 + 1/2 log int p_j^2 (Gaussian integrals)."""
+    k = mean.shape[-2]
+    out = []
+    for m, v in zip(mean, var):
+        b = []
+        for i in range(k):
+            for j in range(i + 1, k):
+                phi = v[i] + v[j]
+                log_pq = -0.5 * np.sum(np.log(2 * np.pi * phi) + (m[i] - m[j]) ** 2 / phi)
+                log_pp = -0.5 * np.sum(np.log(4 * np.pi * v[i]))
+                log_qq = -0.5 * np.sum(np.log(4 * np.pi * v[j]))
+                b.append(-log_pq + 0.5 * (log_pp + log_qq))
+        b = np.asarray(b)
+        out.append(np.log(max(-np.log(np.mean(np.exp(-b))), 1e-6)))
+    return np.asarray(out)
+
+
 def test_interface_ensemble_methods_and_all_actions():
     p = init_ensemble(ECFG, jax.random.PRNGKey(0))
     rng = np.random.default_rng(0)
@@ -72,7 +90,8 @@ def test_interface_ensemble_methods_and_all_actions():
     x = np.concatenate([z[:, None].repeat(3, 1), acts[None].repeat(5, 0)], -1).reshape(15, 6)
     mean, var = ensemble_apply(p, ECFG, x)
     refs = {"jrd": log_jrd(mean, var), "jrd_abs": np.log(np.maximum(np.abs(jrd(mean, var)), 1e-6)), "total": np.var(np.asarray(mean), axis=1).mean(-1),
-            "max_aleatoric": np.max(np.linalg.norm(np.asarray(var), axis=-1), axis=1)}
+            "max_aleatoric": np.max(np.linalg.norm(np.asarray(var), axis=-1), axis=1),
+            "pairwise_cs": _np_log_pairwise_cs(np.asarray(mean, np.float64), np.asarray(var, np.float64))}
     for method, ref in refs.items():
         u_all = make_uncertainty_fn_all_actions(method, p, ECFG)(z, acts)
         assert u_all.shape == (5, 3)
@@ -104,7 +123,7 @@ def test_interface_errors():
         make_uncertainty_fn("jrd", p, FlowConfig(dim=2))
     with pytest.raises(ValueError, match="same B"):
         make_uncertainty_fn("jrd", p, ECFG)(np.zeros((4, 3)), np.zeros((5, 3)))
-    assert set(METHODS) == {"jrd", "jrd_abs", "total", "max_aleatoric", "density_z", "density_za", "ensemble_rssm"}
+    assert set(METHODS) == {"jrd", "jrd_abs", "pairwise_cs", "total", "max_aleatoric", "density_z", "density_za", "ensemble_rssm"}
 
 
 def test_interface_ensemble_rssm():

@@ -1,6 +1,7 @@
 """Epistemic uncertainty of latent transitions and its conformal OOD threshold.
 
     jrd.py        closed-form quadratic-Renyi Jensen divergence of K diagonal Gaussians (log space)
+    cauchy_schwarz.py  pairwise Cauchy-Schwarz divergence of the members (JRD without its ceiling)
     ensemble.py   vmapped probabilistic ensemble of next-latent predictors, NLL training
     baselines.py  TotalUncertainty, MaxAleatoric scores
     flows.py      neural spline flow density (DensityEst baseline)
@@ -10,6 +11,7 @@
 """
 
 from unisafe_jax.uncertainty.baselines import max_aleatoric, max_aleatoric_from_logvar, total_variance
+from unisafe_jax.uncertainty.cauchy_schwarz import log_pairwise_cs, log_pairwise_cs_from_logvar, pairwise_cs_from_logvar
 from unisafe_jax.uncertainty.conformal import calibrate_threshold, min_calibration_size, trajectory_scores
 from unisafe_jax.uncertainty.ensemble import (EnsembleConfig, EnsembleParams, ensemble_apply, ensemble_apply_logvar,
                                               fast_inference, gaussian_nll, init_ensemble, load_ensemble,
@@ -26,5 +28,5 @@ __all__ = [
     "ensemble_apply_logvar", "fast_inference", "gaussian_nll", "init_ensemble", "load_ensemble", "save_ensemble",
     "train_ensemble", "FlowConfig", "FlowParams", "flow_log_prob", "init_flow", "train_flow", "load_flow", "save_flow", "load_uncertainty", "load_uncertainty_params", "uncertainty_pure", "METHODS",
     "make_uncertainty_fn", "make_uncertainty_fn_all_actions", "DEFAULT_FLOOR", "jrd", "jrd_from_logvar",
-    "log_jrd", "log_jrd_from_logvar",
+    "log_jrd", "log_jrd_from_logvar", "log_pairwise_cs", "log_pairwise_cs_from_logvar", "pairwise_cs_from_logvar",
 ]

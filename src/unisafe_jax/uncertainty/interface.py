@@ -5,6 +5,9 @@ jitted function; higher means more uncertain (more OOD). Methods and what they n
 
     jrd            EnsembleParams, EnsembleConfig   log max(JRD, 1e-6) of the K member Gaussians
     jrd_abs        EnsembleParams, EnsembleConfig   log max(|JRD|, 1e-6): the authors' released code
+    pairwise_cs    EnsembleParams, EnsembleConfig   log of the smooth minimum of the members' pairwise
+                                                    Cauchy-Schwarz divergences (JRD's cross terms
+                                                    without its log K ceiling; cauchy_schwarz.py)
     total          EnsembleParams, EnsembleConfig   variance of member means, averaged over dims
     max_aleatoric  EnsembleParams, EnsembleConfig   max_k ||Sigma_k||_F
     density_z      FlowParams, FlowConfig(dim=F)    -log p(z) under a neural spline flow
@@ -25,12 +28,13 @@ import jax
 import jax.numpy as jnp
 
 from unisafe_jax.uncertainty.baselines import max_aleatoric_from_logvar, total_variance
+from unisafe_jax.uncertainty.cauchy_schwarz import log_pairwise_cs_from_logvar
 from unisafe_jax.uncertainty.ensemble import EnsembleConfig, ensemble_apply_logvar
 from unisafe_jax.uncertainty.flows import FlowConfig, flow_log_prob
 from unisafe_jax.uncertainty.jrd import log_jrd_from_logvar
 
-METHODS = ("jrd", "jrd_abs", "total", "max_aleatoric", "density_z", "density_za", "ensemble_rssm")
-_ENSEMBLE_METHODS = ("jrd", "jrd_abs", "total", "max_aleatoric")
+METHODS = ("jrd", "jrd_abs", "pairwise_cs", "total", "max_aleatoric", "density_z", "density_za", "ensemble_rssm")
+_ENSEMBLE_METHODS = ("jrd", "jrd_abs", "pairwise_cs", "total", "max_aleatoric")
 
 
 def _check_za(z, a):
@@ -48,6 +52,8 @@ def _raw_fn(method: str, params: Any, config: Any) -> Callable:
         def fn(z, a):
             x = jnp.concatenate([z, a.astype(z.dtype)], -1)
             mean, logvar = ensemble_apply_logvar(params, config, x)
+            if method == "pairwise_cs":
+                return log_pairwise_cs_from_logvar(mean, logvar)
             if method in ("jrd", "jrd_abs"):
                 return log_jrd_from_logvar(mean, logvar, negative="abs" if method == "jrd_abs" else "floor")
             if method == "total":

@@ -67,6 +67,23 @@ def _logcosh_half(x):
     return ax + jnp.log1p(0.5 * jnp.expm1(-2.0 * ax))  # exactly 0 at x = 0
 
 
+def pair_divergence(mean, s):
+    """``B_ij`` of every member pair i < j (``np.triu_indices(K, 1)`` order): (..., K, D) -> (..., P).
+
+    ``s`` are clipped log-variances. ``B_ij = -log(D_ij / sqrt(D_ii D_jj))`` is the Cauchy-Schwarz
+    divergence of members i and j (see :mod:`unisafe_jax.uncertainty.cauchy_schwarz`).
+    """
+    k = mean.shape[-2]
+    ii, jj = np.triu_indices(k, 1)  # static pairs i < j
+    mi, mj = mean[..., ii, :], mean[..., jj, :]
+    si, sj = s[..., ii, :], s[..., jj, :]
+    ds = si - sj
+    smax = jnp.maximum(si, sj)
+    # Delta^2 / (e^si + e^sj) = Delta^2 e^-smax / (1 + e^-|ds|)
+    maha = jnp.square(mi - mj) * jnp.exp(-smax) / (1.0 + jnp.exp(-jnp.abs(ds)))
+    return 0.5 * jnp.sum(_logcosh_half(ds) + maha, axis=-1)
+
+
 def jrd_from_logvar(mean, logvar):
     """Signed JRD of K diagonal Gaussians; ``mean``, ``logvar``: (..., K, D) -> (...)."""
     mean = jnp.asarray(mean)
@@ -88,13 +105,7 @@ def _jrd_core(mean, logvar):
     rel = s - s[..., :1, :]
     delta = -0.5 * jnp.sum(rel - jnp.mean(rel, axis=-2, keepdims=True), axis=-1)  # (..., K)
     ii, jj = np.triu_indices(k, 1)  # static pairs i < j
-    mi, mj = mean[..., ii, :], mean[..., jj, :]
-    si, sj = s[..., ii, :], s[..., jj, :]
-    ds = si - sj
-    smax = jnp.maximum(si, sj)
-    # Delta^2 / (e^si + e^sj) = Delta^2 e^-smax / (1 + e^-|ds|)
-    maha = jnp.square(mi - mj) * jnp.exp(-smax) / (1.0 + jnp.exp(-jnp.abs(ds)))
-    b = 0.5 * jnp.sum(_logcosh_half(ds) + maha, axis=-1)  # (..., P)
+    b = pair_divergence(mean, s)  # (..., P)
     a_off = 0.5 * (delta[..., ii] + delta[..., jj]) - b  # (..., P)
     a_all = jnp.concatenate([delta, a_off, a_off], axis=-1)  # all K^2 ordered pairs
     log_k2 = 2.0 * math.log(k)
