@@ -9,7 +9,7 @@ For each batch size it times (after compilation, best of ``repeats``) a ``lax.sc
   env_cams  the full env step with dict obs and both cameras rendered at ``image_size``
 and reports control steps/s (= envs × steps / seconds), the env/bare ratio, and optionally the
 wall-clock of a short Brax PPO run (``--ppo``). Writes DIR/bench_blocks_env.json.
-On a CPU set ``PJRT_NPROC=1`` first (jaxlib 0.10.2 deadlocks in MJX's batched Cholesky otherwise).
+On a CPU, ``PJRT_NPROC=1`` and the XLA fusion flag are set at start (``envs.blocks.cpu``).
 """
 
 from __future__ import annotations
@@ -85,6 +85,8 @@ def bench_bare(env, n: int, steps: int, repeats: int, key):
 
 
 def main(argv=None):
+    from unisafe_jax.envs.blocks.cpu import configure_mjx_cpu
+    configure_mjx_cpu()  # before the first JAX computation
     p = base_parser(__doc__.splitlines()[1])
     p.add_argument("--ppo", action="store_true", help="also time a short PPO training run")
     p.add_argument("--no-cams", action="store_true", help="skip the camera variant")

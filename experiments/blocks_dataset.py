@@ -8,7 +8,7 @@ labels; privileged block poses (21,)), DIR/dataset.json (counts and the collecti
 success / failure / incompletion rates per split, config, device, timings) and DIR/strip.png
 (frames of one success and one failure from both cameras).
 
-On a CPU set ``PJRT_NPROC=1`` (see tests/blocks/README in the report) before running.
+On a CPU, ``PJRT_NPROC=1`` and the XLA fusion flag are set at start (``envs.blocks.cpu``).
 """
 
 from __future__ import annotations
@@ -129,6 +129,8 @@ def save_strip(path: Path, traj, outcome: np.ndarray, frames: int = 6) -> bool:
 
 
 def main(argv=None):
+    from unisafe_jax.envs.blocks.cpu import configure_mjx_cpu
+    configure_mjx_cpu()  # before the first JAX computation
     p = base_parser(__doc__.splitlines()[1])
     p.add_argument("--setting", choices=("normal", "hard"), default="normal")
     p.add_argument("--policy", choices=("scripted", "ppo", "bc"), default="scripted")

@@ -1,0 +1,37 @@
+"""Safe XLA CPU settings for MJX, applied by the block-task launchers before JAX starts.
+
+With jaxlib >= 0.10 on the CPU, MJX's batched Cholesky deadlocked with two XLA CPU threads (both
+pool threads waited on work queued behind themselves; 6 of 6 runs of the tower scene on a 2-core
+machine); one thread (``PJRT_NPROC=1``) ran every time. Without
+``--xla_cpu_use_fusion_emitters=false`` one batched step can take seconds. Both are environment
+settings that jaxlib reads when its CPU client starts, so :func:`configure_mjx_cpu` must run before
+the first JAX computation; a value the user set is kept.
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Callable
+
+FUSION_FLAG = "--xla_cpu_use_fusion_emitters=false"
+
+
+def configure_mjx_cpu(log: Callable[[str], None] = print) -> dict:
+    """Set ``PJRT_NPROC=1`` (unless set) and add the fusion flag to ``XLA_FLAGS`` (unless present).
+
+    Returns the settings in effect. Harmless on a GPU machine (they only shape the CPU client).
+    """
+    changed = []
+    if "PJRT_NPROC" not in os.environ:
+        os.environ["PJRT_NPROC"] = "1"
+        changed.append("PJRT_NPROC=1")
+    flags = os.environ.get("XLA_FLAGS", "")
+    if "xla_cpu_use_fusion_emitters" not in flags:
+        os.environ["XLA_FLAGS"] = f"{flags} {FUSION_FLAG}".strip()
+        changed.append(FUSION_FLAG)
+    if changed:
+        log(f"[mjx cpu] {' '.join(changed)} (MJX on the CPU; see unisafe_jax.envs.blocks.cpu)")
+    return {"PJRT_NPROC": os.environ["PJRT_NPROC"], "XLA_FLAGS": os.environ["XLA_FLAGS"]}
+
+
+__all__ = ["configure_mjx_cpu", "FUSION_FLAG"]
