@@ -41,15 +41,25 @@ METHODS = {
     "jrd": ("jrd_abs", [], 0.0),
     "jrd_floor": ("jrd", [], 0.0),
     "pairwise_cs": ("pairwise_cs", [], 0.0),
+    "pairwise_cs_img": ("pairwise_cs", ["--imagined-horizon", "15"], 0.0),
     "jrd_plus_0.3": ("jrd_abs", [], +0.3),
     "jrd_minus_0.3": ("jrd_abs", [], -0.3),
 }
 LABELS = {"total": "TotalUncertainty", "ensemble_rssm": "EnsembleRSSM", "max_aleatoric": "MaxAleatoric",
           "density_za": "DensityEst (z, a)", "density_z": "DensityEst (z)", "jrd": "JRD (ε̂)",
           "jrd_floor": "log max(JRD, 1e-6) (ε̂)",
-          "pairwise_cs": "Pairwise Cauchy–Schwarz (ε̂, not in the paper)", "jrd_plus_0.3": "JRD (ε̂ + 0.3)",
+          "pairwise_cs": "Pairwise Cauchy–Schwarz (ε̂, not in the paper)",
+          "pairwise_cs_img": "Pairwise C–S, ensemble also on imagination (ε̂, not in the paper)", "jrd_plus_0.3": "JRD (ε̂ + 0.3)",
           "jrd_minus_0.3": "JRD (ε̂ − 0.3)"}
 ENSEMBLE_HEADS = 10
+
+
+def _uq_tag(extra) -> str:
+    """Stage-name tag of a method's extra train_uncertainty arguments."""
+    tag = "_unitvar" if "--unit-variance" in extra else ""
+    if "--imagined-horizon" in extra:
+        tag += f"_img{extra[list(extra).index('--imagined-horizon') + 1]}"
+    return tag
 
 
 def markdown(summary: dict, sizes, seeds, eps: dict) -> str:
@@ -98,8 +108,7 @@ def main(argv=None) -> dict:
             base = wm_ens if method == "ensemble_rssm" else wm
             key = (method, tuple(extra))
             if key not in uqs:
-                uqs[key] = pipe.uncertainty(base, data, method, seed, extra=extra,
-                                            tag="_unitvar" if extra else "")
+                uqs[key] = pipe.uncertainty(base, data, method, seed, extra=extra, tag=_uq_tag(extra))
             uq = uqs[key]
             info = read_json(Path(uq["dir"]) / "uncertainty.json")
             eps_hat = info["epsilon_hat"]
@@ -108,7 +117,7 @@ def main(argv=None) -> dict:
             eps = float(eps_hat) + offset
             reach = pipe.reachability(base, data, "unisafe", seed, "bands", uq=uq, method=method,
                                       epsilon=eps if offset else None,
-                                      tag=f"_eps{offset:+.1f}" if offset else "")
+                                      tag=_uq_tag(extra) + (f"_eps{offset:+.1f}" if offset else ""))
             res = P.evaluate(out, f"{name}_s{seed}", gt, Path(base["dir"]), Path(reach["dir"]), "bands", sizes,
                              seed, uq_dir=Path(uq["dir"]), method=method, epsilon=eps, challenging=False)
             res.update(seed=seed, auroc_ood=info.get("auroc_ood"), tpr_ood=info.get("tpr_ood"),

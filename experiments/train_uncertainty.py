@@ -125,8 +125,18 @@ def main(argv=None):
                         help="calibration trajectories held out to measure the ID false-positive rate")
     parser.add_argument("--band-y", type=float, default=0.6, help="Dubins OOD bands |y| > band_y")
     parser.add_argument("--no-sample-posterior", action="store_true", help="encode with posterior means")
+    parser.add_argument("--imagined-horizon", type=int, default=0,
+                        help="also train the ensemble on H-step world-model imagination from posterior starts of "
+                             "the training split, with the dataset's actions (0: posterior transitions only, as "
+                             "the paper; needs --world-model)")
+    parser.add_argument("--imagined-starts", type=int, default=20000, help="imagination starts (sampled)")
     parser.add_argument("--no-progress", action="store_true")
     args = parser.parse_args(argv)
+    if args.imagined_horizon:
+        if args.imagined_horizon < 2:
+            parser.error(f"--imagined-horizon must be 0 or >= 2, got {args.imagined_horizon}")
+        if args.world_model is None:
+            parser.error("--imagined-horizon needs --world-model")
     p = select_preset(PRESETS, args.preset)
     out = ensure_out_dir(args.out)
     key = jax.random.PRNGKey(args.seed)
@@ -155,9 +165,20 @@ def main(argv=None):
                                          hidden_mults=p["hidden_mults"], compute_dtype=args.compute_dtype,
                                          unit_variance=args.unit_variance,
                                          **p["ensemble"]), num_steps=args.steps)
-        params, train_metrics = train_ensemble(config, k_train, inputs.reshape(-1, inputs.shape[-1]),
-                                               targets.reshape(-1, d_out), mask.reshape(-1),
+        x, y, m = inputs.reshape(-1, inputs.shape[-1]), targets.reshape(-1, d_out), mask.reshape(-1)
+        if args.imagined_horizon:
+            from unisafe_jax.uncertainty.imagined import imagined_pairs
+            from unisafe_jax.world_model import load_world_model
+
+            wm_config, wm_params = load_world_model(args.world_model)
+            xi, yi = imagined_pairs(wm_params, wm_config, train["feat"], train["action"], train["length"],
+                                    args.imagined_horizon, args.imagined_starts, jax.random.fold_in(key, 2))
+            x, y, m = np.concatenate([x, xi]), np.concatenate([y, yi]), np.concatenate([m, np.ones(len(xi), bool)])
+            train_metrics_extra = {"imagined_pairs": int(len(xi)), "imagined_horizon": args.imagined_horizon}
+        params, train_metrics = train_ensemble(config, k_train, x, y, m,
                                                out_dir=out / "train_ensemble", progress=progress)
+        if args.imagined_horizon:
+            train_metrics = {**train_metrics, **train_metrics_extra}
         save_ensemble(out / "params", params, config)
     elif method in ("density_z", "density_za"):
         dim = f_dim if method == "density_z" else f_dim + a_dim

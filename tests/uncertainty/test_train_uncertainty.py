@@ -61,3 +61,12 @@ def test_pipeline(latents, tmp_path, method):
         u32 = np.asarray(uncertainty_pure(method, slow["config"])(slow["params"], zz, aa))
         u16 = np.asarray(uncertainty_pure(method, fast["config"])(fast["params"], zz, aa))
         assert np.median(np.abs(u16 - u32)) < 0.1
+
+
+@pytest.mark.parametrize("extra", [["--imagined-horizon", "1"], ["--imagined-horizon", "5"]])
+def test_imagined_horizon_arguments_are_checked(latents, tmp_path, extra):
+    """H = 1 is rejected; H >= 2 needs the world model (latents alone cannot be imagined)."""
+    with pytest.raises(SystemExit):
+        tu.main(["--latents", str(latents), "--method", "pairwise_cs", "--preset", "smoke",
+                 "--out", str(tmp_path / "u")] + extra)
+    assert not (tmp_path / "u" / "uncertainty.json").exists()

@@ -2,6 +2,7 @@
 
     jrd.py        closed-form quadratic-Renyi Jensen divergence of K diagonal Gaussians (log space)
     cauchy_schwarz.py  pairwise Cauchy-Schwarz divergence of the members (JRD without its ceiling)
+    imagined.py   extra ensemble training pairs from world-model imagination (opt-in)
     ensemble.py   vmapped probabilistic ensemble of next-latent predictors, NLL training
     baselines.py  TotalUncertainty, MaxAleatoric scores
     flows.py      neural spline flow density (DensityEst baseline)
