@@ -69,7 +69,7 @@ def main(argv=None) -> dict:
         eps_list.append(eps)
         for v in VARIANTS:
             reach = pipe.reachability(wm, data, v, seed, "obstacle", uq=uq if v == "unisafe" else None,
-                                          method=args.uq_method)
+                                      method=args.uq_method)
             t0 = time.perf_counter()
             res = P.evaluate(out, f"{v}_s{seed}", gt, Path(wm["dir"]), Path(reach["dir"]), "obstacle", sizes,
                              seed, uq_dir=Path(uq["dir"]), method=args.uq_method, epsilon=eps)

@@ -31,19 +31,19 @@ from experiments._plots_results import calibration_histogram, uncertainty_heatma
 from unisafe_jax.cli import base_parser
 from unisafe_jax.io import read_json
 
-# name -> (uncertainty method, extra train_uncertainty args, epsilon offset)
+# name -> (uncertainty method, extra train_uncertainty args, epsilon offset, stage-name tag of the extras)
 METHODS = {
-    "total": ("total", ["--unit-variance"], 0.0),
-    "ensemble_rssm": ("ensemble_rssm", [], 0.0),
-    "max_aleatoric": ("max_aleatoric", [], 0.0),
-    "density_za": ("density_za", [], 0.0),
-    "density_z": ("density_z", [], 0.0),
-    "jrd": ("jrd_abs", [], 0.0),
-    "jrd_floor": ("jrd", [], 0.0),
-    "pairwise_cs": ("pairwise_cs", [], 0.0),
-    "pairwise_cs_img": ("pairwise_cs", ["--imagined-horizon", "15"], 0.0),
-    "jrd_plus_0.3": ("jrd_abs", [], +0.3),
-    "jrd_minus_0.3": ("jrd_abs", [], -0.3),
+    "total": ("total", ["--unit-variance"], 0.0, "_unitvar"),
+    "ensemble_rssm": ("ensemble_rssm", [], 0.0, ""),
+    "max_aleatoric": ("max_aleatoric", [], 0.0, ""),
+    "density_za": ("density_za", [], 0.0, ""),
+    "density_z": ("density_z", [], 0.0, ""),
+    "jrd": ("jrd_abs", [], 0.0, ""),
+    "jrd_floor": ("jrd", [], 0.0, ""),
+    "pairwise_cs": ("pairwise_cs", [], 0.0, ""),
+    "pairwise_cs_img": ("pairwise_cs", ["--imagined-horizon", "15"], 0.0, "_img15"),
+    "jrd_plus_0.3": ("jrd_abs", [], +0.3, ""),
+    "jrd_minus_0.3": ("jrd_abs", [], -0.3, ""),
 }
 LABELS = {"total": "TotalUncertainty", "ensemble_rssm": "EnsembleRSSM", "max_aleatoric": "MaxAleatoric",
           "density_za": "DensityEst (z, a)", "density_z": "DensityEst (z)", "jrd": "JRD (ε̂)",
@@ -52,14 +52,6 @@ LABELS = {"total": "TotalUncertainty", "ensemble_rssm": "EnsembleRSSM", "max_ale
           "pairwise_cs_img": "Pairwise C–S, ensemble also on imagination (ε̂, not in the paper)", "jrd_plus_0.3": "JRD (ε̂ + 0.3)",
           "jrd_minus_0.3": "JRD (ε̂ − 0.3)"}
 ENSEMBLE_HEADS = 10
-
-
-def _uq_tag(extra) -> str:
-    """Stage-name tag of a method's extra train_uncertainty arguments."""
-    tag = "_unitvar" if "--unit-variance" in extra else ""
-    if "--imagined-horizon" in extra:
-        tag += f"_img{extra[list(extra).index('--imagined-horizon') + 1]}"
-    return tag
 
 
 def markdown(summary: dict, sizes, seeds, eps: dict) -> str:
@@ -104,11 +96,11 @@ def main(argv=None) -> dict:
         wm_ens = pipe.world_model(data, seed, ensemble_heads=ENSEMBLE_HEADS) if "ensemble_rssm" in methods else None
         uqs = {}
         for name in methods:
-            method, extra, offset = METHODS[name]
+            method, extra, offset, tag = METHODS[name]
             base = wm_ens if method == "ensemble_rssm" else wm
             key = (method, tuple(extra))
             if key not in uqs:
-                uqs[key] = pipe.uncertainty(base, data, method, seed, extra=extra, tag=_uq_tag(extra))
+                uqs[key] = pipe.uncertainty(base, data, method, seed, extra=extra, tag=tag)
             uq = uqs[key]
             info = read_json(Path(uq["dir"]) / "uncertainty.json")
             eps_hat = info["epsilon_hat"]
@@ -117,7 +109,7 @@ def main(argv=None) -> dict:
             eps = float(eps_hat) + offset
             reach = pipe.reachability(base, data, "unisafe", seed, "bands", uq=uq, method=method,
                                       epsilon=eps if offset else None,
-                                      tag=_uq_tag(extra) + (f"_eps{offset:+.1f}" if offset else ""))
+                                      tag=tag + (f"_eps{offset:+.1f}" if offset else ""))
             res = P.evaluate(out, f"{name}_s{seed}", gt, Path(base["dir"]), Path(reach["dir"]), "bands", sizes,
                              seed, uq_dir=Path(uq["dir"]), method=method, epsilon=eps, challenging=False)
             res.update(seed=seed, auroc_ood=info.get("auroc_ood"), tpr_ood=info.get("tpr_ood"),

@@ -31,7 +31,7 @@ import numpy as np
 from unisafe_jax.cli import base_parser, ensure_out_dir, override, select_preset
 from unisafe_jax.io import atomic_save_npz, device_info, write_json
 from unisafe_jax.metrics import auroc
-from unisafe_jax.uncertainty import (METHODS, EnsembleConfig, FlowConfig, calibrate_threshold,
+from unisafe_jax.uncertainty import (ENSEMBLE_METHODS, METHODS, EnsembleConfig, FlowConfig, calibrate_threshold,
                                      make_uncertainty_fn, save_ensemble, save_flow, train_ensemble, train_flow)
 from unisafe_jax.uncertainty.latents import flat_valid, transition_pairs
 
@@ -137,6 +137,8 @@ def main(argv=None):
             parser.error(f"--imagined-horizon must be 0 or >= 2, got {args.imagined_horizon}")
         if args.world_model is None:
             parser.error("--imagined-horizon needs --world-model")
+        if args.method not in ENSEMBLE_METHODS:
+            parser.error(f"--imagined-horizon trains an ensemble; method {args.method!r} has none")
     p = select_preset(PRESETS, args.preset)
     out = ensure_out_dir(args.out)
     key = jax.random.PRNGKey(args.seed)
@@ -159,7 +161,7 @@ def main(argv=None):
     progress = not args.no_progress
     method = args.method
     train_metrics: dict = {}
-    if method in ("jrd", "jrd_abs", "pairwise_cs", "total", "max_aleatoric"):
+    if method in ENSEMBLE_METHODS:
         k = args.num_members or (10 if env.startswith("dubins") else 5)
         config = override(EnsembleConfig(num_members=k, d_in=f_dim + a_dim, d_out=d_out,
                                          hidden_mults=p["hidden_mults"], compute_dtype=args.compute_dtype,
@@ -174,11 +176,10 @@ def main(argv=None):
             xi, yi = imagined_pairs(wm_params, wm_config, train["feat"], train["action"], train["length"],
                                     args.imagined_horizon, args.imagined_starts, jax.random.fold_in(key, 2))
             x, y, m = np.concatenate([x, xi]), np.concatenate([y, yi]), np.concatenate([m, np.ones(len(xi), bool)])
-            train_metrics_extra = {"imagined_pairs": int(len(xi)), "imagined_horizon": args.imagined_horizon}
         params, train_metrics = train_ensemble(config, k_train, x, y, m,
                                                out_dir=out / "train_ensemble", progress=progress)
         if args.imagined_horizon:
-            train_metrics = {**train_metrics, **train_metrics_extra}
+            train_metrics = {**train_metrics, "imagined_pairs": int(len(xi)), "imagined_horizon": args.imagined_horizon}
         save_ensemble(out / "params", params, config)
     elif method in ("density_z", "density_za"):
         dim = f_dim if method == "density_z" else f_dim + a_dim

@@ -55,5 +55,12 @@ def test_subsampling_and_errors(tiny):
         imagined_pairs(params, cfg, feat, action, length, 1, 10, jax.random.PRNGKey(0))
     with pytest.raises(ValueError, match="longer than"):
         imagined_pairs(params, cfg, feat, action, np.array([3, 3, 3]), 5, 10, jax.random.PRNGKey(0))
+    # chunks smaller than the starts (last one padded) give the same pairs as one chunk
+    full = imagined_pairs(params, cfg, feat, action, length, 3, 100, jax.random.PRNGKey(0), chunk=100, sample=False)
+    parts = imagined_pairs(params, cfg, feat, action, length, 3, 100, jax.random.PRNGKey(0), chunk=3, sample=False)
+    np.testing.assert_allclose(parts[0], full[0], rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(parts[1], full[1], rtol=1e-5, atol=1e-6)
+    with pytest.raises(ValueError, match="disagree"):
+        imagined_pairs(params, cfg, feat, action[:, :-1], length, 3, 10, jax.random.PRNGKey(0))
     with pytest.raises(ValueError, match="feat must be"):
         imagined_pairs(params, cfg, feat[..., :-1], action, length, 3, 10, jax.random.PRNGKey(0))

@@ -63,10 +63,12 @@ def test_pipeline(latents, tmp_path, method):
         assert np.median(np.abs(u16 - u32)) < 0.1
 
 
-@pytest.mark.parametrize("extra", [["--imagined-horizon", "1"], ["--imagined-horizon", "5"]])
+@pytest.mark.parametrize("extra", [["--imagined-horizon", "1"], ["--imagined-horizon", "5"],
+                                   ["--imagined-horizon", "5", "--world-model", "WM", "--method", "density_z"]])
 def test_imagined_horizon_arguments_are_checked(latents, tmp_path, extra):
-    """H = 1 is rejected; H >= 2 needs the world model (latents alone cannot be imagined)."""
+    """H = 1 is rejected; H >= 2 needs the world model (latents alone cannot be imagined) and an
+    ensemble method."""
     with pytest.raises(SystemExit):
         tu.main(["--latents", str(latents), "--method", "pairwise_cs", "--preset", "smoke",
-                 "--out", str(tmp_path / "u")] + extra)
+                 "--out", str(tmp_path / "u")] + extra)   # a later --method overrides the first
     assert not (tmp_path / "u" / "uncertainty.json").exists()

@@ -19,7 +19,7 @@ from unisafe_jax.uncertainty.ensemble import (EnsembleConfig, EnsembleParams, en
                                               save_ensemble, train_ensemble)
 from unisafe_jax.uncertainty.flows import (FlowConfig, FlowParams, flow_log_prob, init_flow, load_flow, save_flow,
                                            train_flow)
-from unisafe_jax.uncertainty.interface import (METHODS, load_uncertainty, load_uncertainty_params, make_uncertainty_fn, uncertainty_pure,
+from unisafe_jax.uncertainty.interface import (ENSEMBLE_METHODS, METHODS, load_uncertainty, load_uncertainty_params, make_uncertainty_fn, uncertainty_pure,
                                                make_uncertainty_fn_all_actions)
 from unisafe_jax.uncertainty.jrd import DEFAULT_FLOOR, jrd, jrd_from_logvar, log_jrd, log_jrd_from_logvar
 
@@ -27,7 +27,7 @@ __all__ = [
     "max_aleatoric", "max_aleatoric_from_logvar", "total_variance", "calibrate_threshold",
     "min_calibration_size", "trajectory_scores", "EnsembleConfig", "EnsembleParams", "ensemble_apply",
     "ensemble_apply_logvar", "fast_inference", "gaussian_nll", "init_ensemble", "load_ensemble", "save_ensemble",
-    "train_ensemble", "FlowConfig", "FlowParams", "flow_log_prob", "init_flow", "train_flow", "load_flow", "save_flow", "load_uncertainty", "load_uncertainty_params", "uncertainty_pure", "METHODS",
+    "train_ensemble", "FlowConfig", "FlowParams", "flow_log_prob", "init_flow", "train_flow", "load_flow", "save_flow", "load_uncertainty", "load_uncertainty_params", "uncertainty_pure", "METHODS", "ENSEMBLE_METHODS",
     "make_uncertainty_fn", "make_uncertainty_fn_all_actions", "DEFAULT_FLOOR", "jrd", "jrd_from_logvar",
     "log_jrd", "log_jrd_from_logvar", "log_pairwise_cs", "log_pairwise_cs_from_logvar", "pairwise_cs_from_logvar",
 ]

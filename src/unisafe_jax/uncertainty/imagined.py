@@ -38,6 +38,8 @@ def imagined_pairs(wm_params, wm_config, feat, action, length, horizon: int, max
         raise ValueError(f"horizon must be >= 2 (one imagined step gives no new pair), got {horizon}")
     if max_starts < 1:
         raise ValueError(f"max_starts must be >= 1, got {max_starts}")
+    if action.shape[:2] != feat.shape[:2] or length.shape != feat.shape[:1]:
+        raise ValueError(f"feat {feat.shape}, action {action.shape} and length {length.shape} disagree on (N, T)")
     s = stoch_dim(wm_config)
     if feat.shape[-1] != s + wm_config.deter:
         raise ValueError(f"feat must be [stoch, deter] of size {s + wm_config.deter}, got {feat.shape[-1]}")
@@ -56,12 +58,15 @@ def imagined_pairs(wm_params, wm_config, feat, action, length, horizon: int, max
         states, _ = imagine(wm_params, wm_config, state, k, actions=acts, sample=sample)
         return get_feat(states), states.deter
 
+    chunk = min(chunk, len(starts))
     ins, outs = [], []
     for c in range(0, len(starts), chunk):
-        i, t = starts[c:c + chunk, 0], starts[c:c + chunk, 1]
+        n = min(chunk, len(starts) - c)
+        rows = np.arange(c, c + chunk) % len(starts)      # the last chunk padded by wrapping: one compile
+        i, t = starts[rows, 0], starts[rows, 1]
         acts = action[i[:, None], t[:, None] + steps[None, :]]            # (B, H, A): a_t .. a_{t+H-1}
         f, d = run(jnp.asarray(feat[i, t]), jnp.asarray(acts), jax.random.fold_in(k_img, c))
-        f, d = np.asarray(f), np.asarray(d)                                # state h = prior after a_{t+h}
+        f, d, acts = np.asarray(f)[:n], np.asarray(d)[:n], acts[:n]       # state h = prior after a_{t+h}
         ins.append(np.concatenate([f[:, :-1], acts[:, 1:]], -1).reshape(-1, f.shape[-1] + acts.shape[-1]))
         outs.append(d[:, 1:].reshape(-1, d.shape[-1]))
     return np.concatenate(ins), np.concatenate(outs)

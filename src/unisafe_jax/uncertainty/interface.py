@@ -34,7 +34,7 @@ from unisafe_jax.uncertainty.flows import FlowConfig, flow_log_prob
 from unisafe_jax.uncertainty.jrd import log_jrd_from_logvar
 
 METHODS = ("jrd", "jrd_abs", "pairwise_cs", "total", "max_aleatoric", "density_z", "density_za", "ensemble_rssm")
-_ENSEMBLE_METHODS = ("jrd", "jrd_abs", "pairwise_cs", "total", "max_aleatoric")
+ENSEMBLE_METHODS = ("jrd", "jrd_abs", "pairwise_cs", "total", "max_aleatoric")
 
 
 def _check_za(z, a):
@@ -45,7 +45,7 @@ def _check_za(z, a):
 def _raw_fn(method: str, params: Any, config: Any) -> Callable:
     if method not in METHODS:
         raise ValueError(f"unknown uncertainty method {method!r}; choose one of {list(METHODS)}")
-    if method in _ENSEMBLE_METHODS:
+    if method in ENSEMBLE_METHODS:
         if not isinstance(config, EnsembleConfig):
             raise TypeError(f"method {method!r} needs an EnsembleConfig, got {type(config).__name__}")
 
@@ -138,7 +138,7 @@ def load_uncertainty_params(out_dir, world_model_dir=None, fast: bool = False) -
     out_dir = Path(out_dir)
     info = read_json(out_dir / "uncertainty.json")
     method = info["method"]
-    if method in _ENSEMBLE_METHODS:
+    if method in ENSEMBLE_METHODS:
         params, config = load_ensemble(out_dir / "params")
         if fast:
             from unisafe_jax.uncertainty.ensemble import fast_inference
