@@ -70,6 +70,19 @@ def test_ood_only_smoke(tmp_path):
     assert set(res["per_seed"]) == {"jrd", "jrd_minus_0.3", "total", "pairwise_cs"}
     e = res["epsilon_first_seed"]
     assert e["jrd_minus_0.3"] == pytest.approx(e["jrd"] - 0.3)
+    # the drift diagnostic on the same stages: one share per imagined step, all in [0, 1]
+    from experiments import imagination_drift
+
+    st = tmp_path / "stages"
+    wm = next(d for d in st.glob("world_model_dataset_ood_only_*") if "ens" not in d.name)
+    uq = sorted(st.glob(f"uncertainty_*_{wm.name}"))
+    data = next(st.glob("dataset_ood_only_*"))
+    drift = imagination_drift.main(["--world-model", str(wm), "--data", str(data), "--preset", "smoke",
+                                    "--out", str(tmp_path / "drift"), "--uncertainty", *map(str, uq)])
+    assert len(drift["runs"]) == len(uq) == 3
+    for row in drift["runs"].values():
+        shares = row["imagined_above_eps_by_step"] + [row["posterior_above_eps"]]
+        assert len(shares) == 4 and all(0.0 <= x <= 1.0 for x in shares)
 
 
 def test_unknown_uq_method_is_rejected(tmp_path):

@@ -2,8 +2,8 @@
 
 The paper trains the ensemble on posterior transitions ``(feat_t, a_t) -> deter_{t+1}`` only, but
 the reachability solver queries it on *imagined* (prior) latents, which drift off the posterior
-ones (quick Dubins OOD-only model: 1% of held-out ID posterior transitions score above eps_hat,
-48% after 24 open-loop imagined steps with the trajectories' own actions). This module builds
+ones (quick Dubins OOD-only model, ``experiments.imagination_drift``: 1% of held-out ID posterior
+transitions score above eps_hat, 44% after 23 open-loop imagined steps with their own actions). This module builds
 extra pairs on that drift: from posterior starts of the training split, imagine ``horizon`` steps
 with the dataset's actions (so the actions stay in distribution) and pair each imagined latent and
 the next dataset action with the imagined next ``deter``. The targets are exact: ``deter`` is the
