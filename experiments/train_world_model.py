@@ -3,8 +3,10 @@
     python -m experiments.train_world_model --data DATA_DIR --preset {smoke,quick,paper} --out WM_DIR
 
 DATA_DIR holds ``train/`` and (optionally) ``calibration/`` Trajectories (experiments.dubins_dataset
-or experiments.blocks_dataset); held-out metrics use ``calibration/`` or, without it, the last
-``--eval-fraction`` of ``train/``. WM_DIR receives the resumable training run (config.json,
+or experiments.blocks_dataset); held-out metrics use ``calibration/`` when it holds failures,
+else a seeded hold-out of ``--eval-fraction`` of ``train/`` stratified on failure trajectories and
+left out of training (the Dubins calibration split is expert-only: no failures to score);
+``--eval-split`` forces either. WM_DIR receives the resumable training run (config.json,
 checkpoints/, metrics.jsonl; rerunning the same command resumes), ``world_model.json`` (held-out
 failure accuracy / balanced accuracy, recon_mse, per-step 20-step imagination_mse, train_steps,
 steps_per_second, device) and ``open_loop.png`` (true / reconstructed / imagined frames).
@@ -30,17 +32,48 @@ from unisafe_jax.world_model.model import failure_class_weights
 MAX_EVAL = {"smoke": 8, "quick": 100, "paper": None}
 
 
-def _split(data: Path, eval_fraction: float, max_eval: int | None):
+def _has_both_classes(traj) -> bool:
+    lab = np.asarray(traj.label)[traj.valid_mask()]
+    return bool(np.any(lab < 0) and np.any(lab > 0))
+
+
+def _holdout(train, eval_fraction: float, seed: int = 0):
+    """Seeded hold-out of ``eval_fraction`` of the train trajectories, stratified on whether a
+    trajectory contains a failure (so the failure metrics have both classes) -> (train, held)."""
+    fails = np.any((np.asarray(train.label) < 0) & train.valid_mask(), axis=1)
+    rng = np.random.default_rng(seed)
+    held = []
+    for group in (np.flatnonzero(fails), np.flatnonzero(~fails)):
+        k = int(round(eval_fraction * group.size))
+        if group.size > 1:
+            k = min(max(k, 1), group.size - 1)  # at least one held out, one kept, where there are two
+        held.append(rng.choice(group, k, replace=False) if k > 0 else group[:0])
+    held = np.sort(np.concatenate(held))
+    if held.size == 0 or held.size >= train.num:
+        raise ValueError(f"--eval-fraction {eval_fraction} of {train.num} train trajectories holds out "
+                         f"{held.size}: need at least one held out and one left to train on")
+    keep = np.setdiff1d(np.arange(train.num), held)
+    return train.select(keep), train.select(held)
+
+
+def _split(data: Path, eval_fraction: float, max_eval: int | None, eval_split: str = "auto"):
+    """(train, held-out, description). ``eval_split``: ``calibration`` (the calibration split),
+    ``train`` (a stratified hold-out of train, see :func:`_holdout`) or ``auto``: calibration when
+    it holds both safe and failure steps (else its failure balanced accuracy is undefined; the
+    Dubins calibration split is expert-only), otherwise a hold-out of train when train has both,
+    otherwise calibration."""
+    if eval_split not in ("auto", "calibration", "train"):
+        raise ValueError(f"eval_split must be auto, calibration or train, got {eval_split!r}")
     train = load_trajectories(data / "train")
-    if (data / "calibration").exists():
-        held = load_trajectories(data / "calibration")
+    has_cal = (data / "calibration").exists()
+    if eval_split == "calibration" and not has_cal:
+        raise FileNotFoundError(f"{data / 'calibration'}: missing (asked for --eval-split calibration)")
+    held = load_trajectories(data / "calibration") if has_cal and eval_split != "train" else None
+    if held is not None and (eval_split == "calibration" or _has_both_classes(held) or not _has_both_classes(train)):
         source = "calibration"
     else:
-        n_eval = max(1, int(round(eval_fraction * train.num)))
-        if n_eval >= train.num:
-            raise ValueError(f"--eval-fraction {eval_fraction} leaves no training trajectories")
-        held, train = train.select(np.arange(train.num - n_eval, train.num)), train.select(np.arange(train.num - n_eval))
-        source = f"last {n_eval} of train"
+        train, held = _holdout(train, eval_fraction)
+        source = f"stratified {held.num} of train (held out of training)"
     if max_eval is not None and held.num > max_eval:  # a seeded subset (splits may be ordered by policy)
         held = held.select(np.sort(np.random.default_rng(0).choice(held.num, max_eval, replace=False)))
     return train, held, source
@@ -73,7 +106,10 @@ def main(argv=None):
     p = base_parser(__doc__.splitlines()[0])
     p.add_argument("--data", type=Path, required=True, help="dataset directory with train/ [calibration/]")
     p.add_argument("--steps", type=int, default=None, help="override the preset's training steps")
-    p.add_argument("--eval-fraction", type=float, default=0.1, help="held-out fraction if no calibration/")
+    p.add_argument("--eval-fraction", type=float, default=0.1, help="train fraction held out when evaluating on train")
+    p.add_argument("--eval-split", choices=("auto", "calibration", "train"), default="auto",
+                   help="held-out set: calibration/, a stratified hold-out of train/, or auto (calibration if it "
+                        "has failures, else a hold-out of train if train has them)")
     p.add_argument("--max-eval", type=int, default=-1, help="held-out trajectories to evaluate (-1: preset)")
     p.add_argument("--obs-keys", default=None, help="comma-separated observation keys (default: all)")
     p.add_argument("--discrete", type=int, default=None, help="categorical classes (0: Gaussian latent)")
@@ -85,7 +121,7 @@ def main(argv=None):
     args = p.parse_args(argv)
     out = ensure_out_dir(args.out)
     max_eval = MAX_EVAL[args.preset] if args.max_eval < 0 else args.max_eval
-    train, held, source = _split(args.data, args.eval_fraction, max_eval)
+    train, held, source = _split(args.data, args.eval_fraction, max_eval, args.eval_split)
     keys = args.obs_keys.split(",") if args.obs_keys else None
     overrides = {k: v for k, v in dict(discrete=args.discrete, stoch=args.stoch, ensemble_heads=args.ensemble_heads,
                                        compute_dtype=args.compute_dtype).items() if v is not None}
