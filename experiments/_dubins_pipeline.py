@@ -159,7 +159,7 @@ class Pipeline:
     def world_model(self, data: dict, seed: int, ensemble_heads: int = 0) -> dict:
         s = self.sizes
         cfg = {"data": data["hash"], "seed": seed, "preset": s.stage_preset, "steps": s.wm_steps,
-               "ensemble_heads": ensemble_heads}
+               "ensemble_heads": ensemble_heads, "eval_split": "auto"}  # auto: stratified train hold-out
         argv = ["--data", data["dir"], "--preset", s.stage_preset, "--seed", seed] + self._np()
         if s.wm_steps is not None:
             argv += ["--steps", s.wm_steps]

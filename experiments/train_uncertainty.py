@@ -118,6 +118,9 @@ def main(argv=None):
     parser.add_argument("--steps", type=int, default=None, help="override training steps")
     parser.add_argument("--unit-variance", action="store_true",
                         help="train the ensemble by MSE (the paper's TotalUncertainty baseline; use with --method total)")
+    parser.add_argument("--min-logvar", type=float, default=None,
+                        help="ensemble log-variance floor in standardised target units (default -40: the authors' "
+                             "log-std -20); a higher floor keeps JRD's cross terms from vanishing")
     parser.add_argument("--compute-dtype", choices=("float32", "bfloat16"), default="float32")
     parser.add_argument("--alpha-trans", type=float, default=0.05)
     parser.add_argument("--alpha-cal", type=float, default=0.05)
@@ -166,7 +169,7 @@ def main(argv=None):
         config = override(EnsembleConfig(num_members=k, d_in=f_dim + a_dim, d_out=d_out,
                                          hidden_mults=p["hidden_mults"], compute_dtype=args.compute_dtype,
                                          unit_variance=args.unit_variance,
-                                         **p["ensemble"]), num_steps=args.steps)
+                                         **p["ensemble"]), num_steps=args.steps, min_logvar=args.min_logvar)
         x, y, m = inputs.reshape(-1, inputs.shape[-1]), targets.reshape(-1, d_out), mask.reshape(-1)
         if args.imagined_horizon:
             from unisafe_jax.uncertainty.imagined import imagined_pairs

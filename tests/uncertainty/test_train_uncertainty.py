@@ -34,7 +34,8 @@ def latents(tmp_path_factory):
 def test_pipeline(latents, tmp_path, method):
     out = tmp_path / method
     res = tu.main(["--latents", str(latents), "--method", method, "--preset", "smoke", "--out", str(out),
-                   "--no-progress", "--alpha-cal", "0.1", "--alpha-trans", "0.1"])
+                   "--no-progress", "--alpha-cal", "0.1", "--alpha-trans", "0.1"]
+                  + (["--min-logvar", "-6"] if method == "jrd" else []))
     info = read_json(out / "uncertainty.json")
     assert info["method"] == method and np.isfinite(info["epsilon_hat"])
     assert info["calibration"]["num_trajectories"] == 32  # 40 minus 20% held out
@@ -61,6 +62,12 @@ def test_pipeline(latents, tmp_path, method):
         u32 = np.asarray(uncertainty_pure(method, slow["config"])(slow["params"], zz, aa))
         u16 = np.asarray(uncertainty_pure(method, fast["config"])(fast["params"], zz, aa))
         assert np.median(np.abs(u16 - u32)) < 0.1
+        # --min-logvar reaches the ensemble: recorded, and no member predicts below the floor
+        from unisafe_jax.uncertainty.ensemble import ensemble_apply_std
+        assert info["config"]["min_logvar"] == -6.0 and slow["config"].min_logvar == -6.0
+        xx = np.concatenate([zz, aa], -1)
+        _, logvar = ensemble_apply_std(slow["params"], slow["config"], xx)
+        assert float(np.min(logvar)) >= -6.0
 
 
 @pytest.mark.parametrize("extra", [["--imagined-horizon", "1"], ["--imagined-horizon", "5"],
