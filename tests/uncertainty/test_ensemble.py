@@ -152,8 +152,14 @@ def test_unit_variance_training_fits_means():
                               unit_variance=True)
     x, y = _toy(np.random.default_rng(0), 2000)
     p, m = train_ensemble(cfg, jax.random.PRNGKey(0), x, y, progress=False)
-    mean, _ = ensemble_apply(p, cfg, x)
+    mean, var = ensemble_apply(p, cfg, x)
     assert np.mean((np.asarray(mean).mean(1) - y) ** 2) < 0.5 * np.var(y)
+    # its (untrained) variance head is ignored: every member has the target's own variance, so
+    # the members share a covariance and their JRD is >= 0
+    out_var = np.broadcast_to(np.square(np.asarray(p.norm["out_std"])), np.shape(var))
+    np.testing.assert_allclose(np.asarray(var), out_var, rtol=1e-5)
+    from unisafe_jax.uncertainty.jrd import jrd
+    assert float(np.min(np.asarray(jrd(mean, var)))) >= 0.0
 
 
 def test_inference_params_bf16_same_outputs():

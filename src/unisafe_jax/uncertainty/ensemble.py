@@ -224,10 +224,14 @@ def _check_x(x, d, name):
 
 
 def ensemble_apply_std(params: EnsembleParams, config: EnsembleConfig, x):
-    """Standardised-space outputs: x (B, d_in) -> mean, logvar (K, B, d_out)."""
+    """Standardised-space outputs: x (B, d_in) -> mean, logvar (K, B, d_out). A ``unit_variance``
+    ensemble (means trained by MSE) has log-variance 0 here: its variance head is never trained."""
     x = _pad_input(config, (x - params.norm["in_mean"]) / params.norm["in_std"])
     module = _module(config)
-    return jax.vmap(lambda p: module.apply({"params": p}, x))(params.members)
+    mean, logvar = jax.vmap(lambda p: module.apply({"params": p}, x))(params.members)
+    if config.unit_variance:
+        logvar = jnp.zeros_like(logvar)
+    return mean, logvar
 
 
 def ensemble_apply_logvar(params: EnsembleParams, config: EnsembleConfig, x):
