@@ -68,10 +68,12 @@ def _split(data: Path, eval_fraction: float, max_eval: int | None, eval_split: s
     has_cal = (data / "calibration").exists()
     if eval_split == "calibration" and not has_cal:
         raise FileNotFoundError(f"{data / 'calibration'}: missing (asked for --eval-split calibration)")
-    held = load_trajectories(data / "calibration") if has_cal and eval_split != "train" else None
-    if held is not None and (eval_split == "calibration" or _has_both_classes(held) or not _has_both_classes(train)):
-        source = "calibration"
-    else:
+    held, source = None, "calibration"
+    if has_cal and eval_split != "train":
+        held = load_trajectories(data / "calibration")
+        if eval_split == "auto" and not _has_both_classes(held) and _has_both_classes(train):
+            held = None  # its failure balanced accuracy would be undefined: score a hold-out of train
+    if held is None:
         train, held = _holdout(train, eval_fraction)
         source = f"stratified {held.num} of train (held out of training)"
     if max_eval is not None and held.num > max_eval:  # a seeded subset (splits may be ordered by policy)
