@@ -142,6 +142,11 @@ def main(argv=None):
             parser.error("--imagined-horizon needs --world-model")
         if args.method not in ENSEMBLE_METHODS:
             parser.error(f"--imagined-horizon trains an ensemble; method {args.method!r} has none")
+    if args.min_logvar is not None:
+        if args.method not in ENSEMBLE_METHODS:
+            parser.error(f"--min-logvar sets an ensemble's variance floor; method {args.method!r} has none")
+        if not args.min_logvar < EnsembleConfig.max_logvar:  # also rejects nan
+            parser.error(f"--min-logvar must be below the ceiling {EnsembleConfig.max_logvar}, got {args.min_logvar}")
     p = select_preset(PRESETS, args.preset)
     out = ensure_out_dir(args.out)
     key = jax.random.PRNGKey(args.seed)

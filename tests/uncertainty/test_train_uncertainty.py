@@ -79,3 +79,14 @@ def test_imagined_horizon_arguments_are_checked(latents, tmp_path, extra):
         tu.main(["--latents", str(latents), "--method", "pairwise_cs", "--preset", "smoke",
                  "--out", str(tmp_path / "u")] + extra)   # a later --method overrides the first
     assert not (tmp_path / "u" / "uncertainty.json").exists()
+
+
+@pytest.mark.parametrize("extra", [["--min-logvar", "2"], ["--min-logvar", "nan"],
+                                   ["--min-logvar", "-4", "--method", "density_z"]])
+def test_min_logvar_is_checked_before_any_work(latents, tmp_path, extra):
+    """A floor at or above the ceiling (or nan), or one for a method without an ensemble, is a usage
+    error raised before the output directory is created."""
+    with pytest.raises(SystemExit):
+        tu.main(["--latents", str(latents), "--method", "jrd", "--preset", "smoke",
+                 "--out", str(tmp_path / "u")] + extra)
+    assert not (tmp_path / "u").exists()
