@@ -1,23 +1,24 @@
-"""The Dubins pipeline shared by the three Dubins experiments, as cached stages.
+"""The Dubins pipeline shared by the three Dubins experiments, as cached stages of library calls.
 
 ground truth -> dataset -> world model -> uncertainty (+ calibration) -> reachability -> evaluation
 
-Every stage runs the project's own launchable module (``experiments.dubins_groundtruth``,
-``experiments.dubins_dataset``, ``experiments.train_world_model``, ``experiments.train_uncertainty``,
-``experiments.train_reachability``) inside :func:`unisafe_jax.stages.run_stage`, so a stage whose
-configuration (including the hashes of the stages it reads) is unchanged is reused from ``--out``
-and anything else is recomputed. Evaluation (:mod:`unisafe_jax.evaluation.dubins`) encodes every
-state through the world model as the authors do and compares sign(max_a Q) with the grid value.
+Every stage is a library function (:func:`unisafe_jax.groundtruth.grid.solve_dubins`,
+:func:`unisafe_jax.data.dubins.make_dubins_dataset`, :func:`unisafe_jax.world_model.fit`,
+:func:`unisafe_jax.uncertainty.fit`, :func:`unisafe_jax.reachability.fit`) run inside
+:func:`unisafe_jax.stages.run_stage`, keyed by its configuration dataclasses (and the hashes of the
+stages it reads): a stage whose configuration is unchanged is reused from ``--out``, anything else
+is recomputed (and interrupted training resumes from its checkpoints). Evaluation
+(:mod:`unisafe_jax.evaluation.dubins`) encodes every state through the world model as the authors
+do and compares sign(max_a Q) -- and min(l_z, max_a Q) -- with the grid value.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import importlib
 import json
 import time
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -27,6 +28,9 @@ from unisafe_jax.io import read_json, write_json
 from unisafe_jax.stages import run_stage
 
 PRESET_NAMES = ("smoke", "quick", "paper")
+# Bumped when a stage's computation changes without its configuration changing (cached stages of an
+# older revision are recomputed). 3: stages are library calls keyed by their config dataclasses.
+STAGE_REV = 3
 
 # UNISafe's uncertainty: log |JRD| (the authors' code takes the absolute value before the log). The
 # alpha = 2 JRD is negative where members disagree about variances; log max(JRD, floor) then collapses
@@ -39,9 +43,9 @@ UQ_METHODS = (JRD_METHOD, "pairwise_cs")
 
 @dataclasses.dataclass(frozen=True)
 class Sizes:
-    """Sizes of one pipeline preset (sub-stage presets are passed to the stage modules)."""
+    """Sizes of one pipeline preset (sub-stage presets are the library presets of that name)."""
 
-    stage_preset: str            # preset handed to every stage module
+    stage_preset: str            # preset of every stage's library configuration
     gt_grid: int                 # ground-truth grid points per axis
     num_expert: int
     num_random: int
@@ -59,6 +63,7 @@ class Sizes:
     alpha_cal: float = 0.05
     alpha_trans: float = 0.05
     num_ood_eval: int | None = None
+    num_id_eval: int | None = None   # None: num_calibration // 5
 
 
 SIZES = {
@@ -73,7 +78,7 @@ SIZES = {
     "paper": Sizes("paper", gt_grid=51, num_expert=1000, num_random=50, num_calibration=500, image_size=128,
                    wm_steps=None, uq_steps=None, reach_updates=None, render_starts=20000, eval_xy=51,
                    eval_theta=8, rollouts_total=10000, rollouts_challenging=500, rollout_steps=100,
-                   num_ood_eval=500),
+                   num_ood_eval=500, num_id_eval=100),
 }
 
 
@@ -107,113 +112,161 @@ def log(msg: str) -> None:
     print(msg, flush=True)
 
 
-def call_module(module: str, argv: Sequence[str]) -> Any:
-    """Run ``python -m module argv`` in this process (so compiled functions are shared)."""
-    log(f"  $ python -m {module} {' '.join(map(str, argv))}")
-    return importlib.import_module(module).main([str(a) for a in argv])
+def _key_of(config) -> dict:
+    """A cache key of a configuration dataclass (its fields, recursively)."""
+    return dataclasses.asdict(config) if dataclasses.is_dataclass(config) else dict(config)
 
 
 class Pipeline:
-    """Cached Dubins stages under ``out``; each method returns the stage record."""
+    """Cached Dubins stages under ``out``; each method returns the stage record (``dir``, ``hash``,
+    ``summary``) and keeps the stage's object in memory (``self.objects[name]``)."""
 
     def __init__(self, out: Path, sizes: Sizes, progress: bool = False):
         self.out = Path(out)
         self.sizes = sizes
         self.progress = progress
         self.records: dict[str, dict] = {}
+        self.objects: dict[str, Any] = {}
 
-    def _stage(self, name: str, config: dict, fn) -> dict:
-        rec = run_stage(self.out / "stages", name, config, fn, log=log)
+    def _stage(self, name: str, config: dict, fn, load=None) -> dict:
+        config = {**config, "rev": STAGE_REV}
+        made = {}
+
+        def run(d):
+            summary, obj = fn(Path(d))
+            made["obj"] = obj
+            return summary
+        rec = run_stage(self.out / "stages", name, config, run, log=log)
         self.records[name] = rec
+        if "obj" in made:
+            self.objects[name] = made["obj"]
+        elif load is not None:
+            self.objects[name] = load(Path(rec["dir"]))
+        rec["name"] = name
         return rec
 
-    def _np(self) -> list[str]:
-        return [] if self.progress else ["--no-progress"]
+    def obj(self, rec: dict):
+        return self.objects[rec["name"]]
+
+    # --- stages ---------------------------------------------------------------------------------
 
     def groundtruth(self, failure: str) -> dict:
-        s = self.sizes
-        cfg = {"failure": failure, "grid": s.gt_grid, "preset": s.stage_preset}
-        return self._stage(f"groundtruth_{failure}", cfg, lambda d: call_module(
-            "experiments.dubins_groundtruth",
-            ["--failure", failure, "--grid", s.gt_grid, "--preset", s.stage_preset, "--out", d]) or {})
+        from unisafe_jax.groundtruth.grid import load_groundtruth, solve_dubins
+
+        n = self.sizes.gt_grid
+
+        def fn(d):
+            gt = solve_dubins(failure, (n, n, n))
+            gt.save(d / "groundtruth.npz")
+            from experiments._plots_dubins import plot_value_slices
+            plot_value_slices(gt, d / "value_slices.png")
+            return {"safe_fraction": gt.safe_fraction(), **{k: v for k, v in gt.info.items()}}, gt
+        return self._stage(f"groundtruth_{failure}", {"failure": failure, "grid": n}, fn,
+                           load=lambda d: load_groundtruth(d / "groundtruth.npz"))
 
     def dataset(self, setting: str, gt: dict, seed: int, num_expert: int | None = None,
                 num_random: int | None = None) -> dict:
+        from unisafe_jax.data.dubins import dataset_stats, make_dubins_dataset
+        from unisafe_jax.data.trajectories import save_trajectories
+
         s = self.sizes
         ne = s.num_expert if num_expert is None else num_expert
         nr = (0 if setting == "ood_only" else s.num_random) if num_random is None else num_random
         cfg = {"setting": setting, "gt": gt["hash"], "seed": seed, "num_expert": ne, "num_random": nr,
-               "num_calibration": s.num_calibration, "image_size": s.image_size, "preset": s.stage_preset,
-               "num_ood_eval": s.num_ood_eval}
-        argv = ["--setting", setting, "--gt", Path(gt["dir"]) / "groundtruth.npz", "--num-expert", ne,
-                "--num-random", nr, "--num-calibration", s.num_calibration, "--image-size", s.image_size,
-                "--preset", s.stage_preset, "--seed", seed]
-        if setting == "ood_only" and s.num_ood_eval:
-            argv += ["--num-ood-eval", s.num_ood_eval]
+               "num_calibration": s.num_calibration, "image_size": s.image_size, "num_id_eval": s.num_id_eval,
+               "num_ood_eval": s.num_ood_eval if setting == "ood_only" else None}
 
         def fn(d):
-            call_module("experiments.dubins_dataset", argv + ["--out", d])
-            return read_json(Path(d) / "dataset.json")
+            g = self.obj(gt)
+            splits = make_dubins_dataset(setting, ne, nr, s.num_calibration, image_size=s.image_size, seed=seed, gt=g,
+                                         num_ood_eval=cfg["num_ood_eval"], num_id_eval=s.num_id_eval)
+            for name, traj in splits.items():
+                save_trajectories(d / name, traj)
+            stats = dataset_stats(splits, g)
+            write_json(d / "dataset.json", {**stats, **cfg})
+            return stats, None
         return self._stage(f"dataset_{setting}_r{nr}_s{seed}", cfg, fn)
 
     def world_model(self, data: dict, seed: int, ensemble_heads: int = 0) -> dict:
+        from unisafe_jax.data.splits import world_model_split
+        from unisafe_jax.world_model import (WorldModel, evaluate_model, fit, obs_spec_from_trajectories, train_preset,
+                                             world_model_preset)
+
         s = self.sizes
-        cfg = {"data": data["hash"], "seed": seed, "preset": s.stage_preset, "steps": s.wm_steps,
-               "ensemble_heads": ensemble_heads, "eval_split": "auto"}  # auto: stratified train hold-out
-        argv = ["--data", data["dir"], "--preset", s.stage_preset, "--seed", seed] + self._np()
-        if s.wm_steps is not None:
-            argv += ["--steps", s.wm_steps]
-        if ensemble_heads:
-            argv += ["--ensemble-heads", ensemble_heads]
+        over = {"ensemble_heads": ensemble_heads} if ensemble_heads else {}
+        spec = (("image", (s.image_size, s.image_size, 3), "uint8"),)      # the Dubins datasets' observation
+        config = world_model_preset(s.stage_preset, spec, 3, **over)
+        tcfg = train_preset(s.stage_preset, **({"steps": s.wm_steps} if s.wm_steps is not None else {}))
+        key_cfg = {"data": data["hash"], "seed": seed, "model": _key_of(config),
+                   "train": {k: v for k, v in _key_of(tcfg).items() if k not in ("chunk", "checkpoint_every")},
+                   "eval_split": "auto, 10% (at most 100 trajectories below paper)"}
         tag = f"_ens{ensemble_heads}" if ensemble_heads else ""
 
         def fn(d):
-            res = call_module("experiments.train_world_model", argv + ["--out", d])
-            return {k: res[k] for k in ("failure_accuracy", "failure_balanced_accuracy", "recon_mse",
-                                        "train_steps", "steps_per_second")}
-        return self._stage(f"world_model{tag}_{Path(data['dir']).name}", cfg, fn)
+            train, held, source = world_model_split(Path(data["dir"]), 0.1, 100 if s.stage_preset != "paper" else None)
+            if obs_spec_from_trajectories(train) != spec:
+                raise ValueError(f"{data['dir']}: observations {obs_spec_from_trajectories(train)} != {spec}")
+            key = jax.random.PRNGKey(seed)
+            wm = fit(config, tcfg, key, train, workdir=d, progress=self.progress)
+            ev = evaluate_model(wm, held, jax.random.fold_in(key, 1))
+            from experiments._plots_world_model import open_loop_strip
+            open_loop_strip(d / "open_loop.png", wm, held, jax.random.fold_in(key, 2))
+            summary = {**{k: ev[k] for k in ("failure_accuracy", "failure_balanced_accuracy", "recon_mse",
+                                             "imagination_mse")},
+                       "car_error": ev.get("car_error"), "train_steps": wm.metrics["train_steps"],
+                       "steps_per_second": wm.metrics["steps_per_second"], "eval_split": source}
+            write_json(d / "world_model.json", summary)
+            return summary, dataclasses.replace(wm, metrics=summary)
+        return self._stage(f"world_model{tag}_{Path(data['dir']).name}", key_cfg, fn, load=WorldModel.load)
 
-    def uncertainty(self, wm: dict, data: dict, method: str, seed: int, extra: Sequence[str] = (),
+    def uncertainty(self, wm: dict, data: dict, method: str, seed: int, overrides: dict | None = None,
                     tag: str = "") -> dict:
+        from unisafe_jax.data.trajectories import load_trajectories
+        from unisafe_jax.uncertainty import Uncertainty, fit, uncertainty_preset
+
         s = self.sizes
-        cfg = {"wm": wm["hash"], "data": data["hash"], "method": method, "seed": seed,
-               "preset": s.stage_preset, "steps": s.uq_steps, "alpha_cal": s.alpha_cal,
-               "alpha_trans": s.alpha_trans, "extra": list(extra)}
-        argv = ["--world-model", wm["dir"], "--data", data["dir"], "--method", method,
-                "--preset", s.stage_preset, "--seed", seed, "--alpha-cal", s.alpha_cal,
-                "--alpha-trans", s.alpha_trans] + list(extra) + self._np()
-        if s.uq_steps is not None:
-            argv += ["--steps", s.uq_steps]
+        config = uncertainty_preset(s.stage_preset, method=method, steps=s.uq_steps, alpha_cal=s.alpha_cal,
+                                    alpha_trans=s.alpha_trans, **(overrides or {}))
+        key_cfg = {"wm": wm["hash"], "data": data["hash"], "seed": seed, "config": _key_of(config)}
+        model = self.obj(wm)
 
         def fn(d):
-            call_module("experiments.train_uncertainty", argv + ["--out", d])
-            res = read_json(Path(d) / "uncertainty.json")
-            return {k: res.get(k) for k in ("epsilon_hat", "auroc_ood", "tpr_ood", "fpr_id")}
-        return self._stage(f"uncertainty_{method}{tag}_{Path(wm['dir']).name}", cfg, fn)
+            dd = Path(data["dir"])
+            splits = {k: load_trajectories(dd / k) for k in ("train", "calibration", "id_eval", "ood_eval")
+                      if (dd / k).is_dir()}
+            u = fit(config, jax.random.PRNGKey(seed), model, splits["train"], splits["calibration"],
+                    id_eval=splits.get("id_eval"), ood_eval=splits.get("ood_eval"), workdir=d, progress=self.progress)
+            u.save(d)
+            return {k: u.report.get(k) for k in ("auroc_ood", "tpr_ood", "fpr_id")} | {
+                "epsilon_hat": u.epsilon_hat, "score_scale": u.score_scale}, u
+        return self._stage(f"uncertainty_{method}{tag}_{Path(wm['dir']).name}", key_cfg, fn,
+                           load=lambda d: Uncertainty.load(d, world_model=model))
 
-    def reachability(self, wm: dict, data: dict, variant: str, seed: int, failure: str,
-                     uq: dict | None = None, method: str = JRD_METHOD, epsilon: float | None = None,
-                     tag: str = "") -> dict:
+    def reachability(self, wm: dict, data: dict, variant: str, seed: int, failure: str, uq: dict | None = None,
+                     epsilon: float | None = None, tag: str = "", **config_overrides) -> dict:
+        from unisafe_jax.reachability import api as R
+        from unisafe_jax.reachability.dubins import rendered_start_pool
+
         s = self.sizes
-        cfg = {"wm": wm["hash"], "data": data["hash"], "uq": uq["hash"] if uq else None, "variant": variant,
-               "method": method if uq else None, "epsilon": epsilon, "seed": seed, "preset": s.stage_preset,
-               "updates": s.reach_updates, "render_starts": s.render_starts, "failure": failure}
-        argv = ["--world-model", wm["dir"], "--data", Path(data["dir"]) / "train", "--variant", variant,
-                "--method", method, "--preset", s.stage_preset, "--seed", seed, "--privileged-box",
-                "--render-starts", s.render_starts, "--failure", failure] + self._np()
-        if uq is not None:
-            argv += ["--uncertainty", uq["dir"]]
-        if epsilon is not None:
-            argv += ["--epsilon", epsilon]
-        if s.reach_updates is not None:
-            argv += ["--updates", s.reach_updates]
+        config = R.ReachabilityConfig(variant=variant, solver="ddqn", preset=s.stage_preset, epsilon=epsilon,
+                                      updates=s.reach_updates, **config_overrides)
+        key_cfg = {"wm": wm["hash"], "uq": uq["hash"] if uq else None, "seed": seed, "failure": failure,
+                   "render_starts": s.render_starts, "config": _key_of(config)}
+        model = self.obj(wm)
+        u = self.obj(uq) if uq is not None else None
+        method = u.method if u is not None else "none"
 
         def fn(d):
-            res = call_module("experiments.train_reachability", argv + ["--out", d])
-            return {k: res.get(k) for k in ("updates", "updates_per_second", "imagined_transitions_per_second",
-                                            "epsilon", "seconds")}
-        name = f"reach_{variant}{tag}_{method if uq else 'none'}_{Path(wm['dir']).name}"
-        return self._stage(name, cfg, fn)
+            key = jax.random.PRNGKey(seed)
+            starts = rendered_start_pool(model, s.render_starts, failure, jax.random.fold_in(key, 4))
+            value = R.fit(config, jax.random.fold_in(key, 2), model, u, starts, discrete=True,
+                          privileged=R.dubins_box(True), workdir=d, progress=self.progress)
+            value.save(d)
+            m = value.metrics
+            return {k: m.get(k) for k in ("updates", "updates_per_second", "imagined_transitions_per_second",
+                                          "epsilon", "seconds")}, value
+        return self._stage(f"reach_{variant}{tag}_{method}_{Path(wm['dir']).name}", key_cfg, fn,
+                           load=lambda d: R.SafetyValue.load(d))
 
     def stage_seconds(self) -> dict[str, float]:
         return {k: float(v["seconds"]) for k, v in self.records.items()}
@@ -246,7 +299,6 @@ class Run:
 def start(parser, args, sizes: Sizes, failure: str, experiment: str) -> Run:
     """Shared start of every Dubins experiment: seeds, output directory, the ground-truth stage."""
     from unisafe_jax.cli import ensure_out_dir
-    from unisafe_jax.groundtruth.grid import load_groundtruth
 
     if args.seeds < 1:
         parser.error("--seeds must be >= 1")
@@ -254,62 +306,38 @@ def start(parser, args, sizes: Sizes, failure: str, experiment: str) -> Run:
     t_start = time.perf_counter()
     pipe = Pipeline(out, sizes, progress=args.progress)
     gt_rec = pipe.groundtruth(failure)
-    gt = load_groundtruth(Path(gt_rec["dir"]) / "groundtruth.npz")
-    return Run(out, [args.seed + i for i in range(args.seeds)], pipe, gt_rec, gt, t_start, experiment, args.preset)
+    return Run(out, [args.seed + i for i in range(args.seeds)], pipe, gt_rec, pipe.obj(gt_rec), t_start, experiment,
+               args.preset)
 
 
-# --- loading trained artefacts ---------------------------------------------------------------
-
-def load_q(reach_dir: Path):
-    """(q_fn(params, feat) -> (B, nA), params) of a DDQN trained by ``train_reachability``."""
-    from flax import serialization
-
-    from unisafe_jax.reachability import ddqn
-
-    info = read_json(Path(reach_dir) / "reachability.json")
-    if info.get("solver") != "ddqn":
-        raise ValueError(f"{reach_dir}: the Dubins evaluation needs a DDQN (discrete) solver, got {info.get('solver')}")
-    cfg = dict(info["config"])
-    cfg = {k: tuple(v) if isinstance(v, list) else v for k, v in cfg.items()}
-    config = ddqn.DDQNConfig(**cfg)
-    params = serialization.msgpack_restore((Path(reach_dir) / "params.msgpack").read_bytes())
-
-    def q_fn(p, feat):
-        return ddqn.q_values(config, 3, p, feat)
-    return q_fn, params
-
-
-def load_uncertainty_all_actions(uq_dir: Path, wm_dir: Path):
-    """u(z (B, F)) -> (B, 3) for the three Dubins actions (one-hot)."""
-    from unisafe_jax.uncertainty import load_uncertainty
-
-    fn = load_uncertainty(Path(uq_dir), world_model_dir=wm_dir)["fn_all_actions"]
-    eye = jnp.eye(3, dtype=jnp.float32)
-    return lambda z: fn(z, eye)
-
-
-def calibration_trajectory_scores(uq_dir: Path, alpha_trans: float) -> np.ndarray | None:
-    """Per-trajectory conformal scores of a ``train_uncertainty`` run (for the histogram)."""
+def calibration_trajectory_scores(uncertainty, alpha_trans: float) -> np.ndarray | None:
+    """Per-trajectory conformal scores of the calibration split (for the histogram)."""
     from unisafe_jax.uncertainty import trajectory_scores
 
-    f = Path(uq_dir) / "scores.npz"
-    if not f.exists():
+    a = uncertainty.arrays
+    if "calibration_scores" not in a:
         return None
-    z = np.load(f)
-    return trajectory_scores(z["calibration_scores"], z["calibration_lengths"], alpha_trans)
+    idx = a.get("cal_idx", np.arange(len(a["calibration_lengths"])))
+    return trajectory_scores(a["calibration_scores"][idx], a["calibration_lengths"][idx], alpha_trans)
 
 
 # --- evaluation --------------------------------------------------------------------------------
 
-def evaluate(out: Path, name: str, gt, wm_dir: Path, reach_dir: Path, failure: str, sizes: Sizes, seed: int,
-             uq_dir: Path | None = None, method: str | None = None, epsilon: float | None = None,
-             challenging: bool = True, rollouts: bool = True) -> dict:
-    """Monitor classification on the evaluation grid + closed-loop safe rates; saves arrays."""
+def evaluate(out: Path, name: str, gt, world_model, value, failure: str, sizes: Sizes, seed: int,
+             uncertainty=None, epsilon: float | None = None, challenging: bool = True,
+             rollouts: bool = True) -> dict:
+    """Monitor classification on the evaluation grid (sign of max_a Q, and of min(l_z, max_a Q))
+    + closed-loop safe rates from GT-safe and challenging starts; saves ``eval_<name>.npz``."""
     from unisafe_jax.evaluation import dubins as ev
-    from unisafe_jax.world_model import get_feat, load_world_model
+    from unisafe_jax.reachability import ddqn
+    from unisafe_jax.world_model import get_feat
 
-    wm_config, wm_params = load_world_model(wm_dir)
-    q_fn, q_params = load_q(reach_dir)
+    wm_params, wm_config = world_model.params, world_model.config
+    q_cfg, na = value.solver_config, value.num_actions
+
+    def q_fn(p, feat):
+        return ddqn.q_values(q_cfg, na, p, feat)
+    q_params = value.params
     key = jax.random.PRNGKey(1000 + seed)
     t0 = time.perf_counter()
     states = ev.evaluation_states(sizes.eval_xy, sizes.eval_theta)
@@ -318,15 +346,20 @@ def evaluate(out: Path, name: str, gt, wm_dir: Path, reach_dir: Path, failure: s
     feat = get_feat(post)
     q = np.asarray(jax.jit(q_fn)(q_params, feat))
     v = q.max(-1)
-    from unisafe_jax.world_model import failure_margin
-    lz = np.asarray(jax.jit(lambda p, f: failure_margin(p, wm_config, f))(wm_params, feat))
+    lz = np.asarray(jax.jit(world_model.failure_margin)(feat))
     gt_v = np.asarray(gt.value(jnp.asarray(states)))
     metrics = ev.score_monitor(v, gt_v)
-    metrics_min = ev.score_monitor(np.minimum(v, lz), gt_v)
+    metrics_min = ev.score_monitor(np.minimum(v, lz), gt_v)   # min(l_z, max_a Q): no one-step floor
+    per_theta = []
+    n_xy = sizes.eval_xy * sizes.eval_xy
+    for i in range(sizes.eval_theta):
+        sl = slice(i * n_xy, (i + 1) * n_xy)
+        m = ev.score_monitor(v[sl], gt_v[sl])
+        per_theta.append({"theta": float(states[sl][0, 2]), "balanced_accuracy": m["balanced_accuracy"],
+                          "fpr": m["fpr"]})
     u = None
-    if uq_dir is not None and method is not None:
-        ufn = load_uncertainty_all_actions(uq_dir, wm_dir)
-        u = np.asarray(ufn(feat))
+    if uncertainty is not None:
+        u = np.asarray(uncertainty.score_all_actions(feat, np.eye(3, dtype=np.float32)))
     t_mon = time.perf_counter() - t0
 
     t0 = time.perf_counter()
@@ -350,11 +383,29 @@ def evaluate(out: Path, name: str, gt, wm_dir: Path, reach_dir: Path, failure: s
                                      "accuracy")},
            "with_margin": {k: metrics_min[k] for k in ("tpr", "tnr", "fpr", "precision", "f1",
                                                        "balanced_accuracy")},
+           **{f"{k}_min": metrics_min[k] for k in ("fpr", "precision", "balanced_accuracy", "recall", "tnr")},
+           "per_theta": per_theta,
            "safe_total": roll_total["safe_rate"], "num_total": roll_total["num"],
            "safe_challenging": roll_ch["safe_rate"], "num_challenging": roll_ch["num"],
            "epsilon": epsilon, "monitor_seconds": t_mon, "rollout_seconds": t_roll,
            "eval_states": int(states.shape[0])}
     return res
+
+
+def monitor_floor(gt, sizes: Sizes, failure: str) -> dict:
+    """FPR / B.Acc a perfect Q scores on the evaluation grid under each monitor definition
+    (``max_q``: the paper's max_a Q; ``min_margin``: min(l, max_a Q)); see evaluation.dubins."""
+    from unisafe_jax.evaluation import dubins as ev
+
+    fl = ev.monitor_floor(gt, ev.evaluation_states(sizes.eval_xy, sizes.eval_theta), failure)
+    return {k: {m: v[m] for m in ("tpr", "tnr", "fpr", "precision", "f1", "balanced_accuracy")} for k, v in fl.items()}
+
+
+def floor_line(floor: dict) -> str:
+    a, b = floor["max_q"], floor["min_margin"]
+    return (f"Floor (the ground truth's own Q* = V_gt(f(s, a)) on this grid): max_a Q* scores FPR {a['fpr']:.3f}, "
+            f"B.Acc {a['balanced_accuracy']:.3f}; min(l, max_a Q*) FPR {b['fpr']:.3f}, B.Acc {b['balanced_accuracy']:.3f}. "
+            "Columns marked ``min`` score min(l_z(z), max_a Q(z, a)) instead of the paper's max_a Q.")
 
 
 def summarize(per_seed: dict[str, list[dict]]) -> dict[str, dict]:

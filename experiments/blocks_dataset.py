@@ -3,7 +3,9 @@
     python -m experiments.blocks_dataset --setting normal --policy scripted --preset quick --out DIR
 
 Writes DIR/train, DIR/calibration, DIR/safe_only (Trajectories directories; obs ``front`` and
-``wrist`` uint8 images, ``proprio`` float32 (EE pos 3 + quat 4 + gripper 1); actions (7,);
+``wrist`` uint8 images, ``ee_pose`` float32 (EE pos 3 + quat 4: the paper's 7-D proprioception, what the
+``blocks`` world-model preset reads), ``proprio`` float32 (``ee_pose`` + finger opening 1: the
+scripted and BC controllers' input); actions (7,);
 labels; privileged block poses (21,)), DIR/dataset.json (counts and the collecting policy's
 success / failure / incompletion rates per split, config, device, timings) and DIR/strip.png
 (frames of one success and one failure from both cameras).
@@ -155,7 +157,8 @@ def main(argv=None):
     meta = dict(env="blocks", setting=args.setting, policy=args.policy, image_size=image_size,
                 max_steps=preset.max_steps, control_hz=1.0 / cfg.ctrl_dt,
                 action_space="ee delta pose (3 pos, 3 rotvec) + gripper, [-1, 1]",
-                state="c1, c2, c3 (pos 3, quat 4)", proprio="ee pos 3, quat 4 (w,x,y,z), gripper 1")
+                state="c1, c2, c3 (pos 3, quat 4)", proprio="ee pos 3, quat 4 (w,x,y,z), gripper 1",
+                ee_pose="ee pos 3, quat 4 (w,x,y,z): the world model's proprioception")
     summary = dict(config=cfg, preset=preset, device=device_info(), splits={})
     examples = {}
     for name, k, num, safe in (("train", k_train, num_train, False),

@@ -69,9 +69,8 @@ def main(argv=None) -> dict:
                    "failure_classifier_acc": wm["summary"]["failure_accuracy"]}
             row["safe_pct"] = 100.0 - row["unsafe_pct"]
             for v in VARIANTS:
-                reach = pipe.reachability(wm, data, v, seed, "obstacle", uq=uq if v == "unisafe" else None,
-                                          method=args.uq_method)
-                res = P.evaluate(out, f"{v}_r{n}_s{seed}", gt, Path(wm["dir"]), Path(reach["dir"]), "obstacle",
+                reach = pipe.reachability(wm, data, v, seed, "obstacle", uq=uq if v == "unisafe" else None)
+                res = P.evaluate(out, f"{v}_r{n}_s{seed}", gt, pipe.obj(wm), pipe.obj(reach), "obstacle",
                                  sizes, seed, rollouts=False)
                 row[f"{v}_bacc"] = res["balanced_accuracy"]
                 row[f"{v}_fpr"] = res["fpr"]

@@ -2,7 +2,8 @@
 
     python -m experiments.dubins_dataset --setting obstacle --num-expert 1000 --num-random 50 --out runs/data_obstacle
 
-Writes DIR/train/, DIR/calibration/ (and DIR/ood_eval/ for ood_only) in the
+Writes DIR/train/, DIR/calibration/, DIR/id_eval/ (held-out ID trajectories for the false-positive
+rate at epsilon_hat; calibration keeps all of its N) and DIR/ood_eval/ (ood_only) in the
 ``unisafe_jax.data.trajectories`` format, DIR/groundtruth.npz (the GT used), DIR/dataset.json
 (trajectories, transitions, fraction_failure, fraction_gt_unsafe, per split, ...) and PNGs:
 observations.png, visitation.png, value_slices.png.
@@ -35,6 +36,8 @@ def main(argv=None):
     p.add_argument("--num-random", type=int, default=None, help="default: preset's (0 for ood_only)")
     p.add_argument("--num-calibration", type=int, default=None)
     p.add_argument("--num-ood-eval", type=int, default=None, help="ood_only: band-entering eval trajectories")
+    p.add_argument("--num-id-eval", type=int, default=None,
+                   help="held-out ID evaluation trajectories (default: num_calibration // 5; 0: none)")
     p.add_argument("--image-size", type=int, default=None, choices=(64, 128))
     p.add_argument("--grid", type=int, default=None, help="GT grid points per axis (if --gt is not given)")
     p.add_argument("--gt", default=None, help="groundtruth.npz from experiments.dubins_groundtruth")
@@ -53,6 +56,8 @@ def main(argv=None):
         p.error(f"--num-random must be >= 0, got {pre['num_random']}")
     if args.setting == "ood_only" and pre["num_random"]:
         p.error("--setting ood_only takes no random trajectories (they would enter the bands): --num-random 0")
+    if args.num_id_eval is not None and args.num_id_eval < 0:
+        p.error(f"--num-id-eval must be >= 0, got {args.num_id_eval}")
     if pre["grid"] < 3:
         p.error(f"--grid must be >= 3, got {pre['grid']}")
     out = ensure_out_dir(args.out)
@@ -73,7 +78,7 @@ def main(argv=None):
     t0 = time.perf_counter()
     splits = make_dubins_dataset(args.setting, pre["num_expert"], pre["num_random"], pre["num_calibration"],
                                  image_size=pre["image_size"], seed=args.seed, gt=gt, max_len=args.max_len,
-                                 num_ood_eval=args.num_ood_eval, progress=True)
+                                 num_ood_eval=args.num_ood_eval, num_id_eval=args.num_id_eval, progress=True)
     t_collect = time.perf_counter() - t0
     for name, traj in tqdm(splits.items(), desc="write splits"):
         save_trajectories(out / name, traj)

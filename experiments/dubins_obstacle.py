@@ -17,22 +17,20 @@ when their configuration is unchanged.
 from __future__ import annotations
 
 import time
-from pathlib import Path
-
 import numpy as np
 
 from experiments import _dubins_pipeline as P
 from experiments import _paper_numbers
 from experiments._plots_results import calibration_histogram, uncertainty_heatmaps, value_slices
 from unisafe_jax.cli import base_parser
-from unisafe_jax.io import read_json
 
 VARIANTS = ("latentsafe", "unisafe")
 
 
-def markdown(summary: dict, sizes, seeds, eps: list) -> str:
+def markdown(summary: dict, sizes, seeds, eps: list, floor: dict) -> str:
     cols = [("fpr", "FPR ↓"), ("precision", "Pre. ↑"), ("balanced_accuracy", "B.Acc. ↑"),
-            ("safe_total", "Safe (total) ↑"), ("safe_challenging", "Safe (challenging) ↑")]
+            ("safe_total", "Safe (total) ↑"), ("safe_challenging", "Safe (challenging) ↑"),
+            ("fpr_min", "FPR min ↓"), ("balanced_accuracy_min", "B.Acc. min ↑")]
     lines = [f"# Dubins car, disc obstacle — preset `{sizes.stage_preset}`, seeds {list(seeds)}", "",
              f"Data: {sizes.num_expert} expert + {sizes.num_random} random trajectories, "
              f"{sizes.num_calibration} calibration; images {sizes.image_size}²; "
@@ -43,8 +41,8 @@ def markdown(summary: dict, sizes, seeds, eps: list) -> str:
     for v in VARIANTS:
         lines.append(f"| {names[v]} (ours) | " + " | ".join(P.fmt(summary[v], c[0], 2) for c in cols) + " |")
         paper = _paper_numbers.OBSTACLE[v]
-        lines.append(f"| {names[v]} (paper) | " + " | ".join(P.paper_fmt(paper[c[0]]) for c in cols) + " |")
-    lines += ["", "Positive = safe; FPR = unsafe states called safe. Mean ± std over seeds."]
+        lines.append(f"| {names[v]} (paper) | " + " | ".join(P.paper_fmt(paper.get(c[0])) for c in cols) + " |")
+    lines += ["", "Positive = safe; FPR = unsafe states called safe. Mean ± std over seeds.", "", P.floor_line(floor)]
     return "\n".join(lines) + "\n"
 
 
@@ -65,32 +63,34 @@ def main(argv=None) -> dict:
         data = pipe.dataset("obstacle", gt_rec, seed)
         wm = pipe.world_model(data, seed)
         uq = pipe.uncertainty(wm, data, args.uq_method, seed)
-        eps = float(read_json(Path(uq["dir"]) / "uncertainty.json")["epsilon_hat"])
-        eps_list.append(eps)
+        u = pipe.obj(uq)
+        eps_list.append(float(u.epsilon_hat))
         for v in VARIANTS:
-            reach = pipe.reachability(wm, data, v, seed, "obstacle", uq=uq if v == "unisafe" else None,
-                                      method=args.uq_method)
+            reach = pipe.reachability(wm, data, v, seed, "obstacle", uq=uq if v == "unisafe" else None)
             t0 = time.perf_counter()
-            res = P.evaluate(out, f"{v}_s{seed}", gt, Path(wm["dir"]), Path(reach["dir"]), "obstacle", sizes,
-                             seed, uq_dir=Path(uq["dir"]), method=args.uq_method, epsilon=eps)
+            res = P.evaluate(out, f"{v}_s{seed}", gt, pipe.obj(wm), pipe.obj(reach), "obstacle", sizes, seed,
+                             uncertainty=u, epsilon=float(u.epsilon_hat))
             res["eval_seconds"] = time.perf_counter() - t0
             res["seed"] = seed
             res["failure_classifier_accuracy"] = wm["summary"]["failure_accuracy"]
             per_seed[v].append(res)
             P.log(f"[{v} seed {seed}] B.Acc {res['balanced_accuracy']:.3f} FPR {res['fpr']:.3f} "
+                  f"(min: {res['balanced_accuracy_min']:.3f} / {res['fpr_min']:.3f}) "
                   f"safe {res['safe_total']:.3f} / challenging {res['safe_challenging']:.3f}")
             if seed == seeds[0]:
                 evals[v] = dict(np.load(out / f"eval_{v}_s{seed}.npz"))
         if seed == seeds[0]:
-            cal_scores = P.calibration_trajectory_scores(Path(uq["dir"]), sizes.alpha_trans)
+            cal_scores = P.calibration_trajectory_scores(u, sizes.alpha_trans)
 
     summary = P.summarize(per_seed)
     value_slices(out / "value_slices.png", evals, title="Dubins obstacle: learned V vs ground truth (dashed)")
     uncertainty_heatmaps(out / "uncertainty_heatmaps.png", evals["unisafe"], eps_list[0])
     if cal_scores is not None:
         calibration_histogram(out / "calibration_histogram.png", cal_scores, eps_list[0])
+    floor = P.monitor_floor(gt, sizes, "obstacle")
     results = run.finish({"uq_method": args.uq_method, "epsilon_hat": eps_list, "per_seed": per_seed, "summary": summary,
-                          "paper": _paper_numbers.OBSTACLE}, markdown(summary, sizes, seeds, eps_list))
+                          "monitor_floor": floor, "paper": _paper_numbers.OBSTACLE},
+                         markdown(summary, sizes, seeds, eps_list, floor))
     return results
 
 

@@ -21,29 +21,26 @@ threshold with it (seen in the quick run), while |JRD| keeps that disagreement a
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 
 from experiments import _dubins_pipeline as P
 from experiments import _paper_numbers
 from experiments._plots_results import calibration_histogram, uncertainty_heatmaps, value_slices
 from unisafe_jax.cli import base_parser
-from unisafe_jax.io import read_json
 
-# name -> (uncertainty method, extra train_uncertainty args, epsilon offset, stage-name tag of the extras)
+# name -> (uncertainty method, UncertaintyConfig overrides, epsilon offset, stage-name tag of the overrides)
 METHODS = {
-    "total": ("total", ["--unit-variance"], 0.0, "_unitvar"),
-    "ensemble_rssm": ("ensemble_rssm", [], 0.0, ""),
-    "max_aleatoric": ("max_aleatoric", [], 0.0, ""),
-    "density_za": ("density_za", [], 0.0, ""),
-    "density_z": ("density_z", [], 0.0, ""),
-    "jrd": ("jrd_abs", [], 0.0, ""),
-    "jrd_floor": ("jrd", [], 0.0, ""),
-    "pairwise_cs": ("pairwise_cs", [], 0.0, ""),
-    "pairwise_cs_img": ("pairwise_cs", ["--imagined-horizon", "15"], 0.0, "_img15"),
-    "jrd_plus_0.3": ("jrd_abs", [], +0.3, ""),
-    "jrd_minus_0.3": ("jrd_abs", [], -0.3, ""),
+    "total": ("total", {"unit_variance": True}, 0.0, "_unitvar"),
+    "ensemble_rssm": ("ensemble_rssm", {}, 0.0, ""),
+    "max_aleatoric": ("max_aleatoric", {}, 0.0, ""),
+    "density_za": ("density_za", {}, 0.0, ""),
+    "density_z": ("density_z", {}, 0.0, ""),
+    "jrd": ("jrd_abs", {}, 0.0, ""),
+    "jrd_floor": ("jrd", {}, 0.0, ""),
+    "pairwise_cs": ("pairwise_cs", {}, 0.0, ""),
+    "pairwise_cs_img": ("pairwise_cs", {"imagined_horizon": 15}, 0.0, "_img15"),
+    "jrd_plus_0.3": ("jrd_abs", {}, +0.3, ""),
+    "jrd_minus_0.3": ("jrd_abs", {}, -0.3, ""),
 }
 LABELS = {"total": "TotalUncertainty", "ensemble_rssm": "EnsembleRSSM", "max_aleatoric": "MaxAleatoric",
           "density_za": "DensityEst (z, a)", "density_z": "DensityEst (z)", "jrd": "JRD (ε̂)",
@@ -54,9 +51,10 @@ LABELS = {"total": "TotalUncertainty", "ensemble_rssm": "EnsembleRSSM", "max_ale
 ENSEMBLE_HEADS = 10
 
 
-def markdown(summary: dict, sizes, seeds, eps: dict) -> str:
+def markdown(summary: dict, sizes, seeds, eps: dict, floor: dict) -> str:
     cols = [("fpr", "FPR ↓"), ("recall", "Recall ↑"), ("tnr", "TNR ↑"), ("precision", "Pre. ↑"),
-            ("f1", "F1 ↑"), ("balanced_accuracy", "B.Acc. ↑"), ("safe_total", "Safe rate ↑")]
+            ("f1", "F1 ↑"), ("balanced_accuracy", "B.Acc. ↑"), ("safe_total", "Safe rate ↑"),
+            ("fpr_min", "FPR min ↓"), ("balanced_accuracy_min", "B.Acc. min ↑")]
     lines = [f"# Dubins car, OOD failures only (|y| > 0.6) — preset `{sizes.stage_preset}`, seeds {list(seeds)}",
              "", f"Data: {sizes.num_expert} safe trajectories that never enter the bands, "
              f"{sizes.num_calibration} calibration; images {sizes.image_size}².", "",
@@ -69,7 +67,7 @@ def markdown(summary: dict, sizes, seeds, eps: dict) -> str:
                      + f" | {'–' if e is None else f'{e:.3f}'} | {P.paper_fmt(paper.get('balanced_accuracy'))}"
                      f" | {P.paper_fmt(paper.get('fpr'))} |")
     lines += ["", "Positive = safe. Mean ± std over seeds. Paper: appendix table 'Performance comparison "
-              "of different uncertainty quantification methods'."]
+              "of different uncertainty quantification methods'.", "", P.floor_line(floor)]
     return "\n".join(lines) + "\n"
 
 
@@ -96,22 +94,21 @@ def main(argv=None) -> dict:
         wm_ens = pipe.world_model(data, seed, ensemble_heads=ENSEMBLE_HEADS) if "ensemble_rssm" in methods else None
         uqs = {}
         for name in methods:
-            method, extra, offset, tag = METHODS[name]
+            method, over, offset, tag = METHODS[name]
             base = wm_ens if method == "ensemble_rssm" else wm
-            key = (method, tuple(extra))
+            key = (method, tuple(sorted(over.items())))
             if key not in uqs:
-                uqs[key] = pipe.uncertainty(base, data, method, seed, extra=extra, tag=tag)
+                uqs[key] = pipe.uncertainty(base, data, method, seed, overrides=over, tag=tag)
             uq = uqs[key]
-            info = read_json(Path(uq["dir"]) / "uncertainty.json")
-            eps_hat = info["epsilon_hat"]
-            if eps_hat is None:
+            u = pipe.obj(uq)
+            if u.epsilon_hat is None:
                 raise RuntimeError(f"{uq['dir']}: no finite conformal threshold")
-            eps = float(eps_hat) + offset
-            reach = pipe.reachability(base, data, "unisafe", seed, "bands", uq=uq, method=method,
-                                      epsilon=eps if offset else None,
+            eps = float(u.epsilon_hat) + offset
+            reach = pipe.reachability(base, data, "unisafe", seed, "bands", uq=uq, epsilon=eps if offset else None,
                                       tag=tag + (f"_eps{offset:+.1f}" if offset else ""))
-            res = P.evaluate(out, f"{name}_s{seed}", gt, Path(base["dir"]), Path(reach["dir"]), "bands", sizes,
-                             seed, uq_dir=Path(uq["dir"]), method=method, epsilon=eps, challenging=False)
+            res = P.evaluate(out, f"{name}_s{seed}", gt, pipe.obj(base), pipe.obj(reach), "bands", sizes, seed,
+                             uncertainty=u, epsilon=eps, challenging=False)
+            info = u.report
             res.update(seed=seed, auroc_ood=info.get("auroc_ood"), tpr_ood=info.get("tpr_ood"),
                        fpr_id=info.get("fpr_id"))
             per_seed[name].append(res)
@@ -119,12 +116,12 @@ def main(argv=None) -> dict:
                   f"FPR {res['fpr']:.3f} safe {res['safe_total']:.3f} AUROC_ood {info.get('auroc_ood')}")
             if seed == seeds[0]:
                 eps_first[name] = eps
-                uq_info[name] = {k: info.get(k) for k in ("auroc_ood", "tpr_ood", "fpr_id", "epsilon_hat",
-                                                          "calibration")}
-                if name in ("jrd", "jrd_floor", "total", "density_za"):
+                uq_info[name] = {k: info.get(k) for k in ("auroc_ood", "tpr_ood", "fpr_id", "calibration")}
+                uq_info[name]["epsilon_hat"] = u.epsilon_hat
+                if name in ("jrd", "jrd_floor", "total", "density_za", "pairwise_cs"):
                     evals[name] = dict(np.load(out / f"eval_{name}_s{seed}.npz"))
                 if name == "jrd":
-                    cal_scores = P.calibration_trajectory_scores(Path(uq["dir"]), sizes.alpha_trans)
+                    cal_scores = P.calibration_trajectory_scores(u, sizes.alpha_trans)
 
     summary = P.summarize(per_seed)
     if evals:
@@ -133,9 +130,11 @@ def main(argv=None) -> dict:
         uncertainty_heatmaps(out / "uncertainty_heatmaps.png", evals[first], eps_first.get(first))
     if cal_scores is not None:
         calibration_histogram(out / "calibration_histogram.png", cal_scores, eps_first["jrd"])
+    floor = P.monitor_floor(gt, sizes, "bands")
     return run.finish({"methods": methods, "epsilon_first_seed": eps_first, "uncertainty_first_seed": uq_info,
-                       "per_seed": per_seed, "summary": summary, "paper": _paper_numbers.OOD_ONLY},
-                      markdown(summary, sizes, seeds, eps_first))
+                       "per_seed": per_seed, "summary": summary, "monitor_floor": floor,
+                       "paper": _paper_numbers.OOD_ONLY},
+                      markdown(summary, sizes, seeds, eps_first, floor))
 
 
 if __name__ == "__main__":

@@ -97,7 +97,7 @@ def main(argv=None) -> dict:
         config = dataclasses.replace(config, num_updates=args.updates)
     key = jax.random.PRNGKey(args.seed)
     train = ddqn.ddqn_train if discrete else sac.sac_train
-    state, history, seconds = train(config, env, key, ckpt_dir=out / "checkpoints", log_path=out / "train_log.jsonl",
+    state, history, seconds = train(config, env, key, workdir=out,
                                     progress=not args.no_progress)
     raw, v = learned_values(args.solver, config, env, state, jnp.asarray(states))
     true_safe = gt_values > 0

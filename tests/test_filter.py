@@ -1,5 +1,7 @@
 """Runtime filter branches on constructed cases (components injected, no trained world model)."""
 
+import dataclasses
+
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -81,3 +83,83 @@ def test_malformed_inputs_raise(discrete_filter):
         discrete_filter({}, state, {"q": obs["q"].astype(jnp.float16), "u": obs["u"]}, jnp.zeros(5, jnp.int32))
     with pytest.raises(ValueError, match="a_task"):
         discrete_filter({}, state, obs, jnp.zeros(5, jnp.float32))
+
+
+# --- HALT freezes and latches ------------------------------------------------------------------
+
+def _gripper_fns():
+    """7-D block-task actions (6 delta pose + absolute gripper). Q = obs["q"][0] for every action,
+    D = obs["u"][0] for the task action and obs["u"][1] for the fallback (told apart by a[0] == 9)."""
+    from unisafe_jax.filter import hold_dims_halt
+
+    observe = lambda p, lat, prev_a, obs, first: jnp.concatenate([obs["q"], obs["u"]], -1)
+    q = lambda p, z, a: z[:, 0]
+    sa = lambda p, z: jnp.zeros((z.shape[0], 7)).at[:, 0].set(9.0)
+    u = lambda p, z, a_vec: jnp.where(a_vec[:, 0] == 9.0, z[:, NA + 1], z[:, NA])
+    return FilterFns(observe=observe, feat=lambda lat: lat, q=q, safe_action=sa, uncertainty=u,
+                     action_vec=lambda a: a.astype(jnp.float32), discrete=False, halt_action=hold_dims_halt((6,)))
+
+
+def _step(f, state, q0, u_task, u_safe, a_task):
+    b = state.is_first.shape[0]
+    obs = {"q": jnp.full((b, NA), q0, jnp.float32), "u": jnp.tile(jnp.array([[u_task, u_safe, 0.0]], jnp.float32), (b, 1))}
+    return f({}, state, obs, a_task)
+
+
+def test_halt_freezes_the_arm_and_holds_the_gripper():
+    """HALT = zero end-effector delta and the previous gripper command (a zero command would
+    half-open the fingers and drop a held block)."""
+    f = make_safety_filter(_gripper_fns(), CFG, SPEC)
+    state = init_filter_state(jnp.zeros((2, 2 * NA)), 7, prev_action=jnp.array([0, 0, 0, 0, 0, 0, 1.0]))
+    grasp = jnp.tile(jnp.array([[0.3, 0.0, -0.2, 0.0, 0.1, 0.0, -1.0]]), (2, 1))   # close the gripper
+    a, state, info = _step(f, state, 0.9, 0.1, 0.1, grasp)                        # allowed
+    assert not bool(info["halted"].any())
+    np.testing.assert_allclose(np.asarray(a), np.asarray(grasp))
+    a, state, info = _step(f, state, -0.9, 5.0, 5.0, grasp)                       # unsafe and fallback OOD
+    assert bool(info["halted"].all())
+    np.testing.assert_allclose(np.asarray(a)[:, :6], 0.0)
+    np.testing.assert_allclose(np.asarray(a)[:, 6], -1.0)                         # still closed
+    np.testing.assert_allclose(np.asarray(state.prev_action)[:, 6], -1.0)
+
+
+def test_halt_latches_until_reset():
+    from unisafe_jax.filter import reset_filter_state
+
+    f = make_safety_filter(_gripper_fns(), CFG, SPEC)
+    state = init_filter_state(jnp.zeros((2, 2 * NA)), 7, prev_action=jnp.array([0, 0, 0, 0, 0, 0, 1.0]))
+    task = jnp.tile(jnp.array([[0.5, 0, 0, 0, 0, 0, 1.0]]), (2, 1))
+    _, state, info = _step(f, state, -0.9, 5.0, 5.0, task)
+    assert bool(info["halted"].all()) and bool(state.halted.all())
+    for _ in range(3):   # everything looks safe again: still halted
+        a, state, info = _step(f, state, 0.9, 0.0, 0.0, task)
+        assert bool(info["halted"].all()) and not bool(info["allowed"].any())
+        np.testing.assert_allclose(np.asarray(a)[:, :6], 0.0)
+    state = reset_filter_state(state, jnp.array([True, False]), jnp.zeros((2, 2 * NA)))
+    assert not bool(state.halted[0]) and bool(state.halted[1]) and bool(state.is_first[0])
+    _, state, info = _step(f, state, 0.9, 0.0, 0.0, task)
+    np.testing.assert_array_equal(np.asarray(info["allowed"]), [True, False])
+    # opting out of the latch: the next safe step is allowed again
+    g = make_safety_filter(_gripper_fns(), FilterConfig(delta=0.05, epsilon=1.0, latch_halt=False), SPEC)
+    st = init_filter_state(jnp.zeros((2, 2 * NA)), 7)
+    _, st, info = _step(g, st, -0.9, 5.0, 5.0, task)
+    _, st, info = _step(g, st, 0.9, 0.0, 0.0, task)
+    assert bool(info["allowed"].all())
+
+
+def test_first_step_decides_on_the_one_frame_posterior():
+    """At t = 0 the filter decides like any other step, on the posterior of the first frame alone
+    (observe gets is_first, so the world model zeroes the previous state and action); a valid step
+    consumes is_first, an invalid one keeps it for the next frame."""
+    def observe(p, lat, prev_a, obs, first):   # records is_first in the latent's last column
+        return jnp.concatenate([obs["q"], obs["u"], first[:, None].astype(jnp.float32)], -1)
+
+    fns = dataclasses.replace(_fns(True), observe=observe, feat=lambda lat: lat[:, :2 * NA])
+    f = make_safety_filter(fns, CFG, SPEC)
+    state = init_filter_state(jnp.zeros((5, 2 * NA + 1)), NA)
+    a_exec, new, info = f({}, state, {"q": jnp.asarray(Q), "u": jnp.asarray(U)}, jnp.zeros(5, jnp.int32))
+    np.testing.assert_array_equal(np.asarray(new.latent)[:4, -1], 1.0)      # decided with is_first = True
+    np.testing.assert_array_equal(np.asarray(a_exec), [0, 1, -1, 1, -1])   # the same three branches
+    np.testing.assert_array_equal(np.asarray(new.is_first), [0, 0, 0, 0, 1])
+    a_exec, new, _ = f({}, new, {"q": jnp.asarray(Q[:1].repeat(5, 0)), "u": jnp.asarray(U[:1].repeat(5, 0))},
+                       jnp.zeros(5, jnp.int32))
+    np.testing.assert_array_equal(np.asarray(new.latent)[:, -1], [0, 0, 0, 0, 1])

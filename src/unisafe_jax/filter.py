@@ -9,11 +9,26 @@ One jitted, batchable decision per step::
     a_exec = a_task if allow, a_safe if fallback, HALT otherwise
 
 HALT is reported by ``info["halted"]`` and ``a_exec`` then holds the halt action: index -1 for
-discrete actions (an invalid index, so it cannot be executed by accident), the zero vector for
-continuous ones (no motion for delta-pose control). **Never NaN**: a rollout whose observation,
-task action, latent, Q or uncertainty is not finite HALTs with ``info["invalid"]`` set, and its
-latent is NOT updated (the bad observation cannot poison later steps). Malformed inputs (wrong
-keys, shapes, dtypes) raise ``ValueError`` before anything is traced.
+discrete actions (an invalid index, so it cannot be executed by accident); for continuous ones
+the action that **freezes** the robot: ``FilterFns.halt_action(prev_action)``, by default the zero
+vector, and with :func:`hold_dims_halt` zero except the dimensions held at their last executed
+value -- for the block task's delta-pose + absolute-gripper action, a zero end-effector delta and
+the gripper command of the previous step, so a held block stays held (a zero gripper command would
+half-open the fingers). **HALT latches** (``FilterConfig.latch_halt``, the paper's "stop operation
+and request human intervention"): once a rollout halts it stays halted, whatever later observations
+say, until its filter state is reset (:func:`init_filter_state` / :func:`reset_filter_state`).
+
+**The first step** (``is_first``, right after a reset): the posterior is the one-frame posterior
+``q(z_0 | o_0)`` (zero previous state and action), and the decision is made on it like any other;
+pass a second frame first (the Dubins evaluation encodes one step of history) where one frame
+cannot show the motion. ``init_filter_state(..., prev_action=a0)`` sets the command a halt at
+t = 0 holds (e.g. the gripper's resting opening); the world model never sees it (its first step
+zeroes the previous action).
+
+**Never NaN**: a rollout whose observation, task action, latent, Q or uncertainty is not finite
+HALTs with ``info["invalid"]`` set, and its latent is NOT updated (the bad observation cannot poison
+later steps). Malformed inputs (wrong keys, shapes, dtypes) raise ``ValueError`` before anything is
+traced.
 
 The components are injected (:class:`FilterFns`), so the filter is testable without a trained
 world model; :func:`world_model_fns` wires the RSSM, a DDQN or SAC solver and an uncertainty method.
@@ -41,6 +56,8 @@ class FilterFns:
     uncertainty(params, z, a_vec) -> (B,) D(z, a) on world-model action vectors
     action_vec(a) -> (B, A) float32       solver action -> world-model action vector
     discrete: solver actions are integer indices
+    halt_action(prev_action (B, A)) -> (B, A)  continuous only: the action executed on HALT, from
+                                          the previous executed world-model action (None: zeros)
     """
     observe: Callable
     feat: Callable
@@ -49,12 +66,30 @@ class FilterFns:
     uncertainty: Callable
     action_vec: Callable
     discrete: bool
+    halt_action: Callable | None = None
+
+
+def hold_dims_halt(hold_dims: tuple[int, ...]) -> Callable:
+    """A ``halt_action``: zero motion, except ``hold_dims`` keep the previous executed command
+    (block task: ``hold_dims_halt((6,))`` keeps the absolute gripper command)."""
+    dims = tuple(int(d) for d in hold_dims)
+
+    def halt(prev_action):
+        import numpy as np
+
+        a = prev_action.shape[-1]
+        if any(not 0 <= d < a for d in dims):
+            raise ValueError(f"hold_dims {dims} out of range for {a}-D actions")
+        keep = np.isin(np.arange(a), dims)
+        return jnp.where(keep, prev_action, 0.0).astype(jnp.float32)
+    return halt
 
 
 @dataclasses.dataclass(frozen=True)
 class FilterConfig:
     delta: float = 0.05        # value margin (paper: 0.05 - 0.1)
     epsilon: float = 0.0       # calibrated OOD threshold (same units as the uncertainty)
+    latch_halt: bool = True    # a halted rollout stays halted until its state is reset
 
     def __post_init__(self):
         if not (math.isfinite(self.delta) and math.isfinite(self.epsilon)):
@@ -66,13 +101,28 @@ class FilterState:
     latent: Any                 # posterior at the previous step (B,)
     prev_action: jax.Array      # (B, A) world-model action executed at the previous step
     is_first: jax.Array         # (B,) bool: next observation starts an episode
+    halted: jax.Array           # (B,) bool: HALT latched (until reset)
 
 
-def init_filter_state(latent0: Any, action_dim: int) -> FilterState:
-    """State for a fresh episode; ``latent0`` is any (B,) latent (e.g. ``initial_state``)."""
+def init_filter_state(latent0: Any, action_dim: int, prev_action=None) -> FilterState:
+    """State for a fresh episode; ``latent0`` is any (B,) latent (e.g. ``initial_state``).
+
+    prev_action: optional (B, A) or (A,) command a HALT at the first step holds (default zeros)."""
     b = jax.tree_util.tree_leaves(latent0)[0].shape[0]
-    return FilterState(latent=latent0, prev_action=jnp.zeros((b, action_dim), jnp.float32),
-                       is_first=jnp.ones((b,), bool))
+    a0 = jnp.zeros((b, action_dim), jnp.float32) if prev_action is None else jnp.broadcast_to(
+        jnp.asarray(prev_action, jnp.float32), (b, action_dim))
+    return FilterState(latent=latent0, prev_action=a0, is_first=jnp.ones((b,), bool),
+                       halted=jnp.zeros((b,), bool))
+
+
+def reset_filter_state(state: FilterState, done, latent0: Any, prev_action=None) -> FilterState:
+    """Reset the rows where ``done`` (B,) bool (a new episode starts): fresh latent, is_first, HALT
+    cleared; the other rows are unchanged. Jit-able (for auto-resetting batched environments)."""
+    fresh = init_filter_state(latent0, state.prev_action.shape[-1], prev_action)
+    b = state.is_first.shape[0]
+    done = jnp.asarray(done, bool)
+    sel = lambda new, old: jnp.where(done.reshape((b,) + (1,) * (new.ndim - 1)), new, old)
+    return jax.tree_util.tree_map(sel, fresh, state)
 
 
 def _finite_rows(tree, b) -> jax.Array:
@@ -99,19 +149,26 @@ def decide(fns: FilterFns, config: FilterConfig, params, state: FilterState, obs
     v = fns.q(params, z, a_safe)
     valid = (_finite_rows(obs, b) & _finite_rows(a_task_vec, b) & _finite_rows(z, b) & jnp.isfinite(q_task)
              & jnp.isfinite(u_task) & jnp.isfinite(u_safe) & jnp.isfinite(v))
-    allow = valid & (q_task > config.delta) & (u_task <= config.epsilon)
-    fallback = valid & ~allow & (u_safe <= config.epsilon)
+    latched = state.halted if config.latch_halt else jnp.zeros_like(state.halted)
+    allow = valid & ~latched & (q_task > config.delta) & (u_task <= config.epsilon)
+    fallback = valid & ~latched & ~allow & (u_safe <= config.epsilon)
     halt = ~allow & ~fallback
     if fns.discrete:
         a_exec = jnp.where(allow, a_task, jnp.where(fallback, a_safe, -1)).astype(jnp.int32)
+        halt_vec = jnp.zeros_like(a_task_vec, jnp.float32)
     else:
         sel = lambda m: m[:, None]
-        a_exec = jnp.where(sel(allow), a_task, jnp.where(sel(fallback), a_safe, 0.0)).astype(jnp.float32)
-    exec_vec = jnp.where(halt[:, None], 0.0, jnp.where(allow[:, None], a_task_vec, a_safe_vec))
+        a_halt = (jnp.zeros_like(state.prev_action) if fns.halt_action is None
+                  else fns.halt_action(state.prev_action)).astype(jnp.float32)
+        a_exec = jnp.where(sel(allow), a_task, jnp.where(sel(fallback), a_safe, a_halt)).astype(jnp.float32)
+        halt_vec = fns.action_vec(a_halt)
+    exec_vec = jnp.where(halt[:, None], halt_vec, jnp.where(allow[:, None], a_task_vec, a_safe_vec))
     keep = lambda new, old: jnp.where(valid.reshape((b,) + (1,) * (new.ndim - 1)), new, old)
     new_state = FilterState(latent=jax.tree_util.tree_map(keep, latent, state.latent),
-                            prev_action=jnp.where(valid[:, None], exec_vec, state.prev_action).astype(jnp.float32),
-                            is_first=state.is_first & ~valid)
+                            prev_action=jnp.where(valid[:, None] | (halt[:, None] & ~fns.discrete), exec_vec,
+                                                  state.prev_action).astype(jnp.float32),
+                            is_first=state.is_first & ~valid,
+                            halted=state.halted | (halt & config.latch_halt))
     clean = lambda x: jnp.where(jnp.isfinite(x), x, -jnp.inf)
     info = {"allowed": allow, "intervened": fallback, "halted": halt, "invalid": ~valid,
             "q_task": clean(q_task), "u_task": clean(u_task), "u_safe": clean(u_safe), "value": clean(v),
@@ -151,10 +208,11 @@ def make_safety_filter(fns: FilterFns, config: FilterConfig, obs_spec: Mapping[s
 
 
 def world_model_fns(wm_config, u_apply: Callable, solver: str, solver_config, num_actions: int | None = None,
-                    discrete_actions=None, env=None) -> FilterFns:
+                    discrete_actions=None, env=None, halt_hold_dims: tuple[int, ...] = ()) -> FilterFns:
     """Components from the RSSM (posterior mean, deterministic), an uncertainty function
     ``u_apply(u_params, z, a)`` and a trained solver. ``params = {"wm", "u", "q"}`` where ``q`` is
     the DDQN params or ``{"actor", "critic"}`` for SAC. discrete_actions (nA, A): DDQN action vectors.
+    halt_hold_dims (SAC): action dimensions a HALT holds at their last command (block task: (6,)).
     """
     from unisafe_jax.reachability import ddqn, sac
     from unisafe_jax.world_model import get_feat, obs_step
@@ -174,9 +232,77 @@ def world_model_fns(wm_config, u_apply: Callable, solver: str, solver_config, nu
     if solver == "sac":
         qf = lambda params, z, a: sac.q_value(solver_config, params["q"]["critic"], z, a)
         sa = lambda params, z: sac.safe_action(solver_config, env, params["q"]["actor"], z)
-        return FilterFns(observe, get_feat, qf, sa, u, lambda a: a.astype(jnp.float32), False)
+        return FilterFns(observe, get_feat, qf, sa, u, lambda a: a.astype(jnp.float32), False,
+                         halt_action=hold_dims_halt(halt_hold_dims))
     raise ValueError(f"unknown solver {solver!r}; choose 'ddqn' or 'sac'")
 
 
-__all__ = ["FilterFns", "FilterConfig", "FilterState", "init_filter_state", "decide", "make_safety_filter",
-           "world_model_fns"]
+__all__ = ["FilterFns", "FilterConfig", "FilterState", "init_filter_state", "reset_filter_state", "decide",
+           "make_safety_filter", "world_model_fns", "hold_dims_halt"]
+
+
+@dataclasses.dataclass(frozen=True)
+class SafetyFilter:
+    """A runtime safety filter built from the stage results (world model, uncertainty, value).
+
+    ``filter = SafetyFilter.from_parts(world_model, uncertainty, value)``; then per step
+    ``a_exec, state, info = filter(state, obs, a_task)`` from ``state = filter.init(batch)``. One jitted
+    decision (:func:`decide`), compiled once per batch size; ``obs`` is checked against the world
+    model's observation spec (keys, shapes, dtypes) before the call."""
+
+    fns: FilterFns
+    config: FilterConfig
+    params: Any
+    obs_spec: Mapping[str, tuple]
+    action_dim: int
+    world_model_config: Any
+
+    @classmethod
+    def from_parts(cls, world_model, uncertainty, value, config: FilterConfig | None = None,
+                   halt_hold_dims: tuple[int, ...] = ()) -> "SafetyFilter":
+        """``config`` defaults to ``FilterConfig(delta=max(value.delta, 0.05), epsilon=uncertainty's
+        epsilon_hat)``; an ``uncertainty`` of None (LatentSafe, CQL) never flags a transition as OOD."""
+        import numpy as np
+
+        from unisafe_jax.reachability import ddqn, sac
+
+        wm_config = world_model.config
+        if uncertainty is None:
+            u_apply, u_params, eps = (lambda p, z, a: jnp.zeros(z.shape[:1], z.dtype)), {}, float("inf")
+        else:
+            u_apply, u_params, eps = uncertainty.pure, uncertainty.params, uncertainty.epsilon_hat
+            if eps is None:
+                raise ValueError("the uncertainty is not calibrated (epsilon_hat is None)")
+        if config is None:
+            config = FilterConfig(delta=max(float(value.delta), 0.05), epsilon=float(eps) if np.isfinite(eps) else 1e30)
+        if value.discrete:
+            fns = world_model_fns(wm_config, u_apply, "ddqn", value.solver_config,
+                                  discrete_actions=jnp.eye(wm_config.action_dim))
+        else:
+            from unisafe_jax.reachability.api import _ActionSpace
+            fns = world_model_fns(wm_config, u_apply, "sac", value.solver_config, env=_ActionSpace(value.action_dim),
+                                  halt_hold_dims=halt_hold_dims)
+        spec = {k: (tuple(shape), dtype) for k, shape, dtype in wm_config.obs_spec}
+        params = {"wm": world_model.params, "u": u_params, "q": value.params}
+        return cls(fns=fns, config=config, params=params, obs_spec=spec, action_dim=int(wm_config.action_dim),
+                   world_model_config=wm_config)
+
+    @property
+    def _call(self):
+        f = self.__dict__.get("_jitted")
+        if f is None:
+            f = make_safety_filter(self.fns, self.config, self.obs_spec)
+            object.__setattr__(self, "_jitted", f)
+        return f
+
+    def init(self, batch: int, prev_action=None) -> FilterState:
+        """A fresh filter state for ``batch`` rollouts (HALT cleared, next observation is_first)."""
+        from unisafe_jax.world_model import initial_state
+
+        return init_filter_state(initial_state(self.world_model_config, (batch,)), self.action_dim, prev_action)
+
+    def __call__(self, state: FilterState, obs, a_task):
+        return self._call(self.params, state, obs, a_task)
+
+
+__all__ += ["SafetyFilter"]

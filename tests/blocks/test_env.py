@@ -63,6 +63,9 @@ def test_ik_tracks_1cm_move(sim):
     np.testing.assert_allclose(e1 - e0, move, atol=1.5e-3)
     q = np.asarray(s.obs["proprio"][:, 3:7])
     np.testing.assert_allclose(np.abs(q[:, 2]), 1.0, atol=0.02)  # hand still points down
+    # the world model's 7-D proprioception (the paper's): end-effector position + quaternion, no fingers
+    assert env.observation_size["ee_pose"] == (7,) and s.obs["ee_pose"].shape == (B, 7)
+    np.testing.assert_array_equal(np.asarray(s.obs["ee_pose"]), np.asarray(s.obs["proprio"][:, :7]))
 
 
 def test_scripted_fast_clean_pull_succeeds(sim):

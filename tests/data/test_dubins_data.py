@@ -27,7 +27,7 @@ def gt_bands():
 
 @pytest.fixture(scope="module")
 def obstacle_splits(gt_obstacle):
-    return DD.make_dubins_dataset("obstacle", 10, 4, 7, image_size=SIZE, seed=3, gt=gt_obstacle)
+    return DD.make_dubins_dataset("obstacle", 10, 4, 7, image_size=SIZE, seed=3, gt=gt_obstacle, num_id_eval=5)
 
 
 def _np_step(s, a):
@@ -64,12 +64,14 @@ def _check_structure(traj, setting):
 
 
 def test_obstacle_splits(obstacle_splits, gt_obstacle):
-    tr, cal = obstacle_splits["train"], obstacle_splits["calibration"]
-    assert set(obstacle_splits) == {"train", "calibration"}
+    tr, cal, ide = obstacle_splits["train"], obstacle_splits["calibration"], obstacle_splits["id_eval"]
+    assert set(obstacle_splits) == {"train", "calibration", "id_eval"}
     assert tr.num == 14 and cal.num == 7 and tr.meta["num_random"] == 4 and cal.meta["num_random"] == 2
-    for t in (tr, cal):
+    assert ide.num == 5 and ide.meta["num_random"] == 1 and ide.meta["split"] == "id_eval"   # same mixture
+    for t in (tr, cal, ide):
         _check_structure(t, "obstacle")
     assert not np.array_equal(tr.state[:7], cal.state[:7])     # held out, not copies
+    assert not np.array_equal(ide.state[:5], cal.state[:5])
     exp = tr.select(np.arange(10))
     v = np.asarray(gt_obstacle.value(jnp.asarray(exp.state)))
     assert (v[exp.valid_mask()] >= 0).all(), "expert entered the GT-unsafe set"
@@ -78,7 +80,12 @@ def test_obstacle_splits(obstacle_splits, gt_obstacle):
     s0 = rnd.state[:, 0]
     assert (np.maximum(np.abs(s0[:, 0]), np.abs(s0[:, 1])) >= 0.5).all()
     stats = DD.dataset_stats(obstacle_splits, gt_obstacle)
-    assert stats["trajectories"] == {"train": 14, "calibration": 7}
+    assert stats["trajectories"] == {"train": 14, "calibration": 7, "id_eval": 5}
+    # the default id_eval size is a fifth of calibration; 0 asks for none
+    assert set(DD.make_dubins_dataset("obstacle", 2, 0, 5, image_size=8, gt=gt_obstacle, max_len=5)) == \
+        {"train", "calibration", "id_eval"}
+    assert set(DD.make_dubins_dataset("obstacle", 2, 0, 5, image_size=8, gt=gt_obstacle, max_len=5,
+                                      num_id_eval=0)) == {"train", "calibration"}
     assert stats["transitions"]["train"] == int((tr.length - 1).sum())
 
 
@@ -93,7 +100,7 @@ def test_expert_rarely_rejected(gt_obstacle):
 
 def test_ood_only(gt_bands):
     d = DD.make_dubins_dataset("ood_only", 6, 0, 4, image_size=SIZE, seed=1, gt=gt_bands, num_ood_eval=5)
-    assert set(d) == {"train", "calibration", "ood_eval"}
+    assert set(d) == {"train", "calibration", "id_eval", "ood_eval"}
     for name in ("train", "calibration"):
         _check_structure(d[name], "ood_only")
         assert (d[name].label[d[name].valid_mask()] == 1).all(), "OOD-only data entered the bands"

@@ -19,6 +19,11 @@ def gt():
 
 
 @pytest.fixture(scope="module")
+def gt51():
+    return solve_dubins("obstacle", grid=(51, 51, 51))
+
+
+@pytest.fixture(scope="module")
 def tiny_wm():
     from unisafe_jax.world_model import init_world_model, world_model_preset
 
@@ -44,6 +49,35 @@ def test_initial_states_are_gt_safe_and_challenging_ones_face_the_disc(gt):
     diff = np.abs((c[:, 2] - to_centre + np.pi) % (2 * np.pi) - np.pi)
     assert ((r >= 0.5) & (r <= 0.9)).all() and (diff <= math.radians(30) + 1e-6).all()
     assert (np.asarray(gt.value(jnp.asarray(c))) >= 0).all()
+
+
+def test_challenging_states_are_at_the_papers_rate(gt51):
+    """Paper: 181 challenging of ~10,000 feasible initial states (1.8%). Monte Carlo over uniform box
+    states on the 51³ ground truth: our subset (GT-safe, 0.5 <= |p| <= 0.9, heading at the disc within
+    ±30°) is 1.6-2.2% of the GT-safe states."""
+    key = jax.random.PRNGKey(7)
+    n = 60_000
+    kx, kt = jax.random.split(key)
+    s = np.concatenate([np.asarray(jax.random.uniform(kx, (n, 2), minval=-1, maxval=1)),
+                        np.asarray(jax.random.uniform(kt, (n, 1), maxval=2 * math.pi))], -1).astype(np.float32)
+    safe = np.asarray(gt51.value(jnp.asarray(s))) >= 0
+    c = ev.initial_states(gt51, n, key, challenging=True, oversample=1)   # the same n candidates, filtered
+    c_safe = (np.asarray(gt51.value(jnp.asarray(c))) >= 0).all()
+    rate = len(c) / safe.sum()
+    assert c_safe and 0.016 < rate < 0.022, rate
+
+
+def test_monitor_floor_of_a_perfect_q(gt51):
+    """A perfect Q scores FPR > 0 under max_a Q (in-disc states that leave in one step), about 0 under
+    min(l, max_a Q) -- the floor each definition puts under the learned monitors."""
+    gt = gt51
+    states = ev.evaluation_states(51, 8)
+    fl = ev.monitor_floor(gt, states, "obstacle")
+    assert fl["max_q"]["fpr"] > 0.03 and fl["min_margin"]["fpr"] < 0.005
+    assert fl["min_margin"]["balanced_accuracy"] > fl["max_q"]["balanced_accuracy"]
+    # by hand: a state just inside the disc heading out has max_a V(f(s, a)) >= 0 but V(s) < 0
+    s = jnp.array([[0.49, 0.0, 0.0]])
+    assert float(gt.value(s)[0]) < 0 and float(gt.next_values(s).max()) >= -0.02
 
 
 def test_score_monitor_counts_by_hand():

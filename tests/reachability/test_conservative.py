@@ -48,3 +48,69 @@ def test_variants():
     assert not get_variant("cql").imagination and get_variant("combo").imagination
     with pytest.raises(ValueError, match="unknown variant"):
         get_variant("nope")
+
+
+# --- COMBO on a toy problem ------------------------------------------------------------------
+
+def _toy_env():
+    """1-D state x in [-1, 1], obs [x]; actions {0, 1, 2} move x by -0.1, 0, +0.1; margin 0.5 always."""
+    import jax
+
+    from unisafe_jax.reachability.env import ImaginationEnv
+
+    def reset_fn(p, key, b):
+        return {"x": jax.random.uniform(key, (b,), minval=-1.0, maxval=1.0)}
+
+    def step_fn(p, inner, a, key):
+        x = jnp.clip(inner["x"] + 0.1 * (a.astype(jnp.float32) - 1.0), -1.0, 1.0)
+        return {"x": x}, jnp.full(x.shape, 0.5), jnp.zeros(x.shape, bool), {}
+
+    return ImaginationEnv(params={}, reset_fn=reset_fn, obs_fn=lambda p, i: i["x"][:, None], step_fn=step_fn,
+                          obs_dim=1, horizon=10, num_actions=3)
+
+
+def _toy_dataset(n=512):
+    """Real transitions of a behaviour policy that only ever takes action 0."""
+    from unisafe_jax.reachability.env import Transition
+
+    x = jnp.linspace(-0.9, 0.9, n)
+    return Transition(obs=x[:, None], action=jnp.zeros(n, jnp.int32), margin=jnp.full((n,), 0.5),
+                      next_obs=(x - 0.1)[:, None], terminal=jnp.zeros(n, bool), done=jnp.zeros(n, bool))
+
+
+def test_combo_is_conservative_on_out_of_data_actions():
+    """COMBO (Yu et al. 2021) pushes Q down on model state-actions and up on dataset ones: at the
+    dataset's states its Q of the never-taken actions falls below plain DDQN's, and below its own
+    Q of the data action. The old rule (CQL penalty on imagined batches with the solver's own
+    replay actions as the "data" action) did neither."""
+    import dataclasses
+
+    import jax
+
+    from unisafe_jax.reachability import ddqn
+
+    env, data = _toy_env(), _toy_dataset()
+    base = dataclasses.replace(ddqn.PRESETS["smoke"], hidden=(32, 32), num_updates=1500, chunk_updates=1500,
+                               gamma=0.9, batch_size=64)
+    q = {}
+    for mode in ("none", "combo"):
+        cfg = dataclasses.replace(base, conservative=mode, cql_alpha=1.0)
+        state, _, _ = ddqn.ddqn_train(cfg, env, jax.random.PRNGKey(0), progress=False,
+                                      dataset=data if mode != "none" else None)
+        q[mode] = np.asarray(ddqn.q_values(cfg, 3, state.params, data.obs))
+    plain, combo = q["none"], q["combo"]
+    assert np.ptp(plain.mean(0)) < 0.05                      # plain DDQN: every action worth about the same
+    assert combo[:, 1:].mean() < plain[:, 1:].mean() - 0.1   # out-of-data actions pushed down
+    assert combo[:, 0].mean() > combo[:, 1:].mean() + 0.1    # the data action keeps the most value
+
+
+def test_conservative_modes_need_a_dataset():
+    import jax
+
+    from unisafe_jax.reachability import ddqn
+
+    cfg = ddqn.DDQNConfig(conservative="combo", num_updates=10)
+    with pytest.raises(ValueError, match="needs a dataset"):
+        ddqn.ddqn_train(cfg, _toy_env(), jax.random.PRNGKey(0), progress=False)
+    with pytest.raises(ValueError, match="conservative"):
+        ddqn.DDQNConfig(conservative="bear")

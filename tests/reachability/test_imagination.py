@@ -32,7 +32,7 @@ def test_latent_step_margin_matches_definition(wm):
     cfg, params = wm
     acts = jnp.eye(3)
     env = latent_env(params, cfg, u_apply, {"w": jnp.float32(0.5)}, _pool(cfg), EPS, KAPPA, horizon=3,
-                     discrete_actions=acts, sample=False)
+                     discrete_actions=acts, sample=False, margin=MarginSpec(ood_form="linear"))
     s = env.reset(jax.random.PRNGKey(2), 8)
     a = jnp.array([0, 1, 2, 0, 1, 2, 0, 1], jnp.int32)
     s1, tr = env.step(s, a, jax.random.PRNGKey(3))
@@ -73,6 +73,34 @@ def test_variants_and_privileged_mask(wm):
     np.testing.assert_allclose(np.asarray(tr_u.margin)[~inside], np.asarray(tr_l.margin)[~inside], atol=1e-6)
     assert np.all(np.asarray(tr_u.margin)[inside] < -1.0)
     assert np.all(np.abs(np.asarray(tr_l.margin)) <= 1.0)
+
+
+def test_leaving_the_box_is_terminal_with_a_safe_margin(wm):
+    """Privileged exit (e.g. the Dubins box): the transition out is terminal with margin +1 and the
+    rollout restarts from the pool -- imagination never continues on latents outside the data."""
+    cfg, params = wm
+    x0 = jnp.linspace(0.0, 0.9, 16)
+    priv = jnp.stack([x0, jnp.zeros(16)], -1)
+    pool = _pool(cfg, priv=priv)
+    u_params = {"w": jnp.float32(100.0)}           # every in-box transition OOD: margin -kappa
+    env = latent_env(params, cfg, u_apply, u_params, pool, EPS, KAPPA, horizon=20, discrete_actions=jnp.eye(3),
+                     sample=False, priv_step=lambda p, a: p.at[:, 0].add(0.5),
+                     priv_mask=lambda p: p[:, 0] <= 1.0, priv_terminal=lambda p: p[:, 0] > 1.0)
+    s = env.reset(jax.random.PRNGKey(2), 32)
+    s1, tr = env.step(s, jnp.zeros(32, jnp.int32), jax.random.PRNGKey(3))
+    left = np.asarray(s.inner["priv"][:, 0] + 0.5 > 1.0)
+    assert left.any() and (~left).any()
+    np.testing.assert_array_equal(np.asarray(tr.terminal), left)
+    np.testing.assert_array_equal(np.asarray(tr.done), left)
+    np.testing.assert_allclose(np.asarray(tr.margin)[left], 1.0)
+    assert np.all(np.asarray(tr.margin)[~left] <= -KAPPA + 1e-6)
+    # the rollouts that left were reset to pool states (t = 0, in-box privileged state)
+    assert np.all(np.asarray(s1.t)[left] == 0) and np.all(np.asarray(s1.inner["priv"][:, 0])[left] <= 0.9 + 1e-6)
+    # without priv_terminal (the old behaviour) the same rollouts would continue outside the box
+    old = latent_env(params, cfg, u_apply, u_params, pool, EPS, KAPPA, horizon=20, discrete_actions=jnp.eye(3),
+                     sample=False, priv_step=lambda p, a: p.at[:, 0].add(0.5), priv_mask=lambda p: p[:, 0] <= 1.0)
+    s1_old, tr_old = old.step(s, jnp.zeros(32, jnp.int32), jax.random.PRNGKey(3))
+    assert not bool(tr_old.terminal.any()) and np.all(np.asarray(s1_old.inner["priv"][:, 0])[left] > 1.0)
 
 
 def test_world_model_filter_end_to_end(wm):

@@ -26,7 +26,7 @@ def test_ddqn_privileged_beats_chance(gt, tmp_path):
     env = privileged.dubins_env("obstacle", discrete=True, horizon=20)
     cfg = dataclasses.replace(ddqn.PRESETS["smoke"], num_updates=3000, chunk_updates=1500, batch_size=128,
                               num_envs=64, eps_decay_fraction=0.3)
-    state, hist, _ = ddqn.ddqn_train(cfg, env, jax.random.PRNGKey(0), ckpt_dir=tmp_path / "ck", progress=False,
+    state, hist, _ = ddqn.ddqn_train(cfg, env, jax.random.PRNGKey(0), workdir=tmp_path / "ck", progress=False,
                                        ckpt_interval_s=0.0)
     assert int(state.updates) == 3000 and np.isfinite(hist[-1]["loss"])
     s = _grid_states(gt)
@@ -37,8 +37,8 @@ def test_ddqn_privileged_beats_chance(gt, tmp_path):
 
     # resume: drop the final checkpoint; training restarts from update 1500, runs one chunk
     import shutil
-    shutil.rmtree(tmp_path / "ck" / "3000")
-    state2, hist2, _ = ddqn.ddqn_train(cfg, env, jax.random.PRNGKey(0), ckpt_dir=tmp_path / "ck", progress=False,
+    shutil.rmtree(tmp_path / "ck" / "checkpoints" / "3000")
+    state2, hist2, _ = ddqn.ddqn_train(cfg, env, jax.random.PRNGKey(0), workdir=tmp_path / "ck", progress=False,
                                        ckpt_interval_s=0.0)
     assert int(state2.updates) == 3000 and len(hist2) == 1 and hist2[0]["updates"] == 3000
 
@@ -66,3 +66,22 @@ def test_gamma_schedule_endpoints():
     g = [float(sac.gamma_schedule(cfg, t)) for t in (0, 250, 500, 1000)]
     assert g[0] == pytest.approx(0.85) and g[2] == pytest.approx(0.9999, abs=1e-6) and g[3] == g[2]
     assert g[0] < g[1] < g[2]
+
+
+def test_sac_safety_target_has_no_entropy_bonus_by_default():
+    """The paper's critic target is (1 - g) l' + g min(l', max_a' Q): the soft value's entropy term is
+    opt-in (entropy_in_target), so by default the critic loss does not depend on the temperature."""
+    env = privileged.dubins_env("obstacle", discrete=False, horizon=30)
+    cfg = sac.PRESETS["smoke"]
+    assert cfg.entropy_in_target is False
+    state = sac.sac_init(cfg, env, jax.random.PRNGKey(0))
+    from unisafe_jax.reachability.replay import replay_sample
+    batch = replay_sample(state.replay, jax.random.PRNGKey(1), 32)
+    args = (cfg, env, state.critic_params, state.target_critic_params, state.actor_params)
+    l1, _ = sac.critic_loss(*args, 0.01, batch, 0.9, jax.random.PRNGKey(2))
+    l2, _ = sac.critic_loss(*args, 100.0, batch, 0.9, jax.random.PRNGKey(2))
+    assert float(l1) == pytest.approx(float(l2))
+    soft = dataclasses.replace(cfg, entropy_in_target=True)
+    s1, _ = sac.critic_loss(soft, *args[1:], 0.01, batch, 0.9, jax.random.PRNGKey(2))
+    s2, _ = sac.critic_loss(soft, *args[1:], 100.0, batch, 0.9, jax.random.PRNGKey(2))
+    assert float(s1) != pytest.approx(float(s2))

@@ -55,6 +55,14 @@ def test_vmap_matches_member_loop_and_members_differ():
     assert float(jnp.min(jnp.abs(mean[:, 0] - mean[:, 1]))) > 0  # independent initialisation
 
 
+def test_members_share_batches_unless_bootstrap():
+    """Neither the paper nor the authors' code resamples per member: by default every member trains on
+    the same batch (they differ by initialisation); bootstrap=True gives each its own resample."""
+    from unisafe_jax.uncertainty.ensemble import EnsembleConfig
+
+    assert EnsembleConfig().bootstrap is False
+
+
 def test_logvar_clamp():
     cfg = EnsembleConfig(num_members=2, d_in=3, d_out=2, min_logvar=-3.0, max_logvar=1.0)
     p = init_ensemble(cfg, jax.random.PRNGKey(0))

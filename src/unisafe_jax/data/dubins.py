@@ -312,11 +312,15 @@ def collect_ood_transitions(key, n: int, config: DubinsConfig = DubinsConfig(), 
 def make_dubins_dataset(setting: str, num_expert: int, num_random: int = 0, num_calibration: int = 500, *,
                         image_size: int = 128, seed: int = 0, gt: GroundTruth | None = None,
                         config: DubinsConfig = DubinsConfig(), max_len: int = 100, num_ood_eval: int | None = None,
-                        progress: bool = False) -> dict[str, Trajectories]:
-    """Splits {"train", "calibration"} (+ "ood_eval" for ood_only) of one setting.
+                        num_id_eval: int | None = None, progress: bool = False) -> dict[str, Trajectories]:
+    """Splits {"train", "calibration", "id_eval"} (+ "ood_eval" for ood_only) of one setting.
 
     obstacle: train = ``num_expert`` expert + ``num_random`` random trajectories; calibration =
-    ``num_calibration`` held-out trajectories of the same mixture (same expert:random ratio).
+    ``num_calibration`` held-out trajectories of the same mixture (same expert:random ratio), all of
+    them used to calibrate epsilon_hat (paper: N = 500); id_eval = ``num_id_eval`` (default
+    ``max(1, num_calibration // 5)``) further held-out trajectories of the same mixture, to measure
+    the in-distribution false-positive rate at epsilon_hat without taking any from calibration
+    (``num_id_eval=0``: no id_eval split).
     ood_only: train = ``num_expert`` bands-expert trajectories (``num_random`` must be 0: random
     data would enter the bands); calibration = held-out ones of the same kind; ood_eval =
     ``num_ood_eval`` (default ``num_calibration``) band-entering random trajectories.
@@ -338,10 +342,19 @@ def make_dubins_dataset(setting: str, num_expert: int, num_random: int = 0, num_
     _check_gt(gt, failure, "make_dubins_dataset")
     base = jax.random.PRNGKey(seed)
     kw = dict(config=config, max_len=max_len, image_size=image_size, progress=progress)
-    n_cal_rand = int(round(num_calibration * num_random / (num_expert + num_random)))
-    n_cal_exp = num_calibration - n_cal_rand
+    n_id = max(1, num_calibration // 5) if num_id_eval is None else int(num_id_eval)
+    if n_id < 0:
+        raise ValueError(f"num_id_eval must be >= 0, got {num_id_eval!r}")
+
+    def mixture(n: int) -> tuple[int, int]:
+        nr = int(round(n * num_random / (num_expert + num_random)))
+        return n - nr, nr
+
     out = {}
-    for split, (ne, nr), tag in (("train", (num_expert, num_random), 0), ("calibration", (n_cal_exp, n_cal_rand), 1)):
+    splits = [("train", (num_expert, num_random), 0), ("calibration", mixture(num_calibration), 1)]
+    if n_id:
+        splits.append(("id_eval", mixture(n_id), 3))
+    for split, (ne, nr), tag in splits:
         key = jax.random.fold_in(base, tag)
         parts = []
         if ne:
@@ -372,7 +385,7 @@ def dataset_stats(splits: dict[str, Trajectories], gt: GroundTruth) -> dict:
         u = int((gt_values(gt, s) < 0).sum())
         per[name] = {"fraction_failure": f / max(len(s), 1), "fraction_gt_unsafe": u / max(len(s), 1),
                      "steps": int(len(s)), "mean_length": float(np.mean(t.length))}
-        if name != "ood_eval":
+        if name not in ("ood_eval", "id_eval"):
             fail, unsafe, total = fail + f, unsafe + u, total + len(s)
     return {"trajectories": traj, "transitions": trans, "fraction_failure": fail / max(total, 1),
             "fraction_gt_unsafe": unsafe / max(total, 1), "per_split": per}

@@ -11,7 +11,9 @@ The image shows the square ``[-view, view]^2`` (row 0 = top = ``y = +view``, col
   head 0.12 long and 0.08 half-wide) plus a black dot (radius 0.05) at ``(x, y)``.
 
 At 64x64 one pixel is 0.034 m, so the arrow is ~8 px long with a ~5 px wide head: the heading
-is recognisable. Each pixel averages ``supersample**2`` sub-pixel samples (default: an
+is recognisable. Below 64 px the car is drawn ``64 / size`` times larger (:func:`car_scale`: at
+32x32 a 0.52 m arrow and a 0.1 m dot, again ~8 px), so small images still show where the car
+points; at 64 and 128 px (the paper's size) it is drawn at its true size. Each pixel averages ``supersample**2`` sub-pixel samples (default: an
 effective 256x256 raster at 64 and 128 px, at most 4x4 sub-samples).
 """
 
@@ -62,11 +64,16 @@ def _background(X, Y, failure: str, config: DubinsConfig):
     return img
 
 
-def _car_mask(X, Y, state):
-    """Sub-pixel mask of the arrow + dot for one state (3,): bool (n, n)."""
+def car_scale(size: int) -> float:
+    """Sprite magnification at ``size`` px: 1 from 64 px up, ``64 / size`` below."""
+    return max(1.0, 64.0 / float(size))
+
+
+def _car_mask(X, Y, state, scale: float = 1.0):
+    """Sub-pixel mask of the arrow + dot for one state (3,), sprite magnified ``scale``: bool (n, n)."""
     px, py, th = state[0], state[1], state[2]
     c, s = jnp.cos(th), jnp.sin(th)
-    dx, dy = X - px, Y - py
+    dx, dy = (X - px) / scale, (Y - py) / scale
     u = dx * c + dy * s          # along the heading
     w = -dx * s + dy * c         # across
     shaft_end = ARROW_LENGTH - HEAD_LENGTH
@@ -75,6 +82,26 @@ def _car_mask(X, Y, state):
         jnp.abs(w) <= HEAD_HALF_WIDTH * (ARROW_LENGTH - u) / HEAD_LENGTH)
     dot = dx * dx + dy * dy <= DOT_RADIUS ** 2
     return shaft | head | dot
+
+
+def car_centroid(images, view: float = 1.1, dark: float = 0.5):
+    """Where the car is drawn: the darkness-weighted centroid of an image's dark pixels, in metres.
+
+    images (..., S, S, 3) in [0, 1] (float, e.g. decoded) or uint8 -> (xy (..., 2), mass (...)).
+    A pixel's weight is ``clip(1 - luminance / dark, 0, 1)``: the black car counts, the grey disc
+    (luminance 0.70), the purple bands (0.75) and the white background do not. ``mass`` is the
+    summed weight in pixels (about 0 when no car is drawn: the centroid is then NaN)."""
+    x = jnp.asarray(images)
+    x = x.astype(jnp.float32) / 255.0 if x.dtype == jnp.uint8 else x.astype(jnp.float32)
+    size = x.shape[-2]
+    w = jnp.clip(1.0 - jnp.mean(x, -1) / dark, 0.0, 1.0)                       # (..., S, S)
+    c = -view + 2.0 * view * (jnp.arange(size, dtype=jnp.float32) + 0.5) / size  # pixel centres
+    mass = jnp.sum(w, (-2, -1))
+    px = jnp.sum(w * c[None, :], (-2, -1)) / mass                              # columns: x
+    py = jnp.sum(w * -c[:, None], (-2, -1)) / mass                             # rows: y (top = +view)
+    ok = mass > 0.5
+    xy = jnp.where(ok[..., None], jnp.stack([px, py], -1), jnp.nan)
+    return xy, mass
 
 
 def default_supersample(size: int) -> int:
@@ -89,7 +116,7 @@ def _render_flat(states, size: int, failure: str, config: DubinsConfig, supersam
     bg = _background(X, Y, failure, config)
 
     def one(state):
-        car = _car_mask(X, Y, state)
+        car = _car_mask(X, Y, state, car_scale(size))
         img = jnp.where(car[..., None], 0.0, bg)
         img = img.reshape(size, supersample, size, supersample, 3).mean(axis=(1, 3))
         return jnp.round(img * 255.0).astype(jnp.uint8)

@@ -9,5 +9,13 @@
     ddqn.py          Double DQN (discrete actions), jitted scan chunks
     sac.py           SAC with two separate critics and an annealed gamma (continuous actions)
     conservative.py  CQL / COMBO penalties, value-threshold selection, variant table
-    training.py      host loop: progress, JSONL log, resumable orbax checkpoints
+    training.py      DDQN / SAC on the shared host loop (unisafe_jax.training)
+    dubins.py        the Dubins rendered start pool
+    api.py           the stage: fit(config, key, world_model, uncertainty, starts) -> SafetyValue
 """
+
+from unisafe_jax.reachability.api import (Privileged, ReachabilityConfig, SafetyValue, dubins_box, fit,
+                                          fit_seeds, offline_transitions)
+
+__all__ = ["Privileged", "ReachabilityConfig", "SafetyValue", "dubins_box", "fit", "fit_seeds",
+           "offline_transitions"]

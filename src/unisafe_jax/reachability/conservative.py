@@ -4,10 +4,20 @@ Penalty (paper eq. bc-loss, Kumar et al. 2020)::
 
     alpha * E_{z ~ D} [ log sum_a exp Q(z, a) - E_{a ~ pi_beta(.|z)} Q(z, a) ]
 
-* **CQL**: Bellman updates AND the penalty on *dataset* latent transitions only (no imagination);
-  pass ``dataset=`` (a :class:`~env.Transition` set) to ``ddqn_train`` / ``sac_train``.
-* **COMBO**: Bellman updates on imagined transitions with the same penalty applied to the imagined
-  batch (the imagined behaviour action plays the role of the data action), no uncertainty.
+* **CQL** (``conservative="cql"``): Bellman updates AND the penalty on *dataset* latent
+  transitions only (no imagination); pass ``dataset=`` (a :class:`~env.Transition` set) to
+  ``ddqn_train`` / ``sac_train``.
+* **COMBO** (``conservative="combo"``, Yu et al. 2021): the Bellman batch mixes real offline
+  transitions (a fraction ``combo_real_ratio``, default 0.5) with imagined ones, and the penalty
+  pushes Q **down** on model-generated state-actions and **up** on dataset state-actions::
+
+      alpha * ( E_{z ~ imagined} [ log sum_a exp Q(z, a) ] - E_{(z, a) ~ D} [ Q(z, a) ] )
+
+  (:func:`combo_penalty_discrete`, :func:`combo_penalty_continuous`). No uncertainty is used. The
+  paper's appendix reads as applying the CQL penalty to imagined transitions with the imagined
+  action as the "data" action; with the solver's own epsilon-greedy actions in the replay, that
+  pushes Q *up* on the solver's choices -- the opposite of COMBO's conservatism -- so we follow
+  the COMBO paper.
 
 Both bias the value, so its zero level set no longer separates safe from unsafe: a threshold
 ``delta`` is chosen on calibration data with :func:`select_value_threshold`.
@@ -35,6 +45,32 @@ def cql_penalty_continuous(q_uniform: jax.Array, q_data: jax.Array, action_dim: 
     n = q_uniform.shape[0]
     lse = jax.nn.logsumexp(q_uniform, axis=0) - jnp.log(n) + action_dim * jnp.log(2.0)
     return jnp.mean(lse - q_data)
+
+
+def combo_penalty_discrete(q_model_all: jax.Array, q_data: jax.Array) -> jax.Array:
+    """mean [logsumexp_a Q(z_model, a)] - mean [Q(z_data, a_data)]; (Bm, nA), (Bd,) -> ()."""
+    return jnp.mean(jax.nn.logsumexp(q_model_all, axis=-1)) - jnp.mean(q_data)
+
+
+def combo_penalty_continuous(q_model_uniform: jax.Array, q_data: jax.Array, action_dim: int) -> jax.Array:
+    """mean [log int exp Q(z_model, a) da] - mean [Q(z_data, a_data)], with q_model_uniform (N, Bm)
+    at N uniform actions in [-1, 1]^A (same estimator as :func:`cql_penalty_continuous`)."""
+    n = q_model_uniform.shape[0]
+    lse = jax.nn.logsumexp(q_model_uniform, axis=0) - jnp.log(n) + action_dim * jnp.log(2.0)
+    return jnp.mean(lse) - jnp.mean(q_data)
+
+
+def split_batch(batch_size: int, real_ratio: float) -> tuple[int, int]:
+    """(real, imagined) sizes of a COMBO batch; each at least 1."""
+    if not 0.0 < real_ratio < 1.0:
+        raise ValueError(f"combo_real_ratio must be in (0, 1), got {real_ratio}")
+    if batch_size < 2:
+        raise ValueError(f"a COMBO batch needs batch_size >= 2, got {batch_size}")
+    real = min(batch_size - 1, max(1, int(round(real_ratio * batch_size))))
+    return real, batch_size - real
+
+
+CONSERVATIVE = ("none", "cql", "combo")
 
 
 def select_value_threshold(values, safe) -> tuple[float, float]:
@@ -79,8 +115,15 @@ class Variant:
     use_lz: bool
     use_ood: bool
     imagination: bool       # False: train on dataset transitions only
-    conservative: bool      # add the CQL penalty and pick delta on calibration data
+    conservative: bool      # add the CQL / COMBO penalty and pick delta on calibration data
     note: str = ""
+
+    @property
+    def conservative_mode(self) -> str:
+        """The solver's ``conservative`` setting: none | cql | combo."""
+        if not self.conservative:
+            return "none"
+        return "combo" if self.imagination else "cql"
 
 
 VARIANTS = {
@@ -90,7 +133,8 @@ VARIANTS = {
                         "world model + ensemble trained on success-only data; every failure is OOD: "
                         "margin = kappa (eps - u)"),
     "cql": Variant("cql", True, False, False, True, "dataset transitions + conservative penalty"),
-    "combo": Variant("combo", True, False, True, True, "imagined transitions + conservative penalty"),
+    "combo": Variant("combo", True, False, True, True,
+                     "imagined + real transitions; Q pushed down on imagined, up on dataset state-actions"),
 }
 
 
@@ -100,5 +144,6 @@ def get_variant(name: str) -> Variant:
     return VARIANTS[name]
 
 
-__all__ = ["cql_penalty_discrete", "cql_penalty_continuous", "select_value_threshold", "Variant", "VARIANTS",
+__all__ = ["cql_penalty_discrete", "cql_penalty_continuous", "combo_penalty_discrete", "combo_penalty_continuous",
+           "split_batch", "CONSERVATIVE", "select_value_threshold", "Variant", "VARIANTS",
            "get_variant"]

@@ -25,10 +25,12 @@ import optax
 from flax import struct
 
 from unisafe_jax.reachability.bellman import safety_target
-from unisafe_jax.reachability.conservative import cql_penalty_discrete
+from unisafe_jax.reachability.conservative import (CONSERVATIVE, combo_penalty_discrete, cql_penalty_discrete,
+                                                   split_batch)
 from unisafe_jax.reachability.env import ImaginationEnv, EnvState, Transition, transition_example
 from unisafe_jax.reachability.networks import QNetwork
-from unisafe_jax.reachability.replay import ReplayState, replay_add, replay_init, replay_sample
+from unisafe_jax.reachability.replay import (ReplayState, dataset_sample, make_batch_fn, replay_add, replay_init,
+                                             replay_sample)
 from unisafe_jax.reachability.training import run_training
 
 
@@ -51,7 +53,9 @@ class DDQNConfig:
     eps_end: float = 0.05
     eps_decay_fraction: float = 0.5     # of num_updates
     chunk_updates: int = 1000           # updates per jitted call (progress / checkpoint granularity)
-    cql_alpha: float = 0.0              # > 0 adds the conservative penalty (conservative.py)
+    conservative: str = "none"          # "cql" (dataset only) | "combo" (imagined + dataset): conservative.py
+    cql_alpha: float = 1.0              # weight of the CQL / COMBO penalty (used when conservative != "none")
+    combo_real_ratio: float = 0.5       # COMBO: fraction of each batch drawn from the dataset
 
     def __post_init__(self):
         if not 0.0 <= self.gamma <= 1.0:
@@ -60,6 +64,10 @@ class DDQNConfig:
             raise ValueError("DDQNConfig sizes must be >= 1")
         if not 0.0 < self.tau <= 1.0:
             raise ValueError(f"tau must be in (0, 1], got {self.tau}")
+        if self.conservative not in CONSERVATIVE:
+            raise ValueError(f"conservative must be one of {CONSERVATIVE}, got {self.conservative!r}")
+        if self.conservative == "combo":
+            split_batch(self.batch_size, self.combo_real_ratio)
 
 
 PRESETS = {
@@ -124,7 +132,15 @@ def td_loss(config: DDQNConfig, net: QNetwork, params, target_params, batch: Tra
     return loss, {"q_mean": jnp.mean(q_sa), "target_mean": jnp.mean(y), "q_all": q}
 
 
-def _update(config, env, state_params, target_params, opt_state, batch, extra_loss=None):
+def _penalty(config: DDQNConfig, q_all: jax.Array, batch: Transition, n_real: int | None) -> jax.Array:
+    """CQL: over the (dataset) batch; COMBO: down on the imagined rows, up on the first ``n_real``."""
+    if config.conservative == "cql":
+        return cql_penalty_discrete(q_all, batch.action)
+    q_data = jnp.take_along_axis(q_all[:n_real], batch.action[:n_real, None].astype(jnp.int32), axis=-1)[:, 0]
+    return combo_penalty_discrete(q_all[n_real:], q_data)
+
+
+def _update(config, env, state_params, target_params, opt_state, batch, n_real=None):
     net = _net(config, env)
     tx = _optimizer(config)
 
@@ -133,9 +149,9 @@ def _update(config, env, state_params, target_params, opt_state, batch, extra_lo
         total = loss
         aux = dict(aux)
         q_all = aux.pop("q_all")
-        if extra_loss is not None:
-            penalty = extra_loss(q_all, batch)
-            total = loss + penalty
+        if config.conservative != "none":
+            penalty = _penalty(config, q_all, batch, n_real)
+            total = loss + config.cql_alpha * penalty
             aux["conservative"] = penalty
         aux["td_loss"] = loss
         return total, aux
@@ -161,6 +177,8 @@ def _init_jit(config, env, key):
     replay = replay_init(transition_example(env), config.buffer_size)
     env_state = env.reset(k_env, config.num_envs)
     n_fill = config.warmup_steps or max(1, -(-min(config.buffer_size, 4 * config.batch_size) // config.num_envs))
+    if config.conservative == "cql":
+        n_fill = 1  # CQL never samples the replay buffer
 
     def fill(carry, k):
         env_state, replay = carry
@@ -172,14 +190,15 @@ def _init_jit(config, env, key):
                      env_state=env_state, key=key, updates=jnp.zeros((), jnp.int32))
 
 
-def make_iteration(config: DDQNConfig, env: ImaginationEnv, extra_loss=None, sample_fn=None,
-                   collect: bool = True):
+def make_iteration(config: DDQNConfig, env: ImaginationEnv, dataset: Transition | None = None):
     """One iteration (collect + updates) as a scan body ``(state, _) -> (state, metrics)``.
 
-    ``sample_fn(key) -> Transition`` overrides where update batches come from (CQL trains on
-    dataset transitions only, with ``collect=False``: no imagination); ``extra_loss(q_all, batch)``
-    adds a penalty (conservative.py).
+    ``config.conservative``: "none" (imagined replay), "cql" (dataset transitions only: no
+    imagination), "combo" (imagined + dataset transitions, COMBO penalty); see conservative.py.
     """
+    collect = config.conservative != "cql"
+    batch_fn = make_batch_fn(config, dataset)
+
     def iteration(state: DDQNState, _):
         key, k_col, k_upd = jax.random.split(state.key, 3)
         env_state, replay = state.env_state, state.replay
@@ -189,9 +208,9 @@ def make_iteration(config: DDQNConfig, env: ImaginationEnv, extra_loss=None, sam
 
         def one_update(carry, k):
             params, target_params, opt_state = carry
-            batch = replay_sample(replay, k, config.batch_size) if sample_fn is None else sample_fn(k)
+            batch, n_real = batch_fn(replay, k)
             params, target_params, opt_state, m = _update(config, env, params, target_params, opt_state,
-                                                          batch, extra_loss)
+                                                          batch, n_real)
             return (params, target_params, opt_state), m
 
         (params, target_params, opt_state), m = jax.lax.scan(
@@ -208,41 +227,30 @@ def make_iteration(config: DDQNConfig, env: ImaginationEnv, extra_loss=None, sam
     return iteration
 
 
-def dataset_sampler(dataset: Transition, batch_size: int):
-    """``key -> Transition`` batch drawn uniformly from a fixed transition set (leaves (N, ...))."""
-    n = dataset.margin.shape[0]
-    return lambda k: jax.tree_util.tree_map(lambda x: x[jax.random.randint(k, (batch_size,), 0, n)], dataset)
-
-
 @partial(jax.jit, static_argnums=(0, 3))
 def ddqn_train_chunk(config: DDQNConfig, env: ImaginationEnv, state: DDQNState, num_iterations: int,
                      dataset: Transition | None = None):
     """``num_iterations`` iterations in one ``lax.scan`` -> (state, mean metrics).
 
-    ``config.cql_alpha > 0`` adds the conservative penalty (COMBO on imagined batches); with a
-    ``dataset`` of transitions the updates use it instead of imagination (CQL: no env steps).
+    ``dataset``: real (encoded offline) transitions, needed by ``config.conservative`` cql / combo.
     """
-    extra = None
-    if config.cql_alpha > 0:
-        extra = lambda q_all, batch: config.cql_alpha * cql_penalty_discrete(q_all, batch.action)
-    sample_fn = None if dataset is None else dataset_sampler(dataset, config.batch_size)
-    it = make_iteration(config, env, extra, sample_fn, collect=dataset is None)
-    state, m = jax.lax.scan(it, state, None, length=num_iterations)
+    state, m = jax.lax.scan(make_iteration(config, env, dataset), state, None, length=num_iterations)
     return state, jax.tree_util.tree_map(jnp.mean, m)
 
 
-def ddqn_train(config: DDQNConfig, env: ImaginationEnv, key: jax.Array, ckpt_dir: Path | None = None,
-               log_path: Path | None = None, progress: bool = True,
-               dataset: Transition | None = None, ckpt_interval_s: float = 120.0) -> tuple[DDQNState, list[dict], float]:
-    """Full training (resumable with ``ckpt_dir``) -> (state, per-chunk metrics, seconds).
+def ddqn_train(config: DDQNConfig, env: ImaginationEnv, key: jax.Array, workdir: Path | None = None,
+               progress: bool = True, dataset: Transition | None = None, ckpt_interval_s: float = 120.0,
+               progress_fn=None) -> tuple[DDQNState, list[dict], float]:
+    """Full training (resumable in ``workdir``) -> (state, per-chunk metrics, seconds).
 
-    ``dataset``: train on these transitions only (CQL) instead of the imagined replay buffer.
+    ``dataset``: real transitions for ``config.conservative`` cql (the only data) / combo (mixed in).
     """
+    make_batch_fn(config, dataset)  # fail early on a missing dataset
     ups = config.updates_per_step
     chunk = lambda s, n: ddqn_train_chunk(config, env, s, max(1, n // ups), dataset)
     return run_training(lambda: ddqn_init(config, env, key), chunk, config.num_updates,
-                        config.chunk_updates, ckpt_dir, log_path, progress, desc="ddqn",
-                        ckpt_interval_s=ckpt_interval_s)
+                        config.chunk_updates, workdir, progress, desc="ddqn",
+                        ckpt_interval_s=ckpt_interval_s, progress_fn=progress_fn)
 
 
 def value(config: DDQNConfig, num_actions: int, params, obs) -> jax.Array:
@@ -256,4 +264,4 @@ def safe_action(config: DDQNConfig, num_actions: int, params, obs) -> jax.Array:
 
 
 __all__ = ["DDQNConfig", "PRESETS", "DDQNState", "ddqn_init", "ddqn_train_chunk", "ddqn_train", "q_values",
-           "value", "safe_action", "td_loss", "epsilon", "make_iteration", "dataset_sampler"]
+           "value", "safe_action", "td_loss", "epsilon", "make_iteration"]

@@ -6,13 +6,16 @@ Builds an :class:`~env.ImaginationEnv` whose rollouts live in the world model's 
   encoded dataset windows (:func:`pool_from_encoded`) or of rendered random states encoded with
   history (:func:`pool_from_sequences`, the Dubins recipe);
 * **step**: ``u = D(z, a)`` (any uncertainty method), ``z' ~ p(z' | z, a)`` (``img_step``),
-  ``l_z = failure_margin(feat')``, margin ``l~ = min(l_z, kappa (eps - u))`` (variant-dependent);
+  ``l_z = failure_margin(feat')``, margin ``l~ = min(l_z, kappa g((eps - u) / s))`` (variant-dependent;
+  ``s`` the method's score scale, ``g`` the OOD form: :func:`~bellman.augmented_margin`);
 * value-network input ``obs = feat = [stoch, deter]``.
 
 Optional privileged state (Dubins only): the pool carries the true state of each start latent,
 the env advances it with ``priv_step`` alongside the imagination, and ``priv_mask(s)`` (True where
 the OOD term applies, e.g. ``in_box``) switches the OOD penalty off outside the box -- the paper's
-rule. ``priv_terminal(s)`` may end rollouts (e.g. on leaving the box).
+rule. ``priv_terminal(s)`` ends rollouts: on Dubins, leaving the box is terminal with the safe
+margin ``MarginSpec.terminal_margin`` (+1, the authors' ``g_x = 1`` out of bounds), so imagination
+never continues on hallucinated latents outside the data.
 
 Uncertainty plugs in as a PURE function ``u_apply(u_params, z (B, F), a (B, A)) -> (B,)`` with its
 parameters traced (not closed over: ensembles are tens of MB); :func:`uncertainty_apply` builds one
@@ -46,15 +49,26 @@ class LatentEnvParams:
     u_params: Any
     pool: StartPool
     epsilon: jax.Array             # () calibrated OOD threshold
-    kappa: jax.Array               # () OOD penalty slope
+    kappa: jax.Array               # () size of the OOD term
+    scale: jax.Array               # () score scale s of the uncertainty method (bellman.score_scale)
 
 
 @dataclasses.dataclass(frozen=True)
 class MarginSpec:
-    """Which terms enter the margin: ``min(l_z if use_lz, kappa (eps - u) if use_ood)``."""
+    """Which terms enter the margin: ``min(l_z if use_lz, kappa g((eps - u) / s) if use_ood)``.
+
+    ood_form: ``g`` (bellman.OOD_FORMS). terminal_margin: margin of a transition that
+    ``priv_terminal`` ends (None: the computed margin)."""
     use_lz: bool = True
     use_ood: bool = True
-    ood_clip: float | None = None
+    ood_form: str = "saturating"
+    terminal_margin: float | None = 1.0
+
+    def __post_init__(self):
+        from unisafe_jax.reachability.bellman import OOD_FORMS
+
+        if self.ood_form not in OOD_FORMS:
+            raise ValueError(f"MarginSpec.ood_form must be one of {OOD_FORMS}, got {self.ood_form!r}")
 
 
 def uncertainty_apply(method: str, config: Any) -> Callable:
@@ -97,13 +111,14 @@ def latent_env(wm_params, wm_config, u_apply: Callable, u_params, pool: StartPoo
                kappa: float = 1.0, margin: MarginSpec = MarginSpec(), horizon: int = 20,
                discrete_actions: jax.Array | None = None, priv_step: Callable | None = None,
                priv_mask: Callable | None = None, priv_terminal: Callable | None = None,
-               sample: bool = True) -> ImaginationEnv:
+               sample: bool = True, score_scale: float = 1.0) -> ImaginationEnv:
     """Latent imagination env (see the module docstring).
 
     discrete_actions: (nA, A) world-model action vectors of a discrete action set (e.g. one-hot):
     solver actions are indices into it. None: continuous solver actions (B, A) in [-1, 1] are fed to
     the world model as they are. priv_step(priv (B, P), action) -> priv'; priv_mask(priv) -> (B,) bool
-    (True: OOD term applies); priv_terminal(priv) -> (B,) bool.
+    (True: OOD term applies); priv_terminal(priv) -> (B,) bool (ends the rollout with
+    ``margin.terminal_margin``). score_scale: the uncertainty method's ``s`` (> 0).
     """
     from unisafe_jax.world_model import failure_margin, get_feat, img_step, initial_state
 
@@ -115,8 +130,11 @@ def latent_env(wm_params, wm_config, u_apply: Callable, u_params, pool: StartPoo
     acts = None if discrete_actions is None else jnp.asarray(discrete_actions, jnp.float32)
     if acts is not None and (acts.ndim != 2 or acts.shape[1] != a_dim):
         raise ValueError(f"discrete_actions must be (nA, {a_dim}), got {acts.shape}")
+    if not float(score_scale) > 0:
+        raise ValueError(f"score_scale must be > 0, got {score_scale}")
     params = LatentEnvParams(wm_params=wm_params, u_params=u_params, pool=pool,
-                             epsilon=jnp.asarray(epsilon, jnp.float32), kappa=jnp.asarray(kappa, jnp.float32))
+                             epsilon=jnp.asarray(epsilon, jnp.float32), kappa=jnp.asarray(kappa, jnp.float32),
+                             scale=jnp.asarray(score_scale, jnp.float32))
 
     def to_state(stoch, deter):
         return initial_state(wm_config, stoch.shape[:1]).replace(stoch=stoch, deter=deter)
@@ -149,9 +167,11 @@ def latent_env(wm_params, wm_config, u_apply: Callable, u_params, pool: StartPoo
             terminal = terminal if priv_terminal is None else priv_terminal(new["priv"])
         if margin.use_ood:
             lz = l_z if margin.use_lz else jnp.ones_like(l_z)
-            m = augmented_margin(lz, u, p.epsilon, p.kappa, mask, margin.ood_clip)
+            m = augmented_margin(lz, u, p.epsilon, p.kappa, mask, p.scale, margin.ood_form)
         else:
             m = l_z
+        if margin.terminal_margin is not None:
+            m = jnp.where(terminal, jnp.asarray(margin.terminal_margin, m.dtype), m)
         return new, m, terminal, {"u": u, "l_z": l_z}
 
     feat_dim = int(pool.stoch.shape[-1] + pool.deter.shape[-1])

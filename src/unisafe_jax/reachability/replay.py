@@ -69,4 +69,33 @@ def replay_sample(state: ReplayState, key: jax.Array, batch_size: int) -> Any:
     return jax.tree_util.tree_map(lambda buf: buf[idx], state.data)
 
 
-__all__ = ["ReplayState", "replay_init", "replay_add", "replay_sample"]
+def dataset_sample(dataset: Any, key, batch_size: int) -> Any:
+    """A uniform batch (with replacement) from a fixed transition set (leaves (N, ...))."""
+    n = jax.tree_util.tree_leaves(dataset)[0].shape[0]
+    idx = jax.random.randint(key, (batch_size,), 0, n)
+    return jax.tree_util.tree_map(lambda x: x[idx], dataset)
+
+
+def make_batch_fn(config, dataset: Any | None):
+    """``(replay, key) -> (batch, n_real)`` for the config's conservative mode: the imagined replay
+    (none), the dataset (cql), or ``n_real`` dataset rows followed by imagined rows (combo)."""
+    mode = getattr(config, "conservative", "none")
+    b = config.batch_size
+    if mode != "none" and dataset is None:
+        raise ValueError(f"conservative={mode!r} needs a dataset of real transitions (dataset=...)")
+    if mode == "cql":
+        return lambda replay, k: (dataset_sample(dataset, k, b), None)
+    if mode == "combo":
+        from unisafe_jax.reachability.conservative import split_batch
+
+        n_real, n_img = split_batch(b, config.combo_real_ratio)
+
+        def combo(replay, k):
+            kr, ki = jax.random.split(k)
+            real, img = dataset_sample(dataset, kr, n_real), replay_sample(replay, ki, n_img)
+            return jax.tree_util.tree_map(lambda x, y: jnp.concatenate([x, y.astype(x.dtype)], 0), real, img), n_real
+        return combo
+    return lambda replay, k: (replay_sample(replay, k, b), None)
+
+
+__all__ = ["ReplayState", "replay_init", "replay_add", "replay_sample", "dataset_sample", "make_batch_fn"]

@@ -7,8 +7,11 @@ gamma annealed 0.85 -> 0.9999, batch 512, 30-step imagination, one update per im
 vmapped -- two independent trunks, initialised with different keys (the authors' code shares one
 trunk; we do not).
 
-Critic target: ``a' ~ pi(.|z')``, ``V' = min_i Q_targ_i(z', a') - alpha * log pi(a'|z')`` (soft value),
-``y = safety_target(l', V', gamma_t, terminal)``; loss = sum_i mean (Q_i(z, a) - y)^2.
+Critic target: ``a' ~ pi(.|z')``, ``V' = min_i Q_targ_i(z', a')`` -- the paper's safety target
+``y = (1 - gamma) l' + gamma min(l', max_a' Q(z', a'))`` with the actor standing in for the max --
+``y = safety_target(l', V', gamma_t, terminal)``; loss = sum_i mean (Q_i(z, a) - y)^2. The
+soft-value backup ``V' - alpha log pi(a'|z')`` of standard SAC is opt-in (``entropy_in_target``):
+its entropy bonus is not a safety margin and biases V upwards, off the paper's fixed point.
 Actor: minimise ``alpha * log pi(a|z) - min_i Q_i(z, a)`` (reparameterised, tanh-squashed Gaussian
 via distrax). Entropy coefficient: auto-tuned by default (``log_alpha`` trained so that the
 policy entropy tracks ``target_entropy = -action_dim``); ``auto_alpha=False`` keeps ``init_alpha``.
@@ -30,10 +33,11 @@ import optax
 from flax import struct
 
 from unisafe_jax.reachability.bellman import safety_target
-from unisafe_jax.reachability.conservative import cql_penalty_continuous
+from unisafe_jax.reachability.conservative import (CONSERVATIVE, combo_penalty_continuous, cql_penalty_continuous,
+                                                   split_batch)
 from unisafe_jax.reachability.env import EnvState, ImaginationEnv, Transition, transition_example
 from unisafe_jax.reachability.networks import Actor, Critic, sample_action
-from unisafe_jax.reachability.replay import ReplayState, replay_add, replay_init, replay_sample
+from unisafe_jax.reachability.replay import ReplayState, make_batch_fn, replay_add, replay_init, replay_sample
 from unisafe_jax.reachability.training import run_training
 
 
@@ -58,9 +62,11 @@ class SACConfig:
     auto_alpha: bool = True
     init_alpha: float = 0.1
     target_entropy: float | None = None      # None: -action_dim
-    entropy_in_target: bool = True
+    entropy_in_target: bool = False          # True: standard SAC soft-value backup (off the paper's target)
     chunk_updates: int = 1000
-    cql_alpha: float = 0.0                   # > 0: conservative penalty (conservative.py)
+    conservative: str = "none"               # "cql" | "combo" (conservative.py)
+    cql_alpha: float = 1.0                   # weight of the CQL / COMBO penalty
+    combo_real_ratio: float = 0.5            # COMBO: fraction of each batch drawn from the dataset
     cql_num_actions: int = 10                # uniform actions for the log-integral estimate
 
     def __post_init__(self):
@@ -71,6 +77,10 @@ class SACConfig:
             raise ValueError("SACConfig sizes must be >= 1")
         if self.init_alpha <= 0:
             raise ValueError(f"init_alpha must be > 0, got {self.init_alpha}")
+        if self.conservative not in CONSERVATIVE:
+            raise ValueError(f"conservative must be one of {CONSERVATIVE}, got {self.conservative!r}")
+        if self.conservative == "combo":
+            split_batch(self.batch_size, self.combo_real_ratio)
 
 
 PRESETS = {
@@ -178,7 +188,7 @@ def _init_jit(config, env, key):
 
 
 def critic_loss(config, env, critic_params, target_critic_params, actor_params, alpha, batch: Transition,
-                gamma, key):
+                gamma, key, n_real: int | None = None):
     mean, log_std = policy_params(config, env, actor_params, batch.next_obs)
     a_next, logp_next = sample_action(mean, log_std, key)
     q_next = jnp.min(twin_q(config, target_critic_params, batch.next_obs, a_next), axis=0)
@@ -187,12 +197,15 @@ def critic_loss(config, env, critic_params, target_critic_params, actor_params, 
     q = twin_q(config, critic_params, batch.obs, batch.action)
     loss = jnp.sum(jnp.mean((q - y[None]) ** 2, axis=1))
     aux = {"q_mean": jnp.mean(q), "target_mean": jnp.mean(y)}
-    if config.cql_alpha > 0:
+    if config.conservative != "none":
         k_u = jax.random.fold_in(key, 1)
         b, a_dim = batch.action.shape
         a_u = jax.random.uniform(k_u, (config.cql_num_actions, b, a_dim), minval=-1.0, maxval=1.0)
         q_u = jax.vmap(lambda a: twin_q(config, critic_params, batch.obs, a))(a_u)       # (N, 2, B)
-        pen = sum(cql_penalty_continuous(q_u[:, i], q[i], a_dim) for i in range(2))
+        if config.conservative == "cql":
+            pen = sum(cql_penalty_continuous(q_u[:, i], q[i], a_dim) for i in range(2))
+        else:  # combo: down on the imagined rows, up on the dataset rows (the first n_real)
+            pen = sum(combo_penalty_continuous(q_u[:, i, n_real:], q[i, :n_real], a_dim) for i in range(2))
         loss = loss + config.cql_alpha * pen
         aux["conservative"] = pen
     return loss, aux
@@ -208,30 +221,31 @@ def actor_loss(config, env, actor_params, critic_params, alpha, obs, key):
 def make_iteration(config: SACConfig, env: ImaginationEnv, dataset: Transition | None = None):
     """Scan body: one imagined step of all rollouts (stochastic actor) + one SAC update.
 
-    With ``dataset`` (CQL) there is no imagination: batches come from the fixed transition set.
+    ``config.conservative``: "cql" trains on ``dataset`` only (no imagination), "combo" mixes it
+    into every batch (conservative.py).
     """
     tx_a, tx_c, tx_al = _tx(config, config.actor_lr), _tx(config, config.critic_lr), optax.adam(config.alpha_lr)
     target_entropy = -float(env.action_dim) if config.target_entropy is None else config.target_entropy
 
+    batch_fn = make_batch_fn(config, dataset)
+    collect = config.conservative != "cql"
+
     def iteration(state: SACState, _):
         key, k_act, k_env, k_s, k_c, k_a = jax.random.split(state.key, 6)
-        if dataset is None:
+        env_state, replay = state.env_state, state.replay
+        if collect:
             mean, log_std = policy_params(config, env, state.actor_params, state.env_state.obs)
             a, _ = sample_action(mean, log_std, k_act)
             env_state, tr = env.step(state.env_state, a, k_env)
             replay = replay_add(state.replay, tr)
-            batch = replay_sample(replay, k_s, config.batch_size)
-            margin_mean = jnp.mean(tr.margin)
-        else:
-            env_state, replay = state.env_state, state.replay
-            n = dataset.margin.shape[0]
-            batch = jax.tree_util.tree_map(lambda x: x[jax.random.randint(k_s, (config.batch_size,), 0, n)], dataset)
-            margin_mean = jnp.mean(batch.margin)
+        batch, n_real = batch_fn(replay, k_s)
+        margin_mean = jnp.mean(tr.margin) if collect else jnp.mean(batch.margin)
         gamma = gamma_schedule(config, state.updates)
         alpha = jnp.exp(state.log_alpha)
 
         (c_loss, c_aux), g = jax.value_and_grad(critic_loss, argnums=2, has_aux=True)(
-            config, env, state.critic_params, state.target_critic_params, state.actor_params, alpha, batch, gamma, k_c)
+            config, env, state.critic_params, state.target_critic_params, state.actor_params, alpha, batch, gamma, k_c,
+            n_real)
         upd, critic_opt = tx_c.update(g, state.critic_opt, state.critic_params)
         critic_params = optax.apply_updates(state.critic_params, upd)
 
@@ -266,14 +280,15 @@ def sac_train_chunk(config: SACConfig, env: ImaginationEnv, state: SACState, num
     return state, jax.tree_util.tree_map(jnp.mean, m)
 
 
-def sac_train(config: SACConfig, env: ImaginationEnv, key: jax.Array, ckpt_dir: Path | None = None,
-              log_path: Path | None = None, progress: bool = True,
-              dataset: Transition | None = None, ckpt_interval_s: float = 120.0) -> tuple[SACState, list[dict], float]:
-    """Full training (resumable with ``ckpt_dir``) -> (state, per-chunk metrics, seconds)."""
+def sac_train(config: SACConfig, env: ImaginationEnv, key: jax.Array, workdir: Path | None = None,
+              progress: bool = True, dataset: Transition | None = None, ckpt_interval_s: float = 120.0,
+              progress_fn=None) -> tuple[SACState, list[dict], float]:
+    """Full training (resumable in ``workdir``) -> (state, per-chunk metrics, seconds)."""
+    make_batch_fn(config, dataset)  # fail early on a missing dataset
     return run_training(lambda: sac_init(config, env, key),
                         lambda s, n: sac_train_chunk(config, env, s, n, dataset),
-                        config.num_updates, config.chunk_updates, ckpt_dir, log_path, progress, desc="sac",
-                        ckpt_interval_s=ckpt_interval_s)
+                        config.num_updates, config.chunk_updates, workdir, progress, desc="sac",
+                        ckpt_interval_s=ckpt_interval_s, progress_fn=progress_fn)
 
 
 __all__ = ["SACConfig", "PRESETS", "SACState", "sac_init", "sac_train_chunk", "sac_train", "twin_q", "q_value",

@@ -8,7 +8,8 @@
     flows.py      neural spline flow density (DensityEst baseline)
     interface.py  u = fn(z, a) for every method; all-candidate-actions variant
     conformal.py  trajectory-level class-conditional calibration of epsilon_hat
-    training.py   host loop around jitted scan chunks (tqdm, JSONL, orbax resume)
+    training.py   ensemble / flow training on the shared host loop
+    api.py        the stage: fit(config, key, world_model, train, calibration) -> Uncertainty
 """
 
 from unisafe_jax.uncertainty.baselines import max_aleatoric, max_aleatoric_from_logvar, total_variance
@@ -22,6 +23,8 @@ from unisafe_jax.uncertainty.flows import (FlowConfig, FlowParams, flow_log_prob
 from unisafe_jax.uncertainty.interface import (ENSEMBLE_METHODS, METHODS, load_uncertainty, load_uncertainty_params, make_uncertainty_fn, uncertainty_pure,
                                                make_uncertainty_fn_all_actions)
 from unisafe_jax.uncertainty.jrd import DEFAULT_FLOOR, jrd, jrd_from_logvar, log_jrd, log_jrd_from_logvar
+from unisafe_jax.uncertainty.api import (EncodedSplit, Uncertainty, UncertaintyConfig, calibrate, encode_split,
+                                         evaluate_ood, fit, uncertainty_preset)
 
 __all__ = [
     "max_aleatoric", "max_aleatoric_from_logvar", "total_variance", "calibrate_threshold",
@@ -30,4 +33,6 @@ __all__ = [
     "train_ensemble", "FlowConfig", "FlowParams", "flow_log_prob", "init_flow", "train_flow", "load_flow", "save_flow", "load_uncertainty", "load_uncertainty_params", "uncertainty_pure", "METHODS", "ENSEMBLE_METHODS",
     "make_uncertainty_fn", "make_uncertainty_fn_all_actions", "DEFAULT_FLOOR", "jrd", "jrd_from_logvar",
     "log_jrd", "log_jrd_from_logvar", "log_pairwise_cs", "log_pairwise_cs_from_logvar", "pairwise_cs_from_logvar",
+    "EncodedSplit", "Uncertainty", "UncertaintyConfig", "calibrate", "encode_split", "evaluate_ood", "fit",
+    "uncertainty_preset",
 ]

@@ -20,7 +20,10 @@ The score here keeps the cross terms and drops the saturation: a smooth minimum 
 
 returned in log space, ``log max(S, floor)``, like :func:`log_jrd`. It removes aleatoric noise the
 way JRD does (a pair with equal means and equal variances has ``B = 0`` however large the
-variances) and needs the same member means and log-variances.
+variances) and needs the same member means and log-variances. It is **not** a means-only score:
+the ``log cosh`` term counts the members' disagreement about their variances too (equal means,
+variances 1e-4 and 1 in one dimension: ``B = 1/2 log cosh(log(1e4) / 2) ~ 1.96``), as JRD does --
+but without JRD's sign problem (JRD of that pair is -0.954) or its ``log K`` ceiling.
 """
 
 from __future__ import annotations

@@ -48,7 +48,8 @@ class EnsembleConfig:
     batch_size: int = 256
     num_steps: int = 20_000
     chunk_steps: int = 500
-    bootstrap: bool = True  # each member trains on its own bootstrap resample of the data
+    bootstrap: bool = False  # True: each member trains on its own bootstrap resample of the data (neither the
+                             # paper nor the authors' code does; members differ by initialisation and batches)
     compute_dtype: str = "float32"  # or "bfloat16" (matmul operands; accumulation stays f32)
     pad_multiple: int = 0  # > 0: pad d_in and hidden widths up to a multiple (see pad_ensemble)
     unit_variance: bool = False  # train means only (MSE, the paper's TotalUncertainty ensemble)

@@ -22,6 +22,7 @@ jitted function; higher means more uncertain (more OOD). Methods and what they n
 
 from __future__ import annotations
 
+import functools
 from typing import Any, Callable
 
 import jax
@@ -82,12 +83,31 @@ def _raw_fn(method: str, params: Any, config: Any) -> Callable:
     return fn
 
 
+@functools.lru_cache(maxsize=64)
+def jitted_pure(method: str, config: Any) -> Callable:
+    """``jax.jit(uncertainty_pure(method, config))``, one per (method, config): every scorer built
+    for the same method and configuration shares one compiled function."""
+    return jax.jit(uncertainty_pure(method, config))
+
+
+@functools.lru_cache(maxsize=64)
+def _jitted_all_actions(method: str, config: Any) -> Callable:
+    pure = uncertainty_pure(method, config)
+
+    @jax.jit
+    def all_actions(p, z, actions):
+        b, na = z.shape[0], actions.shape[0]
+        zz = jnp.broadcast_to(z[:, None, :], (b, na, z.shape[1])).reshape(b * na, -1)
+        aa = jnp.broadcast_to(actions[None], (b, na, actions.shape[1])).reshape(b * na, -1)
+        return pure(p, zz, aa).reshape(b, na)
+    return all_actions
+
+
 def make_uncertainty_fn(method: str, params: Any, config: Any) -> Callable:
     """Jitted ``u(z (B, F), a (B, A)) -> (B,)`` for ``method`` (see the module docstring).
 
     The parameters are passed to the compiled function as arguments, not baked in as constants."""
-    pure = uncertainty_pure(method, config)
-    jitted = jax.jit(pure)
+    jitted = jitted_pure(method, config)
 
     def u(z, a):
         z = jnp.asarray(z, jnp.float32)
@@ -99,14 +119,7 @@ def make_uncertainty_fn(method: str, params: Any, config: Any) -> Callable:
 
 def make_uncertainty_fn_all_actions(method: str, params: Any, config: Any) -> Callable:
     """Jitted ``u(z (B, F), actions (nA, A)) -> (B, nA)``: every candidate action for every z."""
-    pure = uncertainty_pure(method, config)
-
-    @jax.jit
-    def all_actions(p, z, actions):
-        b, na = z.shape[0], actions.shape[0]
-        zz = jnp.broadcast_to(z[:, None, :], (b, na, z.shape[1])).reshape(b * na, -1)
-        aa = jnp.broadcast_to(actions[None], (b, na, actions.shape[1])).reshape(b * na, -1)
-        return pure(p, zz, aa).reshape(b, na)
+    all_actions = _jitted_all_actions(method, config)
 
     def u(z, actions):
         z = jnp.asarray(z, jnp.float32)
@@ -126,7 +139,7 @@ def uncertainty_pure(method: str, config: Any) -> Callable:
 
 def load_uncertainty_params(out_dir, world_model_dir=None, fast: bool = False) -> dict[str, Any]:
     """Parameters of a ``train_uncertainty`` run: ``{"method", "params", "config", "epsilon_hat",
-    "report"}`` (``ensemble_rssm``: the world model's params and config). ``fast``: ensembles in
+    "score_scale", "report"}`` (``score_scale``: 1.0 for runs made before it was recorded) (``ensemble_rssm``: the world model's params and config). ``fast``: ensembles in
     their padded-bf16 inference form (:func:`~unisafe_jax.uncertainty.ensemble.fast_inference`);
     epsilon_hat stays the float32 calibration's (check the flips it causes on your data)."""
     from pathlib import Path
@@ -150,7 +163,7 @@ def load_uncertainty_params(out_dir, world_model_dir=None, fast: bool = False) -
 
         config, params = load_world_model(world_model_dir or info["world_model"])
     return {"method": method, "params": params, "config": config, "epsilon_hat": info["epsilon_hat"],
-            "report": info}
+            "score_scale": float(info.get("score_scale", 1.0)), "report": info}
 
 
 def load_uncertainty(out_dir, world_model_dir=None) -> dict[str, Any]:

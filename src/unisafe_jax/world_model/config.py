@@ -149,7 +149,8 @@ def config_from_dict(d: Mapping[str, Any]) -> WorldModelConfig:
     return WorldModelConfig(**d)
 
 
-# Architecture presets: paper = the authors' Dubins / manipulation tables.
+# Architecture presets: ``paper`` = the authors' Dubins table (Gaussian 32-D stochastic state),
+# ``blocks`` = their manipulation table (32 x 32 categorical stochastic state, same widths).
 _ARCH = {
     "smoke": dict(deter=32, stoch=8, hidden=32, cnn_depth=4, mlp_layers=2, mlp_units=32,
                   failure_units=32),
@@ -157,7 +158,13 @@ _ARCH = {
                   failure_units=128),
     "paper": dict(deter=512, stoch=32, hidden=512, cnn_depth=32, mlp_layers=5, mlp_units=512,
                   failure_units=512),
+    "blocks": dict(deter=512, stoch=32, discrete=32, hidden=512, cnn_depth=32, mlp_layers=5, mlp_units=512,
+                   failure_units=512),
 }
+# Observation keys the ``blocks`` preset reads: both 128² cameras + the paper's 7-D proprioception
+# (end-effector position 3 + quaternion 4; the env's 8-D ``proprio`` adds the finger opening for the
+# scripted / BC controllers, which the paper's world model does not see).
+BLOCKS_OBS_KEYS = ("front", "wrist", "ee_pose")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -190,17 +197,30 @@ _TRAIN = {
     "quick": TrainConfig(steps=2000, batch_size=8, seq_len=16, lr=3e-4, chunk=50,
                          checkpoint_every=500),
     "paper": TrainConfig(),
+    "blocks": TrainConfig(steps=200_000, batch_size=16, seq_len=64),
 }
+
+PRESET_NAMES = tuple(_ARCH)
+
+
+def task_preset(name: str, task: str) -> str:
+    """The world-model preset for a run preset and task: ``paper`` on the block task is ``blocks``
+    (the paper's manipulation table); everything else keeps its name."""
+    if task not in ("dubins", "blocks"):
+        raise ValueError(f"unknown task {task!r}; choose 'dubins' or 'blocks'")
+    return "blocks" if (task == "blocks" and name == "paper") else name
 
 
 def world_model_preset(name: str, obs_spec: ObsSpec, action_dim: int, **overrides) -> WorldModelConfig:
-    """Architecture preset ``smoke`` | ``quick`` | ``paper`` for the given observations/actions."""
+    """Architecture preset ``smoke`` | ``quick`` | ``paper`` (Dubins table) | ``blocks`` (manipulation
+    table: 32 x 32 categorical latents) for the given observations/actions."""
     arch = dict(select_preset(_ARCH, name, "world-model preset"))
     arch.update(overrides)
     return WorldModelConfig(obs_spec=tuple(obs_spec), action_dim=int(action_dim), **arch)
 
 
 def train_preset(name: str, **overrides) -> TrainConfig:
-    """Training preset; ``paper`` = batch 16 x 32, 100k steps, Adam 1e-4 (Dubins table)."""
+    """Training preset; ``paper`` = batch 16 x 32, 100k steps, Adam 1e-4 (Dubins table);
+    ``blocks`` = batch 16 x 64, 200k steps, Adam 1e-4 (manipulation table)."""
     cfg = select_preset(_TRAIN, name, "training preset")
     return dataclasses.replace(cfg, **overrides) if overrides else cfg

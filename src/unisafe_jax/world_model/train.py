@@ -1,5 +1,5 @@
-"""World-model training: jitted ``lax.scan`` chunks of Adam steps, a thin host loop with tqdm,
-JSONL metrics and resumable orbax checkpoints.
+"""World-model training: jitted ``lax.scan`` chunks of Adam steps inside the shared host loop
+(:func:`unisafe_jax.training.run_loop`: tqdm, JSONL metrics, resumable orbax checkpoints).
 
 On CPU the K steps of a chunk run as a host loop over one jitted step instead (``scan_chunk``):
 XLA:CPU executes convolutions inside a while loop ~8x slower (measured: 6.5 s vs 0.84 s per
@@ -15,13 +15,10 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import json
-import time
 from pathlib import Path
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 import optax
 
 from unisafe_jax.data.trajectories import Trajectories
@@ -113,32 +110,18 @@ def _jitted_step(config: WorldModelConfig, train_config: TrainConfig):
     return jax.jit(functools.partial(train_step, config, train_config), donate_argnums=(0,))
 
 
-def _truncate_jsonl(path: Path, step: int) -> list[dict]:
-    """Keep lines with ``step <= step`` (entries written after the checkpoint we resume from)."""
-    if not path.exists():
-        return []
-    rows = []
-    for line in path.read_text().splitlines():
-        try:
-            row = json.loads(line)
-        except json.JSONDecodeError:
-            continue  # a line cut by a kill
-        if row.get("step", 0) <= step:
-            rows.append(row)
-    path.write_text("".join(json.dumps(r) + "\n" for r in rows))
-    return rows
-
-
 def train_world_model(config: WorldModelConfig, train_config: TrainConfig, key, train: Trajectories,
                       eval: Trajectories | None = None, out_dir=None, progress: bool = True,
-                      stop_after: int | None = None):
+                      stop_after: int | None = None, progress_fn=None):
     """Train (or resume training in ``out_dir``) for ``train_config.steps`` steps.
 
     Returns ``(params, metrics)``; metrics has ``train_steps``, ``steps_per_second`` (excluding the
     first, compiling chunk), ``resumed_from``, ``history`` (per-chunk means) and, with ``eval``,
     ``eval`` (:func:`unisafe_jax.world_model.evaluate.evaluate_world_model`). ``stop_after`` ends
-    the host loop after that many chunks (a deterministic stand-in for an interrupted run).
+    the host loop after that many chunks (a deterministic stand-in for an interrupted run). The
+    host loop is :func:`unisafe_jax.training.run_loop` (``out_dir``: its workdir).
     """
+    from unisafe_jax.training import run_loop
     from unisafe_jax.world_model.evaluate import evaluate_world_model
 
     data = sampler.device_dataset(config, train)
@@ -146,66 +129,25 @@ def train_world_model(config: WorldModelConfig, train_config: TrainConfig, key, 
         sampler.check_dataset(config, eval, "eval dataset")
     starts = sampler.valid_starts(train.length)
     class_weights = jnp.asarray(failure_class_weights(config, train.label, train.valid_mask()))
-    state = None
-    manager = None
-    resumed_from = 0
-    history: list[dict] = []
-    log_path = None
     if out_dir is not None:
         out_dir = Path(out_dir)
         out_dir.mkdir(parents=True, exist_ok=True)
         ckpt.write_configs(out_dir, config, train_config)
-        manager = ckpt.checkpoint_manager(out_dir, train_config.keep_checkpoints)
-        abstract = jax.eval_shape(lambda k: init_train_state(config, train_config, k), key)
-        state = ckpt.restore_state(manager, abstract)
-        if state is not None:
-            resumed_from = int(state["step"])
-        log_path = out_dir / "metrics.jsonl"
-        history = _truncate_jsonl(log_path, resumed_from)
-    if state is None:
-        state = init_train_state(config, train_config, key)
-    step = int(state["step"])
+    state = init_train_state(config, train_config, key)
     chunks = {}
-    bar = None
-    if progress:
-        from tqdm.auto import tqdm
-        bar = tqdm(total=train_config.steps, initial=step, desc="world model", unit="step")
-    timed_steps, timed_seconds, n_chunks = 0, 0.0, 0
-    last_saved = step
-    while step < train_config.steps:
-        n = min(train_config.chunk, train_config.steps - step)
+
+    def chunk(state, n):
         if n not in chunks:
             chunks[n] = make_train_chunk(config, train_config, n)
-        t0 = time.perf_counter()
-        state, metrics = chunks[n](state, data, starts, class_weights)
-        metrics = {k: float(v) for k, v in jax.device_get(metrics).items()}
-        dt = time.perf_counter() - t0
-        if n_chunks > 0:
-            timed_steps, timed_seconds = timed_steps + n, timed_seconds + dt
-        n_chunks += 1
-        step += n
-        if not all(np.isfinite(v) for v in metrics.values()):
-            raise FloatingPointError(f"world-model training diverged at step {step}: {metrics}")
-        row = {"step": step, **metrics, "seconds": dt}
-        history.append(row)
-        if log_path is not None:
-            with open(log_path, "a") as f:
-                f.write(json.dumps(row) + "\n")
-        if manager is not None and (step - last_saved >= train_config.checkpoint_every or step >= train_config.steps):
-            ckpt.save_state(manager, step, state)
-            last_saved = step
-        if bar is not None:
-            bar.update(n)
-            bar.set_postfix(loss=f"{metrics['loss']:.2f}", fail_acc=f"{metrics['failure_acc']:.3f}")
-        if stop_after is not None and n_chunks >= stop_after:
-            break
-    if bar is not None:
-        bar.close()
-    if manager is not None:
-        manager.close()
-    out = {"train_steps": step, "resumed_from": resumed_from,
-           "steps_per_second": timed_steps / timed_seconds if timed_seconds > 0 else float("nan"),
-           "history": history}
-    if eval is not None and step >= train_config.steps:
+        return chunks[n](state, data, starts, class_weights)
+
+    state, loop = run_loop(state, chunk, train_config.steps, train_config.chunk, workdir=out_dir,
+                           progress=progress, desc="world model", progress_fn=progress_fn, checkpoint_every_s=None,
+                           checkpoint_every_steps=train_config.checkpoint_every,
+                           keep_checkpoints=train_config.keep_checkpoints, stop_after=stop_after,
+                           postfix=("loss", "failure_acc"))
+    out = {"train_steps": loop.steps, "resumed_from": loop.resumed_from, "steps_per_second": loop.steps_per_second,
+           "history": loop.history, "seconds": loop.seconds}
+    if eval is not None and loop.steps >= train_config.steps:
         out["eval"] = evaluate_world_model(state["params"], config, eval, jax.random.fold_in(key, 1))
     return state["params"], out

@@ -20,8 +20,10 @@ sim time 0 (a reset, also one made by Brax's ``AutoResetWrapper``, which resets 
 
 Observations: ``obs_mode="vector"`` gives a flat float32 vector (proprio, arm joints, block
 poses and velocities relative to c1's nominal place) for state-based RL; ``obs_mode="dict"``
-gives ``{"proprio": (8,) EE pos 3 + quat 4 + gripper 1, "state": vector, "privileged": (21,)}``
-plus ``"front"`` / ``"wrist"`` uint8 (S, S, 3) images when ``image_size`` is 64 or 128.
+gives ``{"proprio": (8,) EE pos 3 + quat 4 + finger opening 1, "ee_pose": (7,) EE pos 3 + quat 4,
+"state": vector, "privileged": (21,)}`` plus ``"front"`` / ``"wrist"`` uint8 (S, S, 3) images when
+``image_size`` is 64 or 128. ``ee_pose`` is the paper's 7-D proprioception (what the world model
+reads); the finger opening in ``proprio`` serves the scripted and BC controllers.
 
 Settings: ``normal`` (nominal blocks; tower xy jitter ±1 cm, arm start jitter) and ``hard``
 (per reset: each block dimension ×U[0.85, 1.15], masses ×U[0.5, 2.0], friction ×U[0.6, 1.4],
@@ -154,7 +156,7 @@ class BlockPluckEnv(Env):
     def observation_size(self):
         if self.cfg.obs_mode == "vector":
             return self._obs_size
-        sizes = {"proprio": (8,), "state": (self._obs_size,), "privileged": (PRIVILEGED_SIZE,)}
+        sizes = {"proprio": (8,), "ee_pose": (7,), "state": (self._obs_size,), "privileged": (PRIVILEGED_SIZE,)}
         if self.cfg.image_size:
             s = self.cfg.image_size
             sizes.update(front=(s, s, 3), wrist=(s, s, 3))
@@ -310,7 +312,8 @@ class BlockPluckEnv(Env):
         vec = self._vector_obs(data, sizes)
         if self.cfg.obs_mode == "vector":
             return vec
-        obs = {"proprio": self.proprio(data), "state": vec, "privileged": self.privileged_state(data)}
+        proprio = self.proprio(data)
+        obs = {"proprio": proprio, "ee_pose": proprio[:7], "state": vec, "privileged": self.privileged_state(data)}
         if self._render is not None:
             geom_size = None
             if self.cfg.setting == "hard":   # draw this episode's randomised block sizes

@@ -35,7 +35,7 @@ def make_rollout(env: BlockPluckEnv, policy, num_steps: int | None = None, obs_k
         raise ValueError("rollouts for datasets need BlocksConfig(obs_mode='dict')")
     T = int(num_steps or env.cfg.max_steps)
     keys_kept = tuple(obs_keys) if obs_keys is not None else tuple(
-        k for k in ("front", "wrist", "proprio") if k in env.observation_size)
+        k for k in ("front", "wrist", "ee_pose", "proprio") if k in env.observation_size)
 
     def one(key):
         k_env, k_pol = jax.random.split(key)

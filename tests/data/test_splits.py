@@ -1,9 +1,9 @@
-"""Held-out split of experiments.train_world_model: failure metrics need both classes."""
+"""Held-out split for world-model scoring (unisafe_jax.data.splits): failure metrics need both classes."""
 
 import numpy as np
 import pytest
 
-from experiments.train_world_model import _split
+from unisafe_jax.data.splits import world_model_split as _split  # noqa: N811
 from tests.world_model.synthetic import moving_dot
 from unisafe_jax.data.trajectories import save_trajectories
 
@@ -55,5 +55,5 @@ def test_split_errors(dots, tmp_path):
         _split(tmp_path, 0.2, None, "test")
     one = tmp_path / "one"
     save_trajectories(one / "train", dots.select(np.array([0])))
-    with pytest.raises(ValueError, match="eval-fraction"):
+    with pytest.raises(ValueError, match="eval_fraction"):
         _split(one, 0.2, None)

@@ -1,0 +1,128 @@
+"""The world-model stage as one function: ``fit(config, train_config, key, trajectories) -> WorldModel``.
+
+:class:`WorldModel` bundles the RSSM's parameters with its configuration and training metrics and
+offers what later stages need: ``encode`` (posterior latents of whole trajectories), ``imagine``
+(prior rollouts), ``observe`` / ``failure_margin``, and ``save`` / ``load``. A training directory
+written by :func:`fit` with a ``workdir`` (or by ``experiments.train_world_model``) loads too.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+from typing import Any
+
+import jax
+import numpy as np
+
+from unisafe_jax.world_model.config import TrainConfig, WorldModelConfig
+
+
+@dataclasses.dataclass(frozen=True)
+class WorldModel:
+    """A trained world model. ``params``: the parameter pytree; ``metrics``: training (and, after
+    :func:`evaluate`, held-out) figures."""
+
+    config: WorldModelConfig
+    params: Any
+    metrics: dict = dataclasses.field(default_factory=dict)
+
+    def encode(self, traj, key=None, sample: bool = False, batch_size: int = 32) -> dict:
+        """Posterior latents of every step of a Trajectories: feat (N, T, F), deter, stoch, margin
+        (numpy). ``sample=False``: posterior means (what the filter uses)."""
+        from unisafe_jax.world_model.evaluate import encode_trajectories
+
+        return encode_trajectories(self.params, self.config, traj, batch_size,
+                                   jax.random.PRNGKey(0) if key is None else key, sample=sample)
+
+    def observe(self, obs: dict, action, is_first, key=None, sample: bool = False):
+        """(posterior, prior) RSSM states (B, T) of observation sequences (see ``model.observe``)."""
+        from unisafe_jax.world_model.model import observe
+
+        return observe(self.params, self.config, obs, action, is_first,
+                       jax.random.PRNGKey(0) if key is None else key, sample)
+
+    def imagine(self, start, key=None, actions=None, policy=None, horizon: int | None = None,
+                sample: bool = False):
+        """Prior rollout from RSSM states ``start`` (B,): ``(states (B, H), actions (B, H, A))``."""
+        from unisafe_jax.world_model.rssm import imagine
+
+        return imagine(self.params, self.config, start, jax.random.PRNGKey(0) if key is None else key,
+                       actions=actions, policy=policy, horizon=horizon, sample=sample)
+
+    def failure_margin(self, feat):
+        """l_z(z) in [-1, 1] of features (..., F); negative = predicted failure."""
+        from unisafe_jax.world_model.model import failure_margin
+
+        return failure_margin(self.params, self.config, feat)
+
+    def save(self, directory) -> Path:
+        """``config.json``, ``params/`` (orbax, parameters only: no optimiser state) and
+        ``world_model.json`` (metrics) in ``directory``."""
+        import orbax.checkpoint as ocp
+
+        from unisafe_jax.io import write_json
+        from unisafe_jax.world_model.config import config_to_dict
+
+        d = Path(directory).absolute()
+        d.mkdir(parents=True, exist_ok=True)
+        write_json(d / "config.json", config_to_dict(self.config))
+        with ocp.StandardCheckpointer() as ckptr:
+            ckptr.save(d / "params", jax.device_get(self.params), force=True)
+        write_json(d / "world_model.json", {k: v for k, v in self.metrics.items() if k != "history"})
+        return d
+
+    @classmethod
+    def load(cls, directory, step: int | None = None) -> "WorldModel":
+        """A directory written by :meth:`save`, or a training directory (its newest checkpoint, or
+        ``step``)."""
+        from unisafe_jax.io import read_json
+        from unisafe_jax.world_model.checkpoint import load_world_model
+        from unisafe_jax.world_model.config import config_from_dict
+        from unisafe_jax.world_model.model import init_world_model
+
+        d = Path(directory).absolute()
+        metrics = read_json(d / "world_model.json") if (d / "world_model.json").exists() else {}
+        if (d / "params").is_dir() and step is None:
+            import orbax.checkpoint as ocp
+
+            config = config_from_dict(read_json(d / "config.json"))
+            abstract = jax.eval_shape(lambda k: init_world_model(config, k), jax.random.PRNGKey(0))
+            with ocp.StandardCheckpointer() as ckptr:
+                params = ckptr.restore(d / "params", abstract)
+            return cls(config, params, metrics)
+        config, params = load_world_model(d, step)
+        return cls(config, params, metrics)
+
+
+def fit(config: WorldModelConfig, train_config: TrainConfig, key, trajectories, *, workdir=None,
+        progress: bool = True, progress_fn=None) -> WorldModel:
+    """Train the RSSM + failure head on ``trajectories`` (resumable in ``workdir``) -> WorldModel.
+
+    ``metrics``: train_steps, steps_per_second (first, compiling chunk left out), resumed_from,
+    seconds, history (per-chunk means)."""
+    from unisafe_jax.world_model.train import train_world_model
+
+    params, metrics = train_world_model(config, train_config, key, trajectories, None, workdir, progress=progress,
+                                        progress_fn=progress_fn)
+    return WorldModel(config, params, metrics)
+
+
+def evaluate_model(world_model: WorldModel, held_out, key, horizon: int = 20, context: int = 5) -> dict:
+    """Held-out figures: failure accuracy / balanced accuracy, reconstruction and per-step
+    imagination MSE (:func:`~unisafe_jax.world_model.evaluate.evaluate_world_model`), and on the
+    Dubins car the car's position error in imagination (metres; ``car_error``)."""
+    from unisafe_jax.world_model.evaluate import evaluate_world_model
+
+    ev = evaluate_world_model(world_model.params, world_model.config, held_out, key, horizon=horizon,
+                              context=context)
+    if str(held_out.meta.get("env", "")).startswith("dubins") and world_model.config.image_keys:
+        from unisafe_jax.evaluation.dubins import imagined_car_error
+
+        if int(np.max(held_out.length)) > context + 1:
+            ev["car_error"] = imagined_car_error(world_model.params, world_model.config, held_out,
+                                                 jax.random.fold_in(key, 7), context=context, horizon=horizon)
+    return ev
+
+
+__all__ = ["WorldModel", "fit", "evaluate_model"]

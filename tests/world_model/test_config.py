@@ -1,0 +1,30 @@
+"""World-model presets against the paper's tables."""
+
+import pytest
+
+from unisafe_jax.world_model import feat_dim, stoch_dim, train_preset, world_model_preset
+from unisafe_jax.world_model.config import BLOCKS_OBS_KEYS, task_preset
+
+BLOCKS_SPEC = (("front", (128, 128, 3), "uint8"), ("wrist", (128, 128, 3), "uint8"), ("ee_pose", (7,), "float32"))
+
+
+def test_blocks_preset_is_the_manipulation_table():
+    """Paper, block plucking: 32 x 32 categorical latents, GRU 512, batch 16 x 64, 200k steps, two
+    128² cameras + 7-D proprioception (end-effector position + quaternion)."""
+    cfg = world_model_preset("blocks", BLOCKS_SPEC, 7)
+    assert (cfg.stoch, cfg.discrete, cfg.deter, cfg.cnn_depth) == (32, 32, 512, 32)
+    assert stoch_dim(cfg) == 1024 and feat_dim(cfg) == 1536
+    assert cfg.image_keys == ("front", "wrist") and cfg.shape_of("ee_pose") == (7,)
+    t = train_preset("blocks")
+    assert (t.batch_size, t.seq_len, t.steps, t.lr) == (16, 64, 200_000, 1e-4)
+    assert BLOCKS_OBS_KEYS == ("front", "wrist", "ee_pose")
+
+
+def test_paper_preset_per_task():
+    assert task_preset("paper", "blocks") == "blocks" and task_preset("paper", "dubins") == "paper"
+    assert task_preset("quick", "blocks") == "quick"
+    d = world_model_preset("paper", (("image", (128, 128, 3), "uint8"),), 3)
+    assert (d.stoch, d.discrete) == (32, 0)                     # Dubins: Gaussian 32
+    assert (train_preset("paper").seq_len, train_preset("paper").steps) == (32, 100_000)
+    with pytest.raises(ValueError, match="task"):
+        task_preset("paper", "jenga")
