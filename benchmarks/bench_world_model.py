@@ -70,6 +70,26 @@ def bench_training(config, tcfg, data, starts, weights, chunk: int, chunks: int)
             "steps_per_second": chunk * len(times) / sum(times), "final_loss": float(m["loss"])}
 
 
+def bench_training_seeds(config, tcfg, traj, seeds: int, chunk: int, chunks: int) -> dict:
+    """S world models in one vmapped step (``make_train_chunk(..., seeds=True)``): model-steps/s."""
+    from unisafe_jax.world_model.train import init_train_states, stack_datasets
+
+    data, starts, weights = stack_datasets(config, [traj] * seeds)
+    state = init_train_states(config, tcfg, jax.random.split(jax.random.PRNGKey(0), seeds))
+    fn = make_train_chunk(config, tcfg, chunk, seeds=True)
+    t0 = time.perf_counter()
+    state, m = _block(fn(state, data, starts, weights))
+    compile_s = time.perf_counter() - t0
+    times = []
+    for _ in range(chunks):
+        t0 = time.perf_counter()
+        state, m = _block(fn(state, data, starts, weights))
+        times.append(time.perf_counter() - t0)
+    sps = chunk * len(times) / sum(times)
+    return {"seeds": seeds, "chunk": chunk, "compile_and_first_chunk_s": compile_s, "chunk_seconds": times,
+            "steps_per_second": sps, "model_steps_per_second": seeds * sps, "final_loss": float(jnp.mean(m["loss"]))}
+
+
 def bench_imagination(config, params, latents: int, repeats: int) -> dict:
     key = jax.random.PRNGKey(1)
     s0 = initial_state(config, (latents,))
@@ -101,6 +121,7 @@ def main(argv=None):
     p = base_parser(__doc__.splitlines()[0], default_preset="smoke")
     p.add_argument("--dtypes", default=None, help="comma-separated compute dtypes (default: float32 on CPU, "
                                                    "float32,bfloat16 on GPU)")
+    p.add_argument("--seeds", default="", help="comma-separated seed counts S to also train vmapped (e.g. 3,8)")
     p.add_argument("--no-compare", action="store_true",
                    help="time only the default chunk mode (lax.scan on GPU, host loop on CPU)")
     args = p.parse_args(argv)
@@ -126,6 +147,12 @@ def main(argv=None):
                                                   weights, pre["chunk"], pre["chunks"])
         if not args.no_compare:
             run["scan_over_loop_speedup"] = run["train_scan"]["steps_per_second"] / run["train_loop"]["steps_per_second"]
+        for sd in [int(x) for x in args.seeds.split(",") if x]:
+            r = bench_training_seeds(config, tcfg, traj, sd, pre["chunk"], pre["chunks"])
+            run[f"train_seeds{sd}"] = r
+            print(f"[{dt}] {sd} vmapped seeds: {r['steps_per_second']:.2f} steps/s = "
+                  f"{r['model_steps_per_second']:.1f} model-steps/s", flush=True)
+            write_json(out / "bench_world_model.json", {**results, "runs": {**results["runs"], dt: run}})
         auto = "scan" if jax.default_backend() != "cpu" else "loop"
         run["train"] = run.get(f"train_{auto}", run.get("train_auto"))
         params = init_train_state(config, tcfg, jax.random.PRNGKey(0))["params"]

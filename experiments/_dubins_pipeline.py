@@ -15,6 +15,7 @@ do and compares sign(max_a Q) -- and min(l_z, max_a Q) -- with the grid value.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import time
 from pathlib import Path
@@ -110,6 +111,11 @@ def sizes_from_args(args) -> Sizes:
 
 def log(msg: str) -> None:
     print(msg, flush=True)
+
+
+def _short(rec: dict) -> str:
+    """A stage record's name as a file-name part (per-seed records of a shared stage: name_seed_S)."""
+    return rec["name"].replace("/", "_")
 
 
 def _key_of(config) -> dict:
@@ -219,6 +225,57 @@ class Pipeline:
             return summary, dataclasses.replace(wm, metrics=summary)
         return self._stage(f"world_model{tag}_{Path(data['dir']).name}", key_cfg, fn, load=WorldModel.load)
 
+    def world_models(self, datas: list[dict], seeds: list[int], ensemble_heads: int = 0) -> list[dict]:
+        """One world model per (dataset, seed), trained together by one vmapped step when there are
+        several (:func:`unisafe_jax.world_model.fit_seeds`); one record per seed (its ``dir`` a
+        subdirectory of the shared stage), usable wherever :meth:`world_model`'s is."""
+        if len(seeds) == 1:
+            return [self.world_model(datas[0], seeds[0], ensemble_heads)]
+        from unisafe_jax.data.splits import world_model_split
+        from unisafe_jax.world_model import WorldModel, evaluate_model, fit_seeds, train_preset, world_model_preset
+
+        s = self.sizes
+        over = {"ensemble_heads": ensemble_heads} if ensemble_heads else {}
+        spec = (("image", (s.image_size, s.image_size, 3), "uint8"),)
+        config = world_model_preset(s.stage_preset, spec, 3, **over)
+        tcfg = train_preset(s.stage_preset, **({"steps": s.wm_steps} if s.wm_steps is not None else {}))
+        key_cfg = {"data": [d["hash"] for d in datas], "seeds": list(seeds), "model": _key_of(config),
+                   "train": {k: v for k, v in _key_of(tcfg).items() if k not in ("chunk", "checkpoint_every")},
+                   "eval_split": "auto, 10% (at most 100 trajectories below paper)", "vmapped": True}
+        tag = f"_ens{ensemble_heads}" if ensemble_heads else ""
+        name = f"world_models{tag}_{Path(datas[0]['dir']).name}_x{len(seeds)}"
+        sub = lambda d, seed: Path(d) / f"seed_{seed}"
+
+        def fn(d):
+            splits = [world_model_split(Path(x["dir"]), 0.1, 100 if s.stage_preset != "paper" else None) for x in datas]
+            keys = jnp.stack([jax.random.PRNGKey(seed) for seed in seeds])
+            models = fit_seeds(config, tcfg, keys, [sp[0] for sp in splits], workdir=d / "train", progress=self.progress)
+            out, summaries = [], {}
+            from experiments._plots_world_model import open_loop_strip
+            for seed, wm, (_, held, source) in zip(seeds, models, splits):
+                key = jax.random.PRNGKey(seed)
+                ev = evaluate_model(wm, held, jax.random.fold_in(key, 1))
+                sd = sub(d, seed)
+                summary = {**{k: ev[k] for k in ("failure_accuracy", "failure_balanced_accuracy", "recon_mse",
+                                                 "imagination_mse")},
+                           "car_error": ev.get("car_error"), "train_steps": wm.metrics["train_steps"],
+                           "steps_per_second": wm.metrics["steps_per_second"],
+                           "model_steps_per_second": wm.metrics["model_steps_per_second"], "eval_split": source}
+                wm = dataclasses.replace(wm, metrics=summary)
+                wm.save(sd)
+                open_loop_strip(sd / "open_loop.png", wm, held, jax.random.fold_in(key, 2))
+                out.append(wm)
+                summaries[str(seed)] = summary
+            return summaries, out
+        rec = self._stage(name, key_cfg, fn, load=lambda d: [WorldModel.load(sub(d, seed)) for seed in seeds])
+        recs = []
+        for i, seed in enumerate(seeds):
+            r = {"name": f"{name}/seed_{seed}", "dir": str(sub(rec["dir"], seed)), "hash": f"{rec['hash']}-{seed}",
+                 "summary": rec["summary"][str(seed)], "seconds": rec["seconds"], "cached": rec["cached"]}
+            self.objects[r["name"]] = self.objects[name][i]
+            recs.append(r)
+        return recs
+
     def uncertainty(self, wm: dict, data: dict, method: str, seed: int, overrides: dict | None = None,
                     tag: str = "") -> dict:
         from unisafe_jax.data.trajectories import load_trajectories
@@ -239,7 +296,7 @@ class Pipeline:
             u.save(d)
             return {k: u.report.get(k) for k in ("auroc_ood", "tpr_ood", "fpr_id")} | {
                 "epsilon_hat": u.epsilon_hat, "score_scale": u.score_scale}, u
-        return self._stage(f"uncertainty_{method}{tag}_{Path(wm['dir']).name}", key_cfg, fn,
+        return self._stage(f"uncertainty_{method}{tag}_{_short(wm)}", key_cfg, fn,
                            load=lambda d: Uncertainty.load(d, world_model=model))
 
     def reachability(self, wm: dict, data: dict, variant: str, seed: int, failure: str, uq: dict | None = None,
@@ -265,8 +322,51 @@ class Pipeline:
             m = value.metrics
             return {k: m.get(k) for k in ("updates", "updates_per_second", "imagined_transitions_per_second",
                                           "epsilon", "seconds")}, value
-        return self._stage(f"reach_{variant}{tag}_{method}_{Path(wm['dir']).name}", key_cfg, fn,
+        return self._stage(f"reach_{variant}{tag}_{method}_{_short(wm)}", key_cfg, fn,
                            load=lambda d: R.SafetyValue.load(d))
+
+    def reachability_seeds(self, wms: list[dict], datas: list[dict], variant: str, seeds: list[int], failure: str,
+                           uqs: list[dict] | None = None, epsilon: float | None = None, tag: str = "",
+                           **config_overrides) -> list[dict]:
+        """:meth:`reachability` for several seeds in one ``jit(vmap(...))``
+        (:func:`unisafe_jax.reachability.fit_seeds`); one record per seed."""
+        if len(seeds) == 1:
+            return [self.reachability(wms[0], datas[0], variant, seeds[0], failure, uq=uqs[0] if uqs else None,
+                                      epsilon=epsilon, tag=tag, **config_overrides)]
+        from unisafe_jax.reachability import api as R
+        from unisafe_jax.reachability.dubins import rendered_start_pool
+
+        s = self.sizes
+        config = R.ReachabilityConfig(variant=variant, solver="ddqn", preset=s.stage_preset, epsilon=epsilon,
+                                      updates=s.reach_updates, **config_overrides)
+        key_cfg = {"wm": [w["hash"] for w in wms], "uq": [u["hash"] for u in uqs] if uqs else None,
+                   "seeds": list(seeds), "failure": failure, "render_starts": s.render_starts,
+                   "config": _key_of(config), "vmapped": True}
+        models = [self.obj(w) for w in wms]
+        us = [self.obj(u) for u in uqs] if uqs else None
+        method = us[0].method if us else "none"
+        name = f"reach_{variant}{tag}_{method}_{_short(wms[0])}_x{len(seeds)}"
+        sub = lambda d, seed: Path(d) / f"seed_{seed}"
+
+        def fn(d):
+            keys = jnp.stack([jax.random.fold_in(jax.random.PRNGKey(seed), 2) for seed in seeds])
+            starts = [rendered_start_pool(m, s.render_starts, failure, jax.random.fold_in(jax.random.PRNGKey(seed), 4))
+                      for m, seed in zip(models, seeds)]
+            values = R.fit_seeds(config, keys, models, us, starts, discrete=True, privileged=R.dubins_box(True),
+                                 workdir=d / "train", progress=self.progress)
+            for seed, v in zip(seeds, values):
+                v.save(sub(d, seed))
+            m = values[0].metrics
+            return {k: m.get(k) for k in ("updates", "updates_per_second", "imagined_transitions_per_second",
+                                          "seconds", "seeds_together")}, values
+        rec = self._stage(name, key_cfg, fn, load=lambda d: [R.SafetyValue.load(sub(d, seed)) for seed in seeds])
+        recs = []
+        for i, seed in enumerate(seeds):
+            r = {"name": f"{name}/seed_{seed}", "dir": str(sub(rec["dir"], seed)), "hash": f"{rec['hash']}-{seed}",
+                 "summary": rec["summary"], "seconds": rec["seconds"], "cached": rec["cached"]}
+            self.objects[r["name"]] = self.objects[name][i]
+            recs.append(r)
+        return recs
 
     def stage_seconds(self) -> dict[str, float]:
         return {k: float(v["seconds"]) for k, v in self.records.items()}
@@ -323,20 +423,23 @@ def calibration_trajectory_scores(uncertainty, alpha_trans: float) -> np.ndarray
 
 # --- evaluation --------------------------------------------------------------------------------
 
+@functools.lru_cache(maxsize=16)
+def _q_fn(q_cfg, num_actions: int):
+    from unisafe_jax.reachability import ddqn
+
+    return lambda p, feat: ddqn.q_values(q_cfg, num_actions, p, feat)
+
+
 def evaluate(out: Path, name: str, gt, world_model, value, failure: str, sizes: Sizes, seed: int,
              uncertainty=None, epsilon: float | None = None, challenging: bool = True,
              rollouts: bool = True) -> dict:
     """Monitor classification on the evaluation grid (sign of max_a Q, and of min(l_z, max_a Q))
     + closed-loop safe rates from GT-safe and challenging starts; saves ``eval_<name>.npz``."""
     from unisafe_jax.evaluation import dubins as ev
-    from unisafe_jax.reachability import ddqn
     from unisafe_jax.world_model import get_feat
 
     wm_params, wm_config = world_model.params, world_model.config
-    q_cfg, na = value.solver_config, value.num_actions
-
-    def q_fn(p, feat):
-        return ddqn.q_values(q_cfg, na, p, feat)
+    q_fn = _q_fn(value.solver_config, value.num_actions)   # one function per config: compiled once
     q_params = value.params
     key = jax.random.PRNGKey(1000 + seed)
     t0 = time.perf_counter()

@@ -59,28 +59,29 @@ def main(argv=None) -> dict:
 
     per_seed = {v: [] for v in VARIANTS}
     eps_list, evals, cal_scores = [], {}, None
-    for seed in seeds:
-        data = pipe.dataset("obstacle", gt_rec, seed)
-        wm = pipe.world_model(data, seed)
-        uq = pipe.uncertainty(wm, data, args.uq_method, seed)
-        u = pipe.obj(uq)
-        eps_list.append(float(u.epsilon_hat))
+    datas = [pipe.dataset("obstacle", gt_rec, seed) for seed in seeds]
+    wms = pipe.world_models(datas, seeds)                    # several seeds: one vmapped training
+    uqs = [pipe.uncertainty(wm, data, args.uq_method, seed) for wm, data, seed in zip(wms, datas, seeds)]
+    us = [pipe.obj(uq) for uq in uqs]
+    eps_list = [float(u.epsilon_hat) for u in us]
+    reaches = {v: pipe.reachability_seeds(wms, datas, v, seeds, "obstacle", uqs=uqs if v == "unisafe" else None)
+               for v in VARIANTS}
+    for i, seed in enumerate(seeds):
         for v in VARIANTS:
-            reach = pipe.reachability(wm, data, v, seed, "obstacle", uq=uq if v == "unisafe" else None)
             t0 = time.perf_counter()
-            res = P.evaluate(out, f"{v}_s{seed}", gt, pipe.obj(wm), pipe.obj(reach), "obstacle", sizes, seed,
-                             uncertainty=u, epsilon=float(u.epsilon_hat))
+            res = P.evaluate(out, f"{v}_s{seed}", gt, pipe.obj(wms[i]), pipe.obj(reaches[v][i]), "obstacle", sizes,
+                             seed, uncertainty=us[i], epsilon=eps_list[i])
             res["eval_seconds"] = time.perf_counter() - t0
             res["seed"] = seed
-            res["failure_classifier_accuracy"] = wm["summary"]["failure_accuracy"]
+            res["failure_classifier_accuracy"] = wms[i]["summary"]["failure_accuracy"]
+            res["car_error"] = wms[i]["summary"].get("car_error")
             per_seed[v].append(res)
             P.log(f"[{v} seed {seed}] B.Acc {res['balanced_accuracy']:.3f} FPR {res['fpr']:.3f} "
                   f"(min: {res['balanced_accuracy_min']:.3f} / {res['fpr_min']:.3f}) "
                   f"safe {res['safe_total']:.3f} / challenging {res['safe_challenging']:.3f}")
             if seed == seeds[0]:
                 evals[v] = dict(np.load(out / f"eval_{v}_s{seed}.npz"))
-        if seed == seeds[0]:
-            cal_scores = P.calibration_trajectory_scores(u, sizes.alpha_trans)
+    cal_scores = P.calibration_trajectory_scores(us[0], sizes.alpha_trans)
 
     summary = P.summarize(per_seed)
     value_slices(out / "value_slices.png", evals, title="Dubins obstacle: learned V vs ground truth (dashed)")

@@ -5,6 +5,8 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+import unisafe_jax.world_model as wm
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -42,3 +44,33 @@ def test_decoder_parameter_paths_unchanged():
     assert p["ConvTranspose_0"]["kernel"].shape == (4, 4, 8, 4) and "bias" not in p["ConvTranspose_0"]
     assert p["ConvTranspose_1"]["kernel"].shape == (4, 4, 4, 3) and p["ConvTranspose_1"]["bias"].shape == (3,)
     assert dec.apply({"params": p}, jnp.zeros((2, 8))).shape == (2, 16, 16, 3)
+
+
+def test_patch_convs_match_flax_kernel2_convs():
+    """Kernel-2 stride-2 layers as reshapes + matmuls: the same parameters and outputs (and
+    gradients) as Flax's nn.Conv / nn.ConvTranspose of kernel 2, stride 2."""
+    import flax.linen as fnn
+
+    from unisafe_jax.world_model.networks import PatchConv, PatchConvTranspose
+
+    x = jax.random.normal(jax.random.PRNGKey(0), (3, 8, 8, 5))
+    for ours, ref in ((PatchConv(7), fnn.Conv(7, (2, 2), strides=(2, 2), padding="SAME", use_bias=False)),
+                      (PatchConvTranspose(7), fnn.ConvTranspose(7, (2, 2), strides=(2, 2), padding="SAME"))):
+        p = ref.init(jax.random.PRNGKey(1), x)
+        p = jax.tree_util.tree_map(lambda v: v + 0.1 * jax.random.normal(jax.random.PRNGKey(2), v.shape), p)
+        np.testing.assert_allclose(np.asarray(ours.apply(p, x)), np.asarray(ref.apply(p, x)), atol=1e-5)
+        g1 = jax.grad(lambda q: jnp.sum(ours.apply(q, x) ** 2))(p)
+        g2 = jax.grad(lambda q: jnp.sum(ref.apply(q, x) ** 2))(p)
+        for a, b in zip(jax.tree_util.tree_leaves(g1), jax.tree_util.tree_leaves(g2)):
+            np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-4)
+
+
+def test_kernel2_world_model_trains():
+    """A world model with cnn_kernel=2 (patch convs) builds, encodes and decodes at its image size."""
+    cfg = wm.world_model_preset("smoke", (("image", (32, 32, 3), "uint8"),), 3, cnn_kernel=2)
+    params = wm.init_world_model(cfg, jax.random.PRNGKey(0))
+    assert params["encoder"]["ConvEncoder_0"]["Conv_0"]["kernel"].shape == (2, 2, 3, cfg.cnn_depth)
+    img = jnp.zeros((2, 32, 32, 3), jnp.uint8)
+    e = wm.encode(params, cfg, {"image": img})
+    out = wm.decode(params, cfg, jnp.zeros((2, wm.feat_dim(cfg))))["image"]
+    assert e.shape[0] == 2 and out.shape == (2, 32, 32, 3)

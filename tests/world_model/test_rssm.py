@@ -255,3 +255,30 @@ def test_scan_unroll_gives_the_same_posterior(multi):
         np.testing.assert_allclose(prior.mean, ref_prior.mean, rtol=1e-5, atol=1e-5)
     with pytest.raises(ValueError, match="scan_unroll"):
         dataclasses.replace(cfg, scan_unroll=0)
+
+
+def test_imagination_uses_the_training_action_alignment():
+    """Action a_t is taken after observation o_t (dataset convention). The observe scan's prior at
+    t + 1 is img_step(posterior_t, a_t); open-loop imagination from posterior_t with the trajectory's
+    own actions a_t, a_{t+1}, ... must produce exactly that prior at t + 1 (same deter, same stats):
+    a shift by one step would be an off-by-one between training and imagination."""
+    import unisafe_jax.world_model as wm
+    from tests.world_model.synthetic import moving_dot
+
+    traj = moving_dot(4, t=12, seed=2)
+    cfg = wm.world_model_preset("smoke", wm.obs_spec_from_trajectories(traj), 2, cnn_depth=4)
+    params = wm.init_world_model(cfg, jax.random.PRNGKey(0))
+    obs = {"image": jnp.asarray(traj.obs["image"])}
+    act = jnp.asarray(traj.action)
+    post, prior = wm.observe(params, cfg, obs, act, jnp.asarray(traj.is_first), jax.random.PRNGKey(1), sample=False)
+    for t in (2, 5):
+        start = jax.tree_util.tree_map(lambda x: x[:, t], post)
+        states, used = wm.imagine(params, cfg, start, jax.random.PRNGKey(2), actions=act[:, t:t + 3], sample=False)
+        np.testing.assert_allclose(np.asarray(used), np.asarray(act[:, t:t + 3]))
+        np.testing.assert_allclose(np.asarray(states.deter[:, 0]), np.asarray(prior.deter[:, t + 1]), atol=1e-5)
+        np.testing.assert_allclose(np.asarray(states.mean[:, 0]), np.asarray(prior.mean[:, t + 1]), atol=1e-5)
+        # the shifted alignment (imagining with a_{t+1} first) does not match
+        shifted, _ = wm.imagine(params, cfg, start, jax.random.PRNGKey(2), actions=act[:, t + 1:t + 4], sample=False)
+        differs = np.abs(np.asarray(shifted.deter[:, 0]) - np.asarray(prior.deter[:, t + 1])).max(-1) > 1e-4
+        moved = np.abs(np.asarray(act[:, t]) - np.asarray(act[:, t + 1])).max(-1) > 0
+        assert np.all(differs[moved])

@@ -144,3 +144,36 @@ def test_scan_chunk_matches_host_loop(cfg, dot_train):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-3, atol=1e-4)
     np.testing.assert_allclose(runs["scan"][1]["history"][-1]["loss"], runs["loop"][1]["history"][-1]["loss"],
                                rtol=1e-4)
+
+
+def test_vmapped_seeds_match_separate_runs(cfg, dot_train):
+    """fit_seeds trains S world models in one vmapped step; each equals its own single run (same key,
+    same data) up to floating-point reassociation -- also when the seeds' datasets differ in their
+    numbers of valid steps (the window sampler then draws only from each seed's own starts)."""
+    tc = dataclasses.replace(TRAIN, steps=10)
+    datasets = [dot_train, moving_dot(64, t=16, seed=5)]
+    keys = jax.random.split(jax.random.PRNGKey(3), 2)
+    models = wm.fit_seeds(cfg, tc, keys, datasets, progress=False)
+    assert len(models) == 2 and models[0].metrics["seeds"] == 2
+    for i, (k, d) in enumerate(zip(keys, datasets)):
+        single, _ = wm.train_world_model(cfg, tc, k, d, progress=False)
+        for a, b in zip(jax.tree_util.tree_leaves(models[i].params), jax.tree_util.tree_leaves(single)):
+            np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=2e-3, atol=2e-4)
+    # the two seeds really differ
+    a0, a1 = (jax.tree_util.tree_leaves(m.params)[0] for m in models)
+    assert not np.allclose(np.asarray(a0), np.asarray(a1))
+
+
+def test_padded_starts_sample_only_valid_steps():
+    from unisafe_jax.world_model.sampler import sample_windows, valid_starts
+
+    length = np.array([3, 5])
+    s = valid_starts(length, pad_to=12)
+    assert s.shape == (12, 2) and np.array_equal(np.asarray(s[8:]), np.repeat(np.asarray(s[:1]), 4, 0))
+    data = {"obs": {"x": jnp.arange(10.0).reshape(2, 5, 1)}, "action": jnp.zeros((2, 5, 1)),
+            "label": jnp.ones((2, 5), jnp.int8), "length": jnp.asarray(length), "num_starts": jnp.int32(2)}
+    b = sample_windows(data, s, jax.random.PRNGKey(0), 256, 1)
+    firsts = set(np.asarray(b["obs"]["x"])[:, 0, 0].tolist())
+    assert firsts == {0.0, 1.0}          # only the first two starts (trajectory 0, steps 0 and 1)
+    with pytest.raises(ValueError, match="pad_to"):
+        valid_starts(length, pad_to=4)

@@ -108,6 +108,17 @@ def fit(config: WorldModelConfig, train_config: TrainConfig, key, trajectories, 
     return WorldModel(config, params, metrics)
 
 
+def fit_seeds(config: WorldModelConfig, train_config: TrainConfig, keys, trajectories, *, workdir=None,
+              progress: bool = True, progress_fn=None) -> list[WorldModel]:
+    """S world models trained together by one ``jit(vmap(step))`` (each its own parameters, optimiser
+    state, data stream and key; datasets of equal shape) -> one WorldModel per seed."""
+    from unisafe_jax.world_model.train import train_world_models
+
+    params, metrics = train_world_models(config, train_config, keys, trajectories, workdir, progress=progress,
+                                         progress_fn=progress_fn)
+    return [WorldModel(config, p, {**metrics, "seed_index": i}) for i, p in enumerate(params)]
+
+
 def evaluate_model(world_model: WorldModel, held_out, key, horizon: int = 20, context: int = 5) -> dict:
     """Held-out figures: failure accuracy / balanced accuracy, reconstruction and per-step
     imagination MSE (:func:`~unisafe_jax.world_model.evaluate.evaluate_world_model`), and on the
@@ -125,4 +136,4 @@ def evaluate_model(world_model: WorldModel, held_out, key, horizon: int = 20, co
     return ev
 
 
-__all__ = ["WorldModel", "fit", "evaluate_model"]
+__all__ = ["WorldModel", "fit", "fit_seeds", "evaluate_model"]

@@ -57,8 +57,49 @@ def _flatten_leading(x, trailing: int):
     return x.reshape((-1,) + x.shape[x.ndim - trailing:]), lead
 
 
+class PatchConv(nn.Module):
+    """``nn.Conv(features, (2, 2), strides=(2, 2))`` as a space-to-depth reshape and one matmul
+    (same parameter, same outputs: 2x2 stride-2 windows do not overlap). Convolutions with few
+    channels run at a few GFLOP/s on XLA:CPU; a matmul does not."""
+
+    features: int
+    use_bias: bool = False
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, x):
+        n, h, w, c = x.shape
+        kernel = self.param("kernel", nn.initializers.lecun_normal(), (2, 2, c, self.features))
+        patches = x.reshape(n, h // 2, 2, w // 2, 2, c).transpose(0, 1, 3, 2, 4, 5).reshape(n, h // 2, w // 2, 4 * c)
+        y = patches.astype(self.dtype) @ kernel.reshape(4 * c, self.features).astype(self.dtype)
+        if self.use_bias:
+            y = y + self.param("bias", nn.initializers.zeros, (self.features,)).astype(self.dtype)
+        return y
+
+
+class PatchConvTranspose(nn.Module):
+    """``nn.ConvTranspose(features, (2, 2), strides=(2, 2), padding="SAME")`` as one matmul and a
+    depth-to-space reshape (same parameter, same outputs; Flax applies the kernel flipped)."""
+
+    features: int
+    use_bias: bool = True
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, x):
+        n, h, w, c = x.shape
+        kernel = self.param("kernel", nn.initializers.lecun_normal(), (2, 2, c, self.features))
+        k = kernel[::-1, ::-1].transpose(2, 0, 1, 3).reshape(c, 4 * self.features)
+        y = (x.astype(self.dtype) @ k.astype(self.dtype)).reshape(n, h, w, 2, 2, self.features)
+        y = y.transpose(0, 1, 3, 2, 4, 5).reshape(n, 2 * h, 2 * w, self.features)
+        if self.use_bias:
+            y = y + self.param("bias", nn.initializers.zeros, (self.features,)).astype(self.dtype)
+        return y
+
+
 class ConvEncoder(nn.Module):
-    """(..., H, W, C) in [-0.5, 0.5] -> (..., E): stride-2 4x4 convs down to ``min_res``."""
+    """(..., H, W, C) in [-0.5, 0.5] -> (..., E): stride-2 convs (``kernel`` 4 as Dreamer; 2:
+    non-overlapping patches, computed as matmuls) down to ``min_res``."""
 
     depth: int
     kernel: int = 4
@@ -69,10 +110,15 @@ class ConvEncoder(nn.Module):
     def __call__(self, x):
         x, lead = _flatten_leading(x, 3)
         ch = self.depth
+        i = 0
         while x.shape[-2] > self.min_res:
-            x = nn.Conv(ch, (self.kernel, self.kernel), strides=(2, 2), padding="SAME",
-                        use_bias=False, dtype=self.dtype)(x)
-            x = nn.LayerNorm(epsilon=1e-3, dtype=jnp.float32)(x)
+            if self.kernel == 2:
+                x = PatchConv(ch, dtype=self.dtype, name=f"Conv_{i}")(x)
+            else:
+                x = nn.Conv(ch, (self.kernel, self.kernel), strides=(2, 2), padding="SAME",
+                            use_bias=False, dtype=self.dtype, name=f"Conv_{i}")(x)
+            i += 1
+            x = nn.LayerNorm(epsilon=1e-3, dtype=jnp.float32, name=f"LayerNorm_{i - 1}")(x)
             x = nn.silu(x)
             ch *= 2
         return x.reshape(lead + (-1,))
@@ -145,6 +191,8 @@ class ConvDecoder(nn.Module):
             dt = jnp.float32 if last else self.dtype
             if self.kernel == 4 and self.subpixel:   # same parameters and outputs, faster on GPUs
                 x = ConvTranspose2x(out, use_bias=last, dtype=dt, name=f"ConvTranspose_{i}")(x)
+            elif self.kernel == 2:                   # non-overlapping: a matmul + depth-to-space
+                x = PatchConvTranspose(out, use_bias=last, dtype=dt, name=f"ConvTranspose_{i}")(x)
             else:
                 x = nn.ConvTranspose(out, (self.kernel, self.kernel), strides=(2, 2), padding="SAME",
                                      use_bias=last, dtype=dt, name=f"ConvTranspose_{i}")(x)

@@ -44,16 +44,26 @@ def device_dataset(config: WorldModelConfig, traj: Trajectories) -> dict:
     }
 
 
-def valid_starts(length) -> jnp.ndarray:
-    """(M, 2) int32 (trajectory, step) of every valid step."""
+def valid_starts(length, pad_to: int | None = None) -> jnp.ndarray:
+    """(M, 2) int32 (trajectory, step) of every valid step; ``pad_to``: (pad_to, 2), the rows after
+    M repeating the first (to stack seeds; sample only the first M, see :func:`sample_windows`)."""
     length = np.asarray(length)
     i, t = np.nonzero(np.arange(int(length.max()))[None, :] < length[:, None])
-    return jnp.asarray(np.stack([i, t], -1).astype(np.int32))
+    s = np.stack([i, t], -1).astype(np.int32)
+    if pad_to is not None:
+        if pad_to < len(s):
+            raise ValueError(f"valid_starts: pad_to {pad_to} < {len(s)} valid steps")
+        s = np.concatenate([s, np.repeat(s[:1], pad_to - len(s), 0)])
+    return jnp.asarray(s)
 
 
 def sample_windows(data: dict, starts, key, batch_size: int, seq_len: int) -> dict:
-    """A batch dict: obs (B, L, ...), action (B, L, A), label (B, L), is_first (B, L), mask (B, L)."""
-    pick = jax.random.randint(key, (batch_size,), 0, starts.shape[0])
+    """A batch dict: obs (B, L, ...), action (B, L, A), label (B, L), is_first (B, L), mask (B, L).
+
+    Windows start at a uniform row of ``starts`` (M, 2); with ``data["num_starts"]`` (a traced
+    count: seeds of different datasets stacked on one padded ``starts``) only the first that many."""
+    hi = data["num_starts"] if "num_starts" in data else starts.shape[0]
+    pick = jax.random.randint(key, (batch_size,), 0, hi)
     i, t0 = starts[pick, 0], starts[pick, 1]
     t = t0[:, None] + jnp.arange(seq_len)[None, :]
     t_max = data["action"].shape[1] - 1

@@ -19,6 +19,7 @@ from pathlib import Path
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optax
 
 from unisafe_jax.data.trajectories import Trajectories
@@ -63,16 +64,18 @@ def train_step(config: WorldModelConfig, train_config: TrainConfig, state: dict,
             "step": state["step"] + 1, "key": key}, metrics
 
 
-def make_train_chunk(config: WorldModelConfig, train_config: TrainConfig, num_steps: int):
+def make_train_chunk(config: WorldModelConfig, train_config: TrainConfig, num_steps: int, seeds: bool = False):
     """``(state, data, starts, class_weights) -> (state, mean metrics)`` of ``num_steps`` steps: one
     jitted ``lax.scan`` (GPU / TPU), or on CPU a host loop over one jitted step (see ``scan_chunk``).
 
+    ``seeds``: every argument carries a leading seed axis and the step is ``vmap``-ed over it -- S
+    world models (own parameters, optimiser state, data stream and key) in one jitted step.
     Cached on the fields that change the computation, so runs differing only in length or
     bookkeeping (steps, checkpoint_every, ...) share one compilation."""
     relevant = dataclasses.replace(train_config, steps=0, chunk=0, checkpoint_every=0, keep_checkpoints=0)
     if not _use_scan(relevant):
         relevant = dataclasses.replace(relevant, scan_chunk="loop")
-    return _make_train_chunk(config, relevant, int(num_steps))
+    return _make_train_chunk(config, relevant, int(num_steps), bool(seeds))
 
 
 def _use_scan(train_config: TrainConfig) -> bool:
@@ -82,9 +85,9 @@ def _use_scan(train_config: TrainConfig) -> bool:
 
 
 @functools.lru_cache(maxsize=16)
-def _make_train_chunk(config: WorldModelConfig, train_config: TrainConfig, num_steps: int):
+def _make_train_chunk(config: WorldModelConfig, train_config: TrainConfig, num_steps: int, seeds: bool = False):
     if not _use_scan(train_config):
-        step = _jitted_step(config, train_config)
+        step = _jitted_step(config, train_config, seeds)
 
         def loop(state, data, starts, class_weights):
             rows = []
@@ -95,9 +98,13 @@ def _make_train_chunk(config: WorldModelConfig, train_config: TrainConfig, num_s
 
         return loop
 
+    step = functools.partial(train_step, config, train_config)
+    if seeds:
+        step = jax.vmap(step)
+
     def chunk(state, data, starts, class_weights):
         def body(s, _):
-            return train_step(config, train_config, s, data, starts, class_weights)
+            return step(s, data, starts, class_weights)
 
         state, metrics = jax.lax.scan(body, state, None, length=num_steps)
         return state, jax.tree_util.tree_map(jnp.mean, metrics)
@@ -106,8 +113,32 @@ def _make_train_chunk(config: WorldModelConfig, train_config: TrainConfig, num_s
 
 
 @functools.lru_cache(maxsize=16)
-def _jitted_step(config: WorldModelConfig, train_config: TrainConfig):
-    return jax.jit(functools.partial(train_step, config, train_config), donate_argnums=(0,))
+def _jitted_step(config: WorldModelConfig, train_config: TrainConfig, seeds: bool = False):
+    step = functools.partial(train_step, config, train_config)
+    return jax.jit(jax.vmap(step) if seeds else step, donate_argnums=(0,))
+
+
+def init_train_states(config: WorldModelConfig, train_config: TrainConfig, keys) -> dict:
+    """S fresh training states stacked on a leading axis (one per key of ``keys`` (S, 2)). Each is
+    :func:`init_train_state` of its key (initialised one by one, not under ``vmap``: the RBG draws of
+    the initialisers are not vmap-invariant, and seed i must start where a single run starts)."""
+    states = [init_train_state(config, train_config, k) for k in jnp.asarray(keys)]
+    return jax.tree_util.tree_map(lambda *x: jnp.stack(x), *states)
+
+
+def stack_datasets(config: WorldModelConfig, trajectories) -> tuple[dict, jax.Array, jax.Array]:
+    """(data, starts, class_weights) of S datasets stacked on a leading seed axis. The datasets
+    must agree in shape (trajectories x steps); their numbers of valid steps may differ."""
+    datas = [sampler.device_dataset(config, t) for t in trajectories]
+    shapes = {jax.tree_util.tree_map(lambda x: x.shape, d)["action"] for d in datas}
+    if len(shapes) != 1:
+        raise ValueError(f"seeds' datasets differ in shape (trajectories x steps x actions): {sorted(shapes)}")
+    counts = [int(np.sum(np.asarray(t.length))) for t in trajectories]
+    starts = jnp.stack([sampler.valid_starts(t.length, pad_to=max(counts)) for t in trajectories])
+    data = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *datas)
+    data["num_starts"] = jnp.asarray(counts, jnp.int32)
+    weights = jnp.stack([jnp.asarray(failure_class_weights(config, t.label, t.valid_mask())) for t in trajectories])
+    return data, starts, weights
 
 
 def train_world_model(config: WorldModelConfig, train_config: TrainConfig, key, train: Trajectories,
@@ -151,3 +182,37 @@ def train_world_model(config: WorldModelConfig, train_config: TrainConfig, key, 
     if eval is not None and loop.steps >= train_config.steps:
         out["eval"] = evaluate_world_model(state["params"], config, eval, jax.random.fold_in(key, 1))
     return state["params"], out
+
+
+def train_world_models(config: WorldModelConfig, train_config: TrainConfig, keys, trajectories, out_dir=None,
+                       progress: bool = True, progress_fn=None):
+    """S world models (one per key and dataset) trained by one vmapped step -> (list of params,
+    metrics). Each seed has its own parameters, optimiser state, data stream and key; seed i
+    reproduces :func:`train_world_model` with ``keys[i]`` and ``trajectories[i]`` up to floating-point
+    reassociation. ``out_dir``: one resumable run of the stacked state."""
+    from unisafe_jax.training import run_loop
+
+    keys = jnp.asarray(keys)
+    if keys.shape[0] != len(trajectories):
+        raise ValueError(f"{keys.shape[0]} keys but {len(trajectories)} datasets")
+    data, starts, weights = stack_datasets(config, trajectories)
+    if out_dir is not None:
+        out_dir = Path(out_dir)
+        out_dir.mkdir(parents=True, exist_ok=True)
+        ckpt.write_configs(out_dir, config, train_config)
+    state = init_train_states(config, train_config, keys)
+    chunks = {}
+
+    def chunk(state, n):
+        if n not in chunks:
+            chunks[n] = make_train_chunk(config, train_config, n, seeds=True)
+        return chunks[n](state, data, starts, weights)
+
+    state, loop = run_loop(state, chunk, train_config.steps, train_config.chunk, workdir=out_dir, progress=progress,
+                           desc=f"world models x{len(trajectories)}", progress_fn=progress_fn, checkpoint_every_s=None,
+                           checkpoint_every_steps=train_config.checkpoint_every,
+                           keep_checkpoints=train_config.keep_checkpoints, postfix=("loss", "failure_acc"))
+    params = [jax.tree_util.tree_map(lambda x: x[i], state["params"]) for i in range(len(trajectories))]
+    return params, {"train_steps": loop.steps, "resumed_from": loop.resumed_from, "seeds": len(trajectories),
+                    "steps_per_second": loop.steps_per_second, "model_steps_per_second":
+                        loop.steps_per_second * len(trajectories), "history": loop.history, "seconds": loop.seconds}
