@@ -427,7 +427,7 @@ def calibration_trajectory_scores(uncertainty, alpha_trans: float) -> np.ndarray
 def _q_fn(q_cfg, num_actions: int):
     from unisafe_jax.reachability import ddqn
 
-    return lambda p, feat: ddqn.q_values(q_cfg, num_actions, p, feat)
+    return lambda p, feat: ddqn.q_values(p, q_cfg, num_actions, feat)
 
 
 def evaluate(out: Path, name: str, gt, world_model, value, failure: str, sizes: Sizes, seed: int,

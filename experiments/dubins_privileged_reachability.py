@@ -47,9 +47,9 @@ def learned_values(solver: str, config, env, state, states: jnp.ndarray) -> tupl
     shape = states.shape[:-1]
     feats = privileged.features(states.reshape(-1, 3))
     if solver == "ddqn":
-        raw = ddqn.value(config, env.num_actions, state.params, feats)
+        raw = ddqn.value(state.params, config, env.num_actions, feats)
     else:
-        raw = sac.value(config, env, state.actor_params, state.critic_params, feats)
+        raw = sac.value(state.actor_params, state.critic_params, config, env, feats)
     l = dubins.margin_fn("obstacle")(states.reshape(-1, 3))
     return np.asarray(raw).reshape(shape), np.asarray(jnp.minimum(l, raw)).reshape(shape)
 

@@ -38,7 +38,7 @@ def main(argv=None) -> dict:
     from unisafe_jax.uncertainty import load_uncertainty
     from unisafe_jax.world_model import get_feat, imagine, load_world_model, observe
 
-    cfg, params = load_world_model(args.world_model)
+    params, cfg = load_world_model(args.world_model)
     traj = load_trajectories(args.data / "calibration")
     c, h = pre["context"], pre["horizon"]
     n_steps = c + h

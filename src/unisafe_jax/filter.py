@@ -225,13 +225,13 @@ def world_model_fns(wm_config, u_apply: Callable, solver: str, solver_config, nu
     if solver == "ddqn":
         acts = jnp.asarray(discrete_actions, jnp.float32)
         na = int(acts.shape[0])
-        qf = lambda params, z, a: jnp.take_along_axis(ddqn.q_values(solver_config, na, params["q"], z),
+        qf = lambda params, z, a: jnp.take_along_axis(ddqn.q_values(params["q"], solver_config, na, z),
                                                       a[:, None].astype(jnp.int32), -1)[:, 0]
-        sa = lambda params, z: ddqn.safe_action(solver_config, na, params["q"], z)
+        sa = lambda params, z: ddqn.safe_action(params["q"], solver_config, na, z)
         return FilterFns(observe, get_feat, qf, sa, u, lambda a: acts[jnp.clip(a, 0, na - 1)], True)
     if solver == "sac":
-        qf = lambda params, z, a: sac.q_value(solver_config, params["q"]["critic"], z, a)
-        sa = lambda params, z: sac.safe_action(solver_config, env, params["q"]["actor"], z)
+        qf = lambda params, z, a: sac.q_value(params["q"]["critic"], solver_config, z, a)
+        sa = lambda params, z: sac.safe_action(params["q"]["actor"], solver_config, env, z)
         return FilterFns(observe, get_feat, qf, sa, u, lambda a: a.astype(jnp.float32), False,
                          halt_action=hold_dims_halt(halt_hold_dims))
     raise ValueError(f"unknown solver {solver!r}; choose 'ddqn' or 'sac'")

@@ -97,7 +97,7 @@ def test_combo_is_conservative_on_out_of_data_actions():
         cfg = dataclasses.replace(base, conservative=mode, cql_alpha=1.0)
         state, _, _ = ddqn.ddqn_train(cfg, env, jax.random.PRNGKey(0), progress=False,
                                       dataset=data if mode != "none" else None)
-        q[mode] = np.asarray(ddqn.q_values(cfg, 3, state.params, data.obs))
+        q[mode] = np.asarray(ddqn.q_values(state.params, cfg, 3, data.obs))
     plain, combo = q["none"], q["combo"]
     assert np.ptp(plain.mean(0)) < 0.05                      # plain DDQN: every action worth about the same
     assert combo[:, 1:].mean() < plain[:, 1:].mean() - 0.1   # out-of-data actions pushed down

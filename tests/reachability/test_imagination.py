@@ -120,6 +120,6 @@ def test_world_model_filter_end_to_end(wm):
     obs = {"vec": jnp.ones((4, 4), jnp.float32).at[3, 0].set(jnp.nan)}
     a_exec, st, info = f(p, st, obs, jnp.zeros(4, jnp.int32))
     assert not bool(info["halted"][:3].any()) and bool(info["halted"][3]) and bool(info["invalid"][3])
-    q_all = ddqn.q_values(qcfg, 3, qp, get_feat(st.latent))[:3]
+    q_all = ddqn.q_values(qp, qcfg, 3, get_feat(st.latent))[:3]
     expect = np.where(np.asarray(q_all[:, 0]) > 0.0, 0, np.asarray(jnp.argmax(q_all, -1)))
     np.testing.assert_array_equal(np.asarray(a_exec)[:3], expect)

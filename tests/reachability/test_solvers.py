@@ -30,7 +30,7 @@ def test_ddqn_privileged_beats_chance(gt, tmp_path):
                                        ckpt_interval_s=0.0)
     assert int(state.updates) == 3000 and np.isfinite(hist[-1]["loss"])
     s = _grid_states(gt)
-    v = ddqn.value(cfg, 3, state.params, privileged.features(s))
+    v = ddqn.value(state.params, cfg, 3, privileged.features(s))
     v = jnp.minimum(v, jnp.hypot(s[:, 0], s[:, 1]) - 0.5)
     m = binary_classification(np.asarray(v > 0), np.asarray(gt.values).reshape(-1) > 0)
     assert m["balanced_accuracy"] > 0.85, m
@@ -55,9 +55,9 @@ def test_sac_twin_critics_are_separate_and_train():
     assert all(np.isfinite(float(v)) for v in m.values())
     # after training the critics still differ and both moved
     obs = privileged.features(jnp.array([[0.8, 0.0, np.pi], [0.0, 0.9, 0.0]]))
-    q = sac.twin_q(cfg, state.critic_params, obs, jnp.zeros((2, 1)))
+    q = sac.twin_q(state.critic_params, cfg, obs, jnp.zeros((2, 1)))
     assert q.shape == (2, 2) and not np.allclose(np.asarray(q[0]), np.asarray(q[1]))
-    a = sac.safe_action(cfg, env, state.actor_params, obs)
+    a = sac.safe_action(state.actor_params, cfg, env, obs)
     assert a.shape == (2, 1) and np.all(np.abs(np.asarray(a)) < 1)
 
 

@@ -75,7 +75,7 @@ def test_checkpoint_restore_and_resume(cfg, dot_train, tmp_path):
     rows = [json.loads(line) for line in (cut_dir / "metrics.jsonl").read_text().splitlines()]
     assert [r["step"] for r in rows] == [10, 20]
     # save -> restore gives identical params and an identical next loss
-    config2, p_loaded = wm.load_world_model(full_dir)
+    p_loaded, config2 = wm.load_world_model(full_dir)
     assert config2 == cfg
     for a, b in zip(jax.tree_util.tree_leaves(p_full), jax.tree_util.tree_leaves(p_loaded)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))

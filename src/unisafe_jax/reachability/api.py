@@ -115,19 +115,19 @@ class SafetyValue:
         """DDQN: Q(z, .) (B, nA)."""
         if not self.discrete:
             raise ValueError("q_all is for discrete actions (DDQN); use q(feat, action)")
-        return ddqn.q_values(self.solver_config, self.num_actions, self.params, feat)
+        return ddqn.q_values(self.params, self.solver_config, self.num_actions, feat)
 
     def q(self, feat, action):
         """Q(z, a): (B, F) and actions ((B,) int for DDQN, (B, A) for SAC) -> (B,)."""
         if self.discrete:
             return jnp.take_along_axis(self.q_all(feat), jnp.asarray(action, jnp.int32)[:, None], -1)[:, 0]
-        return sac.q_value(self.solver_config, self.params["critic"], feat, action)
+        return sac.q_value(self.params["critic"], self.solver_config, feat, action)
 
     def safe_action(self, feat):
         """pi_safe(z): argmax_a Q (DDQN, (B,) int32) or the actor's tanh(mean) (SAC, (B, A))."""
         if self.discrete:
-            return ddqn.safe_action(self.solver_config, self.num_actions, self.params, feat)
-        return sac.safe_action(self.solver_config, _ActionSpace(self.action_dim), self.params["actor"], feat)
+            return ddqn.safe_action(self.params, self.solver_config, self.num_actions, feat)
+        return sac.safe_action(self.params["actor"], self.solver_config, _ActionSpace(self.action_dim), feat)
 
     def value(self, feat):
         """V(z) = max_a Q(z, a) (DDQN) or Q(z, pi_safe(z)) (SAC): (B,)."""

@@ -99,7 +99,7 @@ def _optimizer(config: DDQNConfig):
                        optax.adamw(config.learning_rate, weight_decay=config.weight_decay))
 
 
-def q_values(config: DDQNConfig, num_actions: int, params, obs: jax.Array) -> jax.Array:
+def q_values(params, config: DDQNConfig, num_actions: int, obs: jax.Array) -> jax.Array:
     """Q(z, .): (B, F) -> (B, nA)."""
     return QNetwork(hidden=tuple(config.hidden), num_actions=num_actions).apply({"params": params}, obs)
 
@@ -253,14 +253,14 @@ def ddqn_train(config: DDQNConfig, env: ImaginationEnv, key: jax.Array, workdir:
                         ckpt_interval_s=ckpt_interval_s, progress_fn=progress_fn)
 
 
-def value(config: DDQNConfig, num_actions: int, params, obs) -> jax.Array:
+def value(params, config: DDQNConfig, num_actions: int, obs) -> jax.Array:
     """V(z) = max_a Q(z, a): (B, F) -> (B,)."""
-    return jnp.max(q_values(config, num_actions, params, obs), axis=-1)
+    return jnp.max(q_values(params, config, num_actions, obs), axis=-1)
 
 
-def safe_action(config: DDQNConfig, num_actions: int, params, obs) -> jax.Array:
+def safe_action(params, config: DDQNConfig, num_actions: int, obs) -> jax.Array:
     """pi_safe(z) = argmax_a Q(z, a): (B, F) -> (B,) int32."""
-    return jnp.argmax(q_values(config, num_actions, params, obs), axis=-1).astype(jnp.int32)
+    return jnp.argmax(q_values(params, config, num_actions, obs), axis=-1).astype(jnp.int32)
 
 
 __all__ = ["DDQNConfig", "PRESETS", "DDQNState", "ddqn_init", "ddqn_train_chunk", "ddqn_train", "q_values",

@@ -130,30 +130,30 @@ def gamma_schedule(config: SACConfig, updates) -> jax.Array:
     return 1.0 - jnp.exp(log1m)
 
 
-def twin_q(config: SACConfig, critic_params, obs, action) -> jax.Array:
+def twin_q(critic_params, config: SACConfig, obs, action) -> jax.Array:
     """Both critics: (B, F), (B, A) -> (2, B)."""
     crit = _critic(config)
     return jax.vmap(lambda p: crit.apply({"params": p}, obs, action))(critic_params)
 
 
-def policy_params(config, env, actor_params, obs):
+def policy_params(actor_params, config, env, obs):
     return _actor(config, env).apply({"params": actor_params}, obs)
 
 
-def safe_action(config: SACConfig, env: ImaginationEnv, actor_params, obs) -> jax.Array:
+def safe_action(actor_params, config: SACConfig, env: ImaginationEnv, obs) -> jax.Array:
     """Deterministic fallback pi_safe(z) = tanh(mean): (B, F) -> (B, A) in (-1, 1)."""
-    mean, _ = policy_params(config, env, actor_params, obs)
+    mean, _ = policy_params(actor_params, config, env, obs)
     return jnp.tanh(mean)
 
 
-def q_value(config: SACConfig, critic_params, obs, action) -> jax.Array:
+def q_value(critic_params, config: SACConfig, obs, action) -> jax.Array:
     """Q(z, a) = min over the twin critics: (B,)."""
-    return jnp.min(twin_q(config, critic_params, obs, action), axis=0)
+    return jnp.min(twin_q(critic_params, config, obs, action), axis=0)
 
 
-def value(config: SACConfig, env: ImaginationEnv, actor_params, critic_params, obs) -> jax.Array:
+def value(actor_params, critic_params, config: SACConfig, env: ImaginationEnv, obs) -> jax.Array:
     """V(z) = Q(z, pi_safe(z)): (B,)."""
-    return q_value(config, critic_params, obs, safe_action(config, env, actor_params, obs))
+    return q_value(critic_params, config, obs, safe_action(actor_params, config, env, obs))
 
 
 def sac_init(config: SACConfig, env: ImaginationEnv, key: jax.Array) -> SACState:
@@ -189,19 +189,19 @@ def _init_jit(config, env, key):
 
 def critic_loss(config, env, critic_params, target_critic_params, actor_params, alpha, batch: Transition,
                 gamma, key, n_real: int | None = None):
-    mean, log_std = policy_params(config, env, actor_params, batch.next_obs)
+    mean, log_std = policy_params(actor_params, config, env, batch.next_obs)
     a_next, logp_next = sample_action(mean, log_std, key)
-    q_next = jnp.min(twin_q(config, target_critic_params, batch.next_obs, a_next), axis=0)
+    q_next = jnp.min(twin_q(target_critic_params, config, batch.next_obs, a_next), axis=0)
     v_next = q_next - alpha * logp_next if config.entropy_in_target else q_next
     y = jax.lax.stop_gradient(safety_target(batch.margin, v_next, gamma, batch.terminal))
-    q = twin_q(config, critic_params, batch.obs, batch.action)
+    q = twin_q(critic_params, config, batch.obs, batch.action)
     loss = jnp.sum(jnp.mean((q - y[None]) ** 2, axis=1))
     aux = {"q_mean": jnp.mean(q), "target_mean": jnp.mean(y)}
     if config.conservative != "none":
         k_u = jax.random.fold_in(key, 1)
         b, a_dim = batch.action.shape
         a_u = jax.random.uniform(k_u, (config.cql_num_actions, b, a_dim), minval=-1.0, maxval=1.0)
-        q_u = jax.vmap(lambda a: twin_q(config, critic_params, batch.obs, a))(a_u)       # (N, 2, B)
+        q_u = jax.vmap(lambda a: twin_q(critic_params, config, batch.obs, a))(a_u)       # (N, 2, B)
         if config.conservative == "cql":
             pen = sum(cql_penalty_continuous(q_u[:, i], q[i], a_dim) for i in range(2))
         else:  # combo: down on the imagined rows, up on the dataset rows (the first n_real)
@@ -212,9 +212,9 @@ def critic_loss(config, env, critic_params, target_critic_params, actor_params, 
 
 
 def actor_loss(config, env, actor_params, critic_params, alpha, obs, key):
-    mean, log_std = policy_params(config, env, actor_params, obs)
+    mean, log_std = policy_params(actor_params, config, env, obs)
     a, logp = sample_action(mean, log_std, key)
-    q = jnp.min(twin_q(config, critic_params, obs, a), axis=0)
+    q = jnp.min(twin_q(critic_params, config, obs, a), axis=0)
     return jnp.mean(alpha * logp - q), logp
 
 
@@ -234,7 +234,7 @@ def make_iteration(config: SACConfig, env: ImaginationEnv, dataset: Transition |
         key, k_act, k_env, k_s, k_c, k_a = jax.random.split(state.key, 6)
         env_state, replay = state.env_state, state.replay
         if collect:
-            mean, log_std = policy_params(config, env, state.actor_params, state.env_state.obs)
+            mean, log_std = policy_params(state.actor_params, config, env, state.env_state.obs)
             a, _ = sample_action(mean, log_std, k_act)
             env_state, tr = env.step(state.env_state, a, k_env)
             replay = replay_add(state.replay, tr)

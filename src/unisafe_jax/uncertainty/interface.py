@@ -161,7 +161,7 @@ def load_uncertainty_params(out_dir, world_model_dir=None, fast: bool = False) -
     else:
         from unisafe_jax.world_model import load_world_model
 
-        config, params = load_world_model(world_model_dir or info["world_model"])
+        params, config = load_world_model(world_model_dir or info["world_model"])
     return {"method": method, "params": params, "config": config, "epsilon_hat": info["epsilon_hat"],
             "score_scale": float(info.get("score_scale", 1.0)), "report": info}
 

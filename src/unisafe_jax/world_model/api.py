@@ -91,7 +91,7 @@ class WorldModel:
             with ocp.StandardCheckpointer() as ckptr:
                 params = ckptr.restore(d / "params", abstract)
             return cls(config, params, metrics)
-        config, params = load_world_model(d, step)
+        params, config = load_world_model(d, step)
         return cls(config, params, metrics)
 
 

@@ -39,7 +39,8 @@ def write_configs(out_dir, config: WorldModelConfig, train_config: TrainConfig) 
 
 
 def load_world_model(out_dir, step: int | None = None):
-    """``(config, params)`` of the latest (or given) checkpoint of a training run in ``out_dir``."""
+    """``(params, config)`` of the latest (or given) checkpoint of a training run in ``out_dir``
+    (the project's order: parameters first, as every apply function takes them)."""
     from unisafe_jax.world_model.train import init_train_state  # avoid an import cycle
 
     out_dir = Path(out_dir)
@@ -53,4 +54,4 @@ def load_world_model(out_dir, step: int | None = None):
     manager.close()
     if state is None:
         raise FileNotFoundError(f"{out_dir / 'checkpoints'}: no checkpoint saved yet")
-    return config, state["params"]
+    return state["params"], config
