@@ -55,9 +55,8 @@ def _block(tree):
     return jax.block_until_ready(tree)
 
 
-def bench_training(config, tcfg, data, starts, weights, chunk: int, chunks: int) -> dict:
-    state = init_train_state(config, tcfg, jax.random.PRNGKey(0))
-    fn = make_train_chunk(config, tcfg, chunk)
+def _time_chunks(fn, state, data, starts, weights, chunks: int):
+    """(compile + first chunk seconds, per-chunk seconds, last metrics) of ``chunks`` timed chunks."""
     t0 = time.perf_counter()
     state, m = _block(fn(state, data, starts, weights))
     compile_s = time.perf_counter() - t0
@@ -66,6 +65,13 @@ def bench_training(config, tcfg, data, starts, weights, chunk: int, chunks: int)
         t0 = time.perf_counter()
         state, m = _block(fn(state, data, starts, weights))
         times.append(time.perf_counter() - t0)
+    return compile_s, times, m
+
+
+def bench_training(config, tcfg, data, starts, weights, chunk: int, chunks: int) -> dict:
+    state = init_train_state(config, tcfg, jax.random.PRNGKey(0))
+    fn = make_train_chunk(config, tcfg, chunk)
+    compile_s, times, m = _time_chunks(fn, state, data, starts, weights, chunks)
     return {"chunk": chunk, "compile_and_first_chunk_s": compile_s, "chunk_seconds": times,
             "steps_per_second": chunk * len(times) / sum(times), "final_loss": float(m["loss"])}
 
@@ -77,14 +83,7 @@ def bench_training_seeds(config, tcfg, traj, seeds: int, chunk: int, chunks: int
     data, starts, weights = stack_datasets(config, [traj] * seeds)
     state = init_train_states(config, tcfg, jax.random.split(jax.random.PRNGKey(0), seeds))
     fn = make_train_chunk(config, tcfg, chunk, seeds=True)
-    t0 = time.perf_counter()
-    state, m = _block(fn(state, data, starts, weights))
-    compile_s = time.perf_counter() - t0
-    times = []
-    for _ in range(chunks):
-        t0 = time.perf_counter()
-        state, m = _block(fn(state, data, starts, weights))
-        times.append(time.perf_counter() - t0)
+    compile_s, times, m = _time_chunks(fn, state, data, starts, weights, chunks)
     sps = chunk * len(times) / sum(times)
     return {"seeds": seeds, "chunk": chunk, "compile_and_first_chunk_s": compile_s, "chunk_seconds": times,
             "steps_per_second": sps, "model_steps_per_second": seeds * sps, "final_loss": float(jnp.mean(m["loss"]))}

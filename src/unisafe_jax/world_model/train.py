@@ -141,6 +141,29 @@ def stack_datasets(config: WorldModelConfig, trajectories) -> tuple[dict, jax.Ar
     return data, starts, weights
 
 
+def _train(config, train_config, state, data, starts, weights, seeds: bool, out_dir, progress, progress_fn,
+           stop_after, desc):
+    """The host loop shared by one and several (vmapped) world models -> (state, LoopResult)."""
+    from unisafe_jax.training import run_loop
+
+    if out_dir is not None:
+        out_dir = Path(out_dir)
+        out_dir.mkdir(parents=True, exist_ok=True)
+        ckpt.write_configs(out_dir, config, train_config)
+    chunks = {}
+
+    def chunk(state, n):
+        if n not in chunks:
+            chunks[n] = make_train_chunk(config, train_config, n, seeds=seeds)
+        return chunks[n](state, data, starts, weights)
+
+    return run_loop(state, chunk, train_config.steps, train_config.chunk, workdir=out_dir, progress=progress,
+                    desc=desc, progress_fn=progress_fn, checkpoint_every_s=None,
+                    checkpoint_every_steps=train_config.checkpoint_every,
+                    keep_checkpoints=train_config.keep_checkpoints, stop_after=stop_after,
+                    postfix=("loss", "failure_acc"))
+
+
 def train_world_model(config: WorldModelConfig, train_config: TrainConfig, key, train: Trajectories,
                       eval: Trajectories | None = None, out_dir=None, progress: bool = True,
                       stop_after: int | None = None, progress_fn=None):
@@ -152,31 +175,15 @@ def train_world_model(config: WorldModelConfig, train_config: TrainConfig, key, 
     the host loop after that many chunks (a deterministic stand-in for an interrupted run). The
     host loop is :func:`unisafe_jax.training.run_loop` (``out_dir``: its workdir).
     """
-    from unisafe_jax.training import run_loop
     from unisafe_jax.world_model.evaluate import evaluate_world_model
 
     data = sampler.device_dataset(config, train)
     if eval is not None:
         sampler.check_dataset(config, eval, "eval dataset")
-    starts = sampler.valid_starts(train.length)
-    class_weights = jnp.asarray(failure_class_weights(config, train.label, train.valid_mask()))
-    if out_dir is not None:
-        out_dir = Path(out_dir)
-        out_dir.mkdir(parents=True, exist_ok=True)
-        ckpt.write_configs(out_dir, config, train_config)
-    state = init_train_state(config, train_config, key)
-    chunks = {}
-
-    def chunk(state, n):
-        if n not in chunks:
-            chunks[n] = make_train_chunk(config, train_config, n)
-        return chunks[n](state, data, starts, class_weights)
-
-    state, loop = run_loop(state, chunk, train_config.steps, train_config.chunk, workdir=out_dir,
-                           progress=progress, desc="world model", progress_fn=progress_fn, checkpoint_every_s=None,
-                           checkpoint_every_steps=train_config.checkpoint_every,
-                           keep_checkpoints=train_config.keep_checkpoints, stop_after=stop_after,
-                           postfix=("loss", "failure_acc"))
+    weights = jnp.asarray(failure_class_weights(config, train.label, train.valid_mask()))
+    state, loop = _train(config, train_config, init_train_state(config, train_config, key), data,
+                         sampler.valid_starts(train.length), weights, False, out_dir, progress, progress_fn,
+                         stop_after, "world model")
     out = {"train_steps": loop.steps, "resumed_from": loop.resumed_from, "steps_per_second": loop.steps_per_second,
            "history": loop.history, "seconds": loop.seconds}
     if eval is not None and loop.steps >= train_config.steps:
@@ -185,33 +192,17 @@ def train_world_model(config: WorldModelConfig, train_config: TrainConfig, key, 
 
 
 def train_world_models(config: WorldModelConfig, train_config: TrainConfig, keys, trajectories, out_dir=None,
-                       progress: bool = True, progress_fn=None):
+                       progress: bool = True, progress_fn=None, stop_after: int | None = None):
     """S world models (one per key and dataset) trained by one vmapped step -> (list of params,
     metrics). Each seed has its own parameters, optimiser state, data stream and key; seed i
     reproduces :func:`train_world_model` with ``keys[i]`` and ``trajectories[i]`` up to floating-point
     reassociation. ``out_dir``: one resumable run of the stacked state."""
-    from unisafe_jax.training import run_loop
-
     keys = jnp.asarray(keys)
     if keys.shape[0] != len(trajectories):
         raise ValueError(f"{keys.shape[0]} keys but {len(trajectories)} datasets")
     data, starts, weights = stack_datasets(config, trajectories)
-    if out_dir is not None:
-        out_dir = Path(out_dir)
-        out_dir.mkdir(parents=True, exist_ok=True)
-        ckpt.write_configs(out_dir, config, train_config)
-    state = init_train_states(config, train_config, keys)
-    chunks = {}
-
-    def chunk(state, n):
-        if n not in chunks:
-            chunks[n] = make_train_chunk(config, train_config, n, seeds=True)
-        return chunks[n](state, data, starts, weights)
-
-    state, loop = run_loop(state, chunk, train_config.steps, train_config.chunk, workdir=out_dir, progress=progress,
-                           desc=f"world models x{len(trajectories)}", progress_fn=progress_fn, checkpoint_every_s=None,
-                           checkpoint_every_steps=train_config.checkpoint_every,
-                           keep_checkpoints=train_config.keep_checkpoints, postfix=("loss", "failure_acc"))
+    state, loop = _train(config, train_config, init_train_states(config, train_config, keys), data, starts, weights,
+                         True, out_dir, progress, progress_fn, stop_after, f"world models x{len(trajectories)}")
     params = [jax.tree_util.tree_map(lambda x: x[i], state["params"]) for i in range(len(trajectories))]
     return params, {"train_steps": loop.steps, "resumed_from": loop.resumed_from, "seeds": len(trajectories),
                     "steps_per_second": loop.steps_per_second, "model_steps_per_second":

@@ -13,10 +13,13 @@ successful scripted demonstrations (its own errors then produce new failures).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 from pathlib import Path
+from typing import Any
 
 import flax.linen as nn
+import flax.struct
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -36,6 +39,7 @@ class BCConfig:
     batch_size: int = 256
     num_steps: int = 5000
     successes_only: bool = True
+    chunk_steps: int = 500
 
 
 class MLP(nn.Module):
@@ -69,7 +73,19 @@ def dataset_arrays(traj: Trajectories, successes_only: bool = True):
     return x, np.asarray(traj.action)[valid]
 
 
-def train_bc(traj: Trajectories, cfg: BCConfig = BCConfig(), key=None):
+@flax.struct.dataclass
+class BCState:
+    params: dict
+    opt_state: Any
+    key: jax.Array
+    step: jax.Array      # () int32
+
+
+def train_bc(traj: Trajectories, cfg: BCConfig = BCConfig(), key=None, workdir=None, progress: bool = False):
+    """Fit the BC policy by MSE on (feature, action) pairs -> (params, per-step losses). Runs on the
+    shared host loop (:func:`unisafe_jax.training.run_loop`): ``workdir`` makes it resumable."""
+    from unisafe_jax.training import run_loop
+
     key = jax.random.PRNGKey(0) if key is None else key
     x, y = dataset_arrays(traj, cfg.successes_only)
     x, y = jnp.asarray(x), jnp.asarray(y)
@@ -81,19 +97,27 @@ def train_bc(traj: Trajectories, cfg: BCConfig = BCConfig(), key=None):
     def loss_fn(p, xb, yb):
         return jnp.mean((model.apply(p, xb) - yb) ** 2)
 
-    @jax.jit
-    def run(params, key):
-        def step(c, k):
-            p, s = c
+    @functools.partial(jax.jit, static_argnums=3)
+    def chunk(state, x, y, n):
+        def step(c, _):
+            key, k = jax.random.split(c.key)
             i = jax.random.randint(k, (cfg.batch_size,), 0, x.shape[0])
-            loss, g = jax.value_and_grad(loss_fn)(p, x[i], y[i])
-            upd, s = opt.update(g, s, p)
-            return (optax.apply_updates(p, upd), s), loss
-        (p, _), losses = jax.lax.scan(step, (params, opt.init(params)), jax.random.split(key, cfg.num_steps))
-        return p, losses
+            loss, g = jax.value_and_grad(loss_fn)(c.params, x[i], y[i])
+            upd, opt_state = opt.update(g, c.opt_state, c.params)
+            return BCState(optax.apply_updates(c.params, upd), opt_state, key, c.step + 1), loss
+        return jax.lax.scan(step, state, None, length=n)
 
-    params, losses = run(params, k_train)
-    return params, np.asarray(losses)
+    losses = []
+
+    def chunk_fn(state, n):
+        state, l = chunk(state, x, y, n)
+        losses.append(np.asarray(l))
+        return state, {"loss": l}
+
+    state = BCState(params, opt.init(params), k_train, jnp.zeros((), jnp.int32))
+    state, _ = run_loop(state, chunk_fn, cfg.num_steps, cfg.chunk_steps, workdir=workdir, progress=progress,
+                        desc="bc", checkpoint_every_s=60.0)
+    return state.params, (np.concatenate(losses) if losses else np.zeros(0, np.float32))
 
 
 def save(path: Path, cfg: BCConfig, params) -> None:
