@@ -226,7 +226,7 @@ def test_config_errors():
 
 
 def test_bfloat16_compute_keeps_loss_and_gradients(multi):
-    """bf16 convs / dense layers in encoder and decoder: loss within 0.1 %, every parameter group's
+    """bf16 convs / dense layers in encoder, decoder and RSSM (GRU included): loss within 0.1 %, every parameter group's
     gradient within 5 % (relative L2) of the float32 computation on the same params and batch."""
     traj, cfg, params = multi
     cfg16 = dataclasses.replace(cfg, compute_dtype="bfloat16")

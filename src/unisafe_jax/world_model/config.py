@@ -52,7 +52,8 @@ class WorldModelConfig:
     failure_max_weight: float = 50.0  # cap on the class weight of the rare class
     failure_grad_to_model: bool = True    # failure loss shapes the representation (Dreamer heads)
     ensemble_heads: int = 0           # EnsembleRSSM baseline: K prior heads sharing the GRU
-    compute_dtype: str = "float32"    # "bfloat16": encoder/decoder convs and dense in bf16
+    compute_dtype: str = "float32"    # "bfloat16": mixed precision -- convs, dense layers and the GRU in bf16;
+                                      # parameters, optimiser state, LayerNorms, statistics, KL, losses float32
     scan_unroll: int = 1              # time steps per iteration of the observe scan (lax.scan unroll):
                                       # fewer, larger GPU kernels per sequence; same results
 

@@ -210,11 +210,12 @@ class NormGRU(nn.Module):
     """
 
     size: int
+    dtype: Any = jnp.float32          # of the Dense; the LayerNorm, gates and state stay float32
 
     @nn.compact
     def __call__(self, x, h):
-        parts = nn.Dense(3 * self.size, use_bias=False)(jnp.concatenate([x, h], -1))
-        parts = nn.LayerNorm(epsilon=1e-3)(parts)
+        parts = nn.Dense(3 * self.size, use_bias=False, dtype=self.dtype)(jnp.concatenate([x, h], -1))
+        parts = nn.LayerNorm(epsilon=1e-3, dtype=jnp.float32)(parts.astype(jnp.float32))
         reset, cand, update = jnp.split(parts, 3, -1)
         reset = nn.sigmoid(reset)
         cand = jnp.tanh(reset * cand)
@@ -227,10 +228,11 @@ class StatsHead(nn.Module):
 
     hidden: int
     out: int
+    dtype: Any = jnp.float32          # of the hidden layer; the statistics come out of a float32 Dense
 
     @nn.compact
     def __call__(self, x):
-        return nn.Dense(self.out)(DenseNormAct(self.hidden)(x))
+        return nn.Dense(self.out)(DenseNormAct(self.hidden, self.dtype)(x))
 
 
 class MultiEncoder(nn.Module):

@@ -39,6 +39,12 @@ class RSSMState:
         return self.deter.shape[:-1]
 
 
+def _dtype(config: WorldModelConfig):
+    """Compute dtype of the RSSM's dense layers (``config.compute_dtype``; statistics, KL and the
+    recurrent state stay float32)."""
+    return jnp.bfloat16 if config.compute_dtype == "bfloat16" else jnp.float32
+
+
 def num_heads(config: WorldModelConfig) -> int:
     return max(1, config.ensemble_heads)
 
@@ -121,8 +127,9 @@ def _member_params(params, config: WorldModelConfig, key, member):
 
 def _deter_step(params, config: WorldModelConfig, state: RSSMState, action) -> jax.Array:
     x = jnp.concatenate([state.stoch, action.astype(jnp.float32)], -1)
-    x = DenseNormAct(config.hidden).apply({"params": params["img_in"]}, x)
-    return NormGRU(config.deter).apply({"params": params["gru"]}, x, state.deter)
+    dt = _dtype(config)
+    x = DenseNormAct(config.hidden, dt).apply({"params": params["img_in"]}, x)
+    return NormGRU(config.deter, dt).apply({"params": params["gru"]}, x.astype(jnp.float32), state.deter)
 
 
 def _stats_out(config: WorldModelConfig) -> int:
@@ -138,7 +145,7 @@ def img_step(params, config: WorldModelConfig, state: RSSMState, action, key, sa
         k_member, k_sample = key, key
     deter = _deter_step(params, config, state, action)
     head = _member_params(params, config, k_member, member)
-    raw = StatsHead(config.hidden, _stats_out(config)).apply({"params": head}, deter)
+    raw = StatsHead(config.hidden, _stats_out(config), _dtype(config)).apply({"params": head}, deter)
     stats = _stats(config, raw)
     return _make_state(config, deter, stats, _sample(config, stats, k_sample, sample))
 
@@ -161,7 +168,7 @@ def obs_step_embed(params, config: WorldModelConfig, prev_state: RSSMState, prev
     prev_state, prev_action = _reset(config, prev_state, prev_action, is_first)
     prior = img_step(params, config, prev_state, prev_action, k_prior, False, member)
     x = jnp.concatenate([prior.deter, embed.astype(jnp.float32)], -1)
-    raw = StatsHead(config.hidden, _stats_out(config)).apply({"params": params["obs_out"]}, x)
+    raw = StatsHead(config.hidden, _stats_out(config), _dtype(config)).apply({"params": params["obs_out"]}, x)
     stats = _stats(config, raw)
     post = _make_state(config, prior.deter, stats, _sample(config, stats, k_post, sample))
     return post, prior
