@@ -89,6 +89,9 @@ def add_budget_args(parser) -> None:
     g.add_argument("--wm-steps", type=int, default=None, help="world-model training steps")
     g.add_argument("--uq-steps", type=int, default=None, help="ensemble / flow training steps")
     g.add_argument("--reach-updates", type=int, default=None, help="DDQN updates")
+    g.add_argument("--dry-run", action="store_true",
+                   help="time a few steps of every trainable stage on this device, print the estimated "
+                        "wall-clock per stage for the planned sizes and seeds, and stop")
 
 
 def add_uq_method_arg(parser) -> None:
@@ -396,12 +399,20 @@ class Run:
         return results
 
 
-def start(parser, args, sizes: Sizes, failure: str, experiment: str) -> Run:
-    """Shared start of every Dubins experiment: seeds, output directory, the ground-truth stage."""
+def start(parser, args, sizes: Sizes, failure: str, experiment: str, variants: int = 2, methods: int = 1) -> Run:
+    """Shared start of every Dubins experiment: seeds, output directory, the ground-truth stage
+    (``--dry-run``: the estimated wall-clock of ``variants`` value functions and ``methods``
+    uncertainty methods per seed, then exit)."""
     from unisafe_jax.cli import ensure_out_dir
 
     if args.seeds < 1:
         parser.error("--seeds must be >= 1")
+    if getattr(args, "dry_run", False):
+        from experiments import _budget
+
+        est = _budget.estimate(sizes, args.seeds, variants=variants, methods=methods)
+        print(_budget.table(est), flush=True)
+        raise SystemExit(0)
     out = ensure_out_dir(args.out)
     t_start = time.perf_counter()
     pipe = Pipeline(out, sizes, progress=args.progress)

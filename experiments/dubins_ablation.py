@@ -53,7 +53,7 @@ def main(argv=None) -> dict:
     counts = SIZES_BY_PRESET[args.preset] if args.random is None else tuple(int(x) for x in args.random.split(","))
     if any(c < 0 for c in counts):
         p.error("--random counts must be >= 0")
-    run = P.start(p, args, sizes, "obstacle", "dubins_ablation")
+    run = P.start(p, args, sizes, "obstacle", "dubins_ablation", variants=2 * len(counts), methods=len(counts))
     out, seeds, pipe, gt_rec, gt = run.out, run.seeds, run.pipe, run.gt_rec, run.gt
 
     per_seed = {n: [] for n in counts}
