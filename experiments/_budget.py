@@ -79,7 +79,7 @@ def ensemble_rate(sizes) -> dict:
     box = {"s": state}
 
     def run():
-        box["s"], l = _train_chunk(cfg, box["s"], (jnp.asarray(x), jnp.asarray(y), None), 20)
+        box["s"], l = _train_chunk(cfg, box["s"], (jnp.asarray(x), jnp.asarray(y), None, jnp.int32(len(x))), 20)
         return l
     first, per = _timed(run)
     steps = sizes.uq_steps if sizes.uq_steps is not None else u.steps

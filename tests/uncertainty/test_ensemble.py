@@ -202,3 +202,22 @@ def test_fast_inference_matches_float32_on_trained(trained):
     assert np.median(np.abs(got - ref)) < 0.1
     with pytest.raises(ValueError, match="dtype must be one of"):
         fast_inference(params, CFG, dtype="float16")
+
+
+def test_padded_training_data_are_never_drawn():
+    """Training pairs are padded to a power of two (one compilation for data of similar size); the
+    padding rows (here: wild targets) are never sampled, so the fit is the one of the valid rows."""
+    from unisafe_jax.uncertainty.ensemble import pad_rows
+
+    x = np.arange(10, dtype=np.float32)[:, None]
+    px, m = pad_rows(x, minimum=16)
+    assert px.shape == (16, 1) and m == 10 and np.all(px[10:] == x[0])
+    assert pad_rows(np.zeros((1024, 2)), minimum=16)[0].shape == (1024, 2)
+    rng = np.random.default_rng(0)
+    xs = rng.normal(size=(1500, 3)).astype(np.float32)
+    ys = (xs @ np.ones((3, 2), np.float32)).astype(np.float32)
+    cfg = EnsembleConfig(num_members=2, d_in=3, d_out=2, hidden_mults=(1, 1, 1, 1), num_steps=300, chunk_steps=300,
+                         batch_size=64, lr=3e-3)
+    params, metrics = train_ensemble(cfg, jax.random.PRNGKey(0), xs, ys, progress=False)
+    mean, _ = ensemble_apply(params, cfg, xs[:200])
+    assert np.abs(np.asarray(mean) - ys[:200, None]).mean() < 0.5 * np.abs(ys).mean()   # mean (B, K, D)

@@ -303,9 +303,19 @@ def data_norm(inputs, targets, min_std: float = 1e-3) -> dict:
             "out_mean": jnp.asarray(targets.mean(0)), "out_std": jnp.asarray(np.maximum(targets.std(0), min_std))}
 
 
+def pad_rows(x: np.ndarray, minimum: int = 1024) -> tuple[np.ndarray, int]:
+    """Rows of ``x`` padded (with copies of row 0) to the next power of two >= ``minimum`` -> (padded,
+    valid count). Trainers sample only the first ``count`` rows, so runs whose data differ in size
+    but round to the same power share one compilation (seeds of the Dubins pipeline do)."""
+    m = int(x.shape[0])
+    p = max(int(minimum), 1 << (m - 1).bit_length())
+    if p == m:
+        return x, m
+    return np.concatenate([x, np.repeat(x[:1], p - m, 0)]), m
+
+
 def _ensemble_loss(config: EnsembleConfig, members, norm, data, key):
-    inputs, targets, boot_idx = data
-    m = inputs.shape[0]
+    inputs, targets, boot_idx, m = data
     k_members = config.num_members
     module = _module(config)
     if boot_idx is None:  # one shared batch for every member
@@ -328,7 +338,8 @@ def _ensemble_loss(config: EnsembleConfig, members, norm, data, key):
 
 @functools.partial(jax.jit, static_argnums=(0, 3))
 def _train_chunk(config: EnsembleConfig, state: EnsembleTrainState, data, n: int):
-    """n Adam steps in a ``lax.scan``; data = (inputs (M, d_in), targets (M, d_out), boot_idx | None)."""
+    """n Adam steps in a ``lax.scan``; data = (inputs (P, d_in), targets (P, d_out), boot_idx | None,
+    m: the number of valid rows, traced; rows past it are padding never drawn)."""
     opt = _optimizer(config)
 
     def step(state: EnsembleTrainState, _):
@@ -344,9 +355,9 @@ def _train_chunk(config: EnsembleConfig, state: EnsembleTrainState, data, n: int
     return jax.lax.scan(step, state, None, length=n)
 
 
-def make_chunk_fn(config: EnsembleConfig, inputs, targets, boot_idx):
+def make_chunk_fn(config: EnsembleConfig, inputs, targets, boot_idx, m=None):
     """``(state, n) -> (state, losses (n,))`` running n Adam steps (compiled once per shape)."""
-    data = (inputs, targets, boot_idx)
+    data = (inputs, targets, boot_idx, jnp.asarray(inputs.shape[0] if m is None else m, jnp.int32))
     return lambda state, n: _train_chunk(config, state, data, n)
 
 
@@ -361,10 +372,12 @@ def train_ensemble(config: EnsembleConfig, key, inputs, targets, mask=None,
     k_init, k_boot, k_train = jax.random.split(key, 3)
     params = init_ensemble(config, k_init, data_norm(inputs, targets))
     m = inputs.shape[0]
-    boot_idx = (jax.random.randint(k_boot, (config.num_members, m), 0, m) if config.bootstrap else None)
+    inputs, _ = pad_rows(inputs)
+    targets, _ = pad_rows(targets)
+    boot_idx = (jax.random.randint(k_boot, (config.num_members, inputs.shape[0]), 0, m) if config.bootstrap else None)
     opt_state = _optimizer(config).init(params.members)
     state = EnsembleTrainState(step=jnp.asarray(0, jnp.int32), params=params, opt_state=opt_state, key=k_train)
-    chunk = make_chunk_fn(config, jnp.asarray(inputs), jnp.asarray(targets), boot_idx)
+    chunk = make_chunk_fn(config, jnp.asarray(inputs), jnp.asarray(targets), boot_idx, m)
     state, metrics = run_chunks(state, chunk, config.num_steps, config.chunk_steps,
                                 out_dir=out_dir, progress=progress, desc="ensemble")
     metrics["num_pairs"] = m

@@ -119,12 +119,12 @@ class FlowTrainState:
     key: jax.Array
 
 
-@functools.partial(jax.jit, static_argnums=(0, 3))
-def _flow_chunk(config: FlowConfig, state: FlowTrainState, xs_all, n: int):
-    """n Adam steps on standardised data xs_all (M, dim) in a ``lax.scan``."""
+@functools.partial(jax.jit, static_argnums=(0, 4))
+def _flow_chunk(config: FlowConfig, state: FlowTrainState, xs_all, m, n: int):
+    """n Adam steps on standardised data xs_all (P, dim) in a ``lax.scan``, drawing from its first
+    ``m`` (traced) rows."""
     opt = optax.adam(config.lr)
     module = SplineFlow(config)
-    m = xs_all.shape[0]
 
     def step(state, _):
         key, k1, k2 = jax.random.split(state.key, 3)
@@ -158,8 +158,12 @@ def train_flow(config: FlowConfig, key, data, mask=None, out_dir: str | Path | N
     opt = optax.adam(config.lr)
     state = FlowTrainState(step=jnp.asarray(0, jnp.int32), params=params,
                            opt_state=opt.init(params.net), key=k_train)
-    xs_all = (jnp.asarray(data) - params.mean) / params.std
-    chunk = lambda st, n: _flow_chunk(config, st, xs_all, n)
+    from unisafe_jax.uncertainty.ensemble import pad_rows
+
+    padded, m = pad_rows(data)
+    xs_all = (jnp.asarray(padded) - params.mean) / params.std
+    m = jnp.asarray(m, jnp.int32)
+    chunk = lambda st, n: _flow_chunk(config, st, xs_all, m, n)
     state, metrics = run_chunks(state, chunk, config.num_steps, config.chunk_steps,
                                 out_dir=out_dir, progress=progress, desc="flow")
     return state.params, metrics
