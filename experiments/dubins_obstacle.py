@@ -10,8 +10,9 @@ grid, and closed-loop safe rates of pi_safe from GT-safe initial states ("total"
 "challenging" subset (GT-safe, within 0.4 of the disc and heading at it within ±30°).
 
 Writes results.json, results.md (ours beside the paper's), value_slices.png,
-uncertainty_heatmaps.png, calibration_histogram.png; stage outputs under DIR/stages/ are reused
-when their configuration is unchanged.
+uncertainty_heatmaps.png, calibration_histogram.png and ``filter_unisafe/`` (the first seed's UNISafe
+filter: ``unisafe_jax.filter.load_filter(DIR / "filter_unisafe")``); stage outputs under
+DIR/stages/ are reused when their configuration is unchanged.
 """
 
 from __future__ import annotations
@@ -27,7 +28,29 @@ from unisafe_jax.cli import base_parser
 VARIANTS = ("latentsafe", "unisafe")
 
 
-def markdown(summary: dict, sizes, seeds, eps: list, floor: dict) -> str:
+def per_theta_lines(per_seed: dict) -> list[str]:
+    """B.Acc per theta slice, mean over seeds: does the learned value depend on heading?"""
+    out = ["", "B.Acc. of sign(max_a Q) per heading slice (mean over seeds):", "",
+           "| Method | " + " | ".join(f"θ = {np.degrees(t['theta']):.0f}°" for t in per_seed[VARIANTS[0]][0]["per_theta"])
+           + " |", "|---|" + "---|" * len(per_seed[VARIANTS[0]][0]["per_theta"])]
+    for v in VARIANTS:
+        rows = np.array([[t["balanced_accuracy"] for t in r["per_theta"]] for r in per_seed[v]])
+        out.append(f"| {v} | " + " | ".join(f"{x:.2f}" for x in np.nanmean(rows, 0)) + " |")
+    return out
+
+
+def car_error_line(per_seed: dict) -> list[str]:
+    errs = [r.get("car_error") for r in per_seed[VARIANTS[0]] if r.get("car_error")]
+    if not errs:
+        return []
+    steps = errs[0]["steps"]
+    arr = np.array([e["error_m"] for e in errs if e["steps"] == steps])
+    return ["", "World model, held out: the car's position error in open-loop imagination (centroid of its "
+            "pixels, imagined vs true), metres, mean ± std over seeds: "
+            + ", ".join(f"step {s}: {m:.3f} ± {d:.3f}" for s, m, d in zip(steps, arr.mean(0), arr.std(0))) + "."]
+
+
+def markdown(summary: dict, sizes, seeds, eps: list, floor: dict, per_seed: dict | None = None) -> str:
     cols = [("fpr", "FPR ↓"), ("precision", "Pre. ↑"), ("balanced_accuracy", "B.Acc. ↑"),
             ("safe_total", "Safe (total) ↑"), ("safe_challenging", "Safe (challenging) ↑"),
             ("fpr_min", "FPR min ↓"), ("balanced_accuracy_min", "B.Acc. min ↑")]
@@ -43,6 +66,8 @@ def markdown(summary: dict, sizes, seeds, eps: list, floor: dict) -> str:
         paper = _paper_numbers.OBSTACLE[v]
         lines.append(f"| {names[v]} (paper) | " + " | ".join(P.paper_fmt(paper.get(c[0])) for c in cols) + " |")
     lines += ["", "Positive = safe; FPR = unsafe states called safe. Mean ± std over seeds.", "", P.floor_line(floor)]
+    if per_seed:
+        lines += per_theta_lines(per_seed) + car_error_line(per_seed)
     return "\n".join(lines) + "\n"
 
 
@@ -82,6 +107,8 @@ def main(argv=None) -> dict:
             if seed == seeds[0]:
                 evals[v] = dict(np.load(out / f"eval_{v}_s{seed}.npz"))
     cal_scores = P.calibration_trajectory_scores(us[0], sizes.alpha_trans)
+    from unisafe_jax.filter import save_filter
+    save_filter(out / "filter_unisafe", pipe.obj(wms[0]), us[0], pipe.obj(reaches["unisafe"][0]))  # load_filter(DIR)
 
     summary = P.summarize(per_seed)
     value_slices(out / "value_slices.png", evals, title="Dubins obstacle: learned V vs ground truth (dashed)")
@@ -91,7 +118,7 @@ def main(argv=None) -> dict:
     floor = P.monitor_floor(gt, sizes, "obstacle")
     results = run.finish({"uq_method": args.uq_method, "epsilon_hat": eps_list, "per_seed": per_seed, "summary": summary,
                           "monitor_floor": floor, "paper": _paper_numbers.OBSTACLE},
-                         markdown(summary, sizes, seeds, eps_list, floor))
+                         markdown(summary, sizes, seeds, eps_list, floor, per_seed))
     return results
 
 

@@ -306,3 +306,93 @@ class SafetyFilter:
 
 
 __all__ += ["SafetyFilter"]
+
+
+# --- saving and loading a filter ----------------------------------------------------------------
+
+MANIFEST = "filter.json"
+FORMAT_VERSION = 1
+
+
+def _manifest(flt: SafetyFilter, world_model, uncertainty, value) -> dict:
+    import jax
+
+    import unisafe_jax
+
+    return {"format_version": FORMAT_VERSION, "unisafe_jax_version": unisafe_jax.__version__,
+            "jax_version": jax.__version__,
+            "obs_spec": {k: [list(shape), str(dtype)] for k, (shape, dtype) in flt.obs_spec.items()},
+            "action_dim": flt.action_dim, "discrete": bool(flt.fns.discrete),
+            "filter_config": dataclasses.asdict(flt.config),
+            "uncertainty_method": None if uncertainty is None else uncertainty.method,
+            "solver": value.solver, "variant": value.variant,
+            "parts": {"world_model": "world_model", "uncertainty": None if uncertainty is None else "uncertainty",
+                      "value": "value"}}
+
+
+def save_filter(directory, world_model, uncertainty, value, config: FilterConfig | None = None,
+                halt_hold_dims: tuple[int, ...] = ()) -> SafetyFilter:
+    """Write a filter's parts (``world_model/``, ``uncertainty/``, ``value/``) and a manifest
+    (``filter.json``: versions, observation spec, action size, filter config) into ``directory``;
+    returns the filter. :func:`load_filter` rebuilds it."""
+    from pathlib import Path
+
+    from unisafe_jax.io import write_json
+
+    flt = SafetyFilter.from_parts(world_model, uncertainty, value, config, halt_hold_dims)
+    d = Path(directory)
+    d.mkdir(parents=True, exist_ok=True)
+    world_model.save(d / "world_model")
+    if uncertainty is not None:
+        uncertainty.save(d / "uncertainty")
+    value.save(d / "value")
+    man = _manifest(flt, world_model, uncertainty, value)
+    man["halt_hold_dims"] = list(halt_hold_dims)
+    write_json(d / MANIFEST, man)
+    return flt
+
+
+def load_filter(directory, expect_obs_spec: Mapping[str, tuple] | None = None) -> SafetyFilter:
+    """Rebuild a filter written by :func:`save_filter`. The manifest is checked against the parts
+    (and against ``expect_obs_spec`` {key: (shape, dtype)} when given): any difference raises a
+    ``ValueError`` naming it. Part paths come from the manifest but must stay inside ``directory``."""
+    from pathlib import Path
+
+    from unisafe_jax.io import read_json
+    from unisafe_jax.reachability.api import SafetyValue
+    from unisafe_jax.uncertainty import Uncertainty
+    from unisafe_jax.world_model import WorldModel
+
+    d = Path(directory).resolve()
+    if not (d / MANIFEST).exists():
+        raise FileNotFoundError(f"{d / MANIFEST}: missing; not a saved safety filter")
+    man = read_json(d / MANIFEST)
+    if man.get("format_version") != FORMAT_VERSION:
+        raise ValueError(f"{d}: filter format {man.get('format_version')} != {FORMAT_VERSION} (this version reads)")
+
+    def part(name):
+        rel = man["parts"].get(name)
+        if rel is None:
+            return None
+        p = (d / rel).resolve()
+        if d not in p.parents:
+            raise ValueError(f"{d / MANIFEST}: part {name!r} points outside the filter directory ({rel!r})")
+        return p
+
+    wm = WorldModel.load(part("world_model"))
+    u = Uncertainty.load(part("uncertainty"), world_model=wm) if part("uncertainty") else None
+    value = SafetyValue.load(part("value"))
+    cfg = FilterConfig(**man["filter_config"])
+    flt = SafetyFilter.from_parts(wm, u, value, cfg, tuple(man.get("halt_hold_dims", ())))
+    got = _manifest(flt, wm, u, value)
+    for k in ("obs_spec", "action_dim", "discrete", "uncertainty_method", "solver"):
+        if got[k] != man[k]:
+            raise ValueError(f"{d}: manifest {k} {man[k]!r} does not match the saved parts ({got[k]!r})")
+    if expect_obs_spec is not None:
+        want = {k: [list(s), str(jnp.dtype(t))] for k, (s, t) in expect_obs_spec.items()}
+        if want != man["obs_spec"]:
+            raise ValueError(f"{d}: the filter observes {man['obs_spec']}, the environment gives {want}")
+    return flt
+
+
+__all__ += ["save_filter", "load_filter"]

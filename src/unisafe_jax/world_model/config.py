@@ -155,7 +155,9 @@ def config_from_dict(d: Mapping[str, Any]) -> WorldModelConfig:
 _ARCH = {
     "smoke": dict(deter=32, stoch=8, hidden=32, cnn_depth=4, mlp_layers=2, mlp_units=32,
                   failure_units=32),
-    "quick": dict(deter=128, stoch=16, hidden=128, cnn_depth=8, mlp_layers=2, mlp_units=128,
+    # quick: a CPU-sized model; kernel-2 (non-overlapping, matmul) convolutions run ~1.7x faster than
+    # Dreamer's 4x4 ones on XLA:CPU at 32x32 and learn the car as fast (a departure for CPU speed)
+    "quick": dict(deter=128, stoch=16, hidden=128, cnn_depth=8, cnn_kernel=2, mlp_layers=2, mlp_units=128,
                   failure_units=128),
     "paper": dict(deter=512, stoch=32, hidden=512, cnn_depth=32, mlp_layers=5, mlp_units=512,
                   failure_units=512),
@@ -195,7 +197,7 @@ class TrainConfig:
 
 _TRAIN = {
     "smoke": TrainConfig(steps=20, batch_size=4, seq_len=8, lr=1e-3, chunk=10, checkpoint_every=10),
-    "quick": TrainConfig(steps=2000, batch_size=8, seq_len=16, lr=3e-4, chunk=50,
+    "quick": TrainConfig(steps=2000, batch_size=16, seq_len=16, lr=1e-3, chunk=100,
                          checkpoint_every=500),
     "paper": TrainConfig(),
     "blocks": TrainConfig(steps=200_000, batch_size=16, seq_len=64),
