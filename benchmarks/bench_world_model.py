@@ -21,6 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from benchmarks._xla import xla_flops
 from unisafe_jax.cli import base_parser, ensure_out_dir, select_preset
 from unisafe_jax.data.trajectories import Trajectories
 from unisafe_jax.io import device_info, write_json
@@ -68,12 +69,27 @@ def _time_chunks(fn, state, data, starts, weights, chunks: int):
     return compile_s, times, m
 
 
+# Dense bf16 tensor-core peaks (FLOP/s) from the vendors' data sheets, by a substring of the device name.
+BF16_PEAK = {"H100": 989e12, "H200": 989e12, "A100": 312e12}
+
+
+def bf16_peak(kind: str) -> float:
+    return next((v for k, v in BF16_PEAK.items() if k in kind), float("nan"))
+
+
 def bench_training(config, tcfg, data, starts, weights, chunk: int, chunks: int) -> dict:
     state = init_train_state(config, tcfg, jax.random.PRNGKey(0))
     fn = make_train_chunk(config, tcfg, chunk)
     compile_s, times, m = _time_chunks(fn, state, data, starts, weights, chunks)
+    # XLA counts a scan body once, so a one-step chunk gives the FLOPs of one training step.
+    flops = xla_flops(make_train_chunk(config, dataclasses.replace(tcfg, scan_chunk="scan"), 1),
+                      state, data, starts, weights)
+    sps = chunk * len(times) / sum(times)
+    peak = bf16_peak(jax.devices()[0].device_kind)
     return {"chunk": chunk, "compile_and_first_chunk_s": compile_s, "chunk_seconds": times,
-            "steps_per_second": chunk * len(times) / sum(times), "final_loss": float(m["loss"])}
+            "steps_per_second": sps, "final_loss": float(m["loss"]), "xla_flops_per_step": flops,
+            "achieved_flops_per_second": flops * sps, "bf16_peak_flops_per_second": peak,
+            "fraction_of_bf16_peak": flops * sps / peak}
 
 
 def bench_training_seeds(config, tcfg, traj, seeds: int, chunk: int, chunks: int) -> dict:
@@ -158,7 +174,9 @@ def main(argv=None):
         run["imagine"] = bench_imagination(config, params, pre["latents"], pre["repeats"])
         results["runs"][dt] = run
         write_json(out / "bench_world_model.json", results)   # partial results survive a time-out
-        print(f"[{dt}] train {run['train']['steps_per_second']:.2f} steps/s; imagine {HORIZON} x {pre['latents']}: "
+        print(f"[{dt}] train {run['train']['steps_per_second']:.2f} steps/s "
+              f"({run['train']['xla_flops_per_step'] / 1e9:.1f} GFLOP/step, "
+              f"{100 * run['train']['fraction_of_bf16_peak']:.2f}% of bf16 peak); imagine {HORIZON} x {pre['latents']}: "
               f"{1e3 * run['imagine']['open_loop']['median_s']:.1f} ms (open loop), "
               f"{1e3 * run['imagine']['policy']['median_s']:.1f} ms (policy)", flush=True)
     write_json(out / "bench_world_model.json", results)

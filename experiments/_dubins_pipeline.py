@@ -94,9 +94,28 @@ def add_budget_args(parser) -> None:
                         "wall-clock per stage for the planned sizes and seeds, and stop")
 
 
+# UNISafe's default score per preset. quick departs from the paper: on the CPU-sized world model the
+# paper's log |JRD| sits at its log K ceiling almost everywhere (it saturates once the members' pairwise
+# Cauchy-Schwarz divergences are >> 1), so its threshold is never crossed near the disc and UNISafe equals
+# LatentSafe; the pairwise C-S score (JRD's cross terms without the ceiling) keeps the ranking. paper and
+# smoke keep the paper's log |JRD|.
+DEFAULT_UQ_METHOD = {"smoke": JRD_METHOD, "quick": "pairwise_cs", "paper": JRD_METHOD}
+UQ_LABELS = {JRD_METHOD: "log |JRD|", "pairwise_cs": "pairwise C–S"}
+
+
 def add_uq_method_arg(parser) -> None:
-    parser.add_argument("--uq-method", choices=UQ_METHODS, default=JRD_METHOD,
-                        help="UNISafe's uncertainty: jrd_abs (the paper's log |JRD|) or pairwise_cs")
+    parser.add_argument("--uq-method", choices=UQ_METHODS, default=None,
+                        help="UNISafe's uncertainty: jrd_abs (the paper's log |JRD|) or pairwise_cs "
+                             f"(default per preset: {DEFAULT_UQ_METHOD})")
+
+
+def uq_method_for(preset: str, uq_method: str | None) -> str:
+    """``uq_method``, or the preset's default (:data:`DEFAULT_UQ_METHOD`)."""
+    if uq_method is None:
+        return DEFAULT_UQ_METHOD.get(preset, JRD_METHOD)
+    if uq_method not in UQ_METHODS:
+        raise ValueError(f"unknown uq_method {uq_method!r}; choose one of {UQ_METHODS}")
+    return uq_method
 
 
 def sizes_from_args(args) -> Sizes:
@@ -400,11 +419,9 @@ class Run:
 
 
 def start(parser, args, sizes: Sizes, failure: str, experiment: str, variants: int = 2, methods: int = 1) -> Run:
-    """Shared start of every Dubins experiment: seeds, output directory, the ground-truth stage
-    (``--dry-run``: the estimated wall-clock of ``variants`` value functions and ``methods``
-    uncertainty methods per seed, then exit)."""
-    from unisafe_jax.cli import ensure_out_dir
-
+    """Shared CLI start of every Dubins experiment: checks the seeds, answers ``--dry-run`` (the
+    estimated wall-clock of ``variants`` value functions and ``methods`` uncertainty methods per seed,
+    then exit), then :func:`start_run`."""
     if args.seeds < 1:
         parser.error("--seeds must be >= 1")
     if getattr(args, "dry_run", False):
@@ -413,12 +430,22 @@ def start(parser, args, sizes: Sizes, failure: str, experiment: str, variants: i
         est = _budget.estimate(sizes, args.seeds, variants=variants, methods=methods)
         print(_budget.table(est), flush=True)
         raise SystemExit(0)
-    out = ensure_out_dir(args.out)
+    return start_run(sizes, args.out, [args.seed + i for i in range(args.seeds)], failure, experiment,
+                     progress=args.progress)
+
+
+def start_run(sizes: Sizes, out, seeds, failure: str, experiment: str, progress: bool = False) -> Run:
+    """The Python-API start of a Dubins experiment: output directory, stage cache, ground truth."""
+    from unisafe_jax.cli import ensure_out_dir
+
+    seeds = [int(s) for s in seeds]
+    if not seeds:
+        raise ValueError("start_run: at least one seed is needed")
+    out = ensure_out_dir(out)
     t_start = time.perf_counter()
-    pipe = Pipeline(out, sizes, progress=args.progress)
+    pipe = Pipeline(out, sizes, progress=progress)
     gt_rec = pipe.groundtruth(failure)
-    return Run(out, [args.seed + i for i in range(args.seeds)], pipe, gt_rec, pipe.obj(gt_rec), t_start, experiment,
-               args.preset)
+    return Run(out, seeds, pipe, gt_rec, pipe.obj(gt_rec), t_start, experiment, sizes.stage_preset)
 
 
 def calibration_trajectory_scores(uncertainty, alpha_trans: float) -> np.ndarray | None:

@@ -9,7 +9,6 @@ and DIR/train_policy.json (config, device, wall-clock, learning curve / losses).
 
 from __future__ import annotations
 
-import dataclasses
 import time
 from pathlib import Path
 

@@ -50,6 +50,7 @@ def main(argv=None) -> dict:
     P.add_uq_method_arg(p)
     args = p.parse_args(argv)
     sizes = P.sizes_from_args(args)
+    args.uq_method = P.uq_method_for(sizes.stage_preset, args.uq_method)
     counts = SIZES_BY_PRESET[args.preset] if args.random is None else tuple(int(x) for x in args.random.split(","))
     if any(c < 0 for c in counts):
         p.error("--random counts must be >= 0")

@@ -3,7 +3,8 @@
     python -m experiments.dubins_obstacle --preset quick --out runs/dubins_obstacle
 
 Pipeline per seed: grid ground truth -> 1000 expert + 50 random trajectories (+500 calibration)
--> world model -> JRD ensemble + conformal epsilon_hat -> DDQN in imagination for LatentSafe
+-> world model -> ensemble (log |JRD|; quick: pairwise C-S, see P.DEFAULT_UQ_METHOD) + conformal
+epsilon_hat -> DDQN in imagination for LatentSafe
 (l_z only) and UNISafe (min(l_z, kappa (eps - u)), no OOD term outside the box) -> evaluation:
 FPR, precision, B.Acc of sign(max_a Q) vs the ground truth (positive = safe) over an (x, y, theta)
 grid, and closed-loop safe rates of pi_safe from GT-safe initial states ("total") and from the
@@ -50,14 +51,18 @@ def car_error_line(per_seed: dict) -> list[str]:
             + ", ".join(f"step {s}: {m:.3f} ± {d:.3f}" for s, m, d in zip(steps, arr.mean(0), arr.std(0))) + "."]
 
 
-def markdown(summary: dict, sizes, seeds, eps: list, floor: dict, per_seed: dict | None = None) -> str:
+def markdown(summary: dict, sizes, seeds, eps: list, floor: dict, per_seed: dict | None = None,
+             uq_method: str = P.JRD_METHOD) -> str:
     cols = [("fpr", "FPR ↓"), ("precision", "Pre. ↑"), ("balanced_accuracy", "B.Acc. ↑"),
             ("safe_total", "Safe (total) ↑"), ("safe_challenging", "Safe (challenging) ↑"),
             ("fpr_min", "FPR min ↓"), ("balanced_accuracy_min", "B.Acc. min ↑")]
     lines = [f"# Dubins car, disc obstacle — preset `{sizes.stage_preset}`, seeds {list(seeds)}", "",
              f"Data: {sizes.num_expert} expert + {sizes.num_random} random trajectories, "
              f"{sizes.num_calibration} calibration; images {sizes.image_size}²; "
-             f"ε̂ (log-JRD) per seed: {', '.join(f'{e:.3f}' for e in eps)}.", "",
+             f"UNISafe's uncertainty: {P.UQ_LABELS.get(uq_method, uq_method)}"
+             + (" (the quick preset's choice; the paper's is log |JRD|: `--uq-method jrd_abs`)"
+                if uq_method != P.JRD_METHOD else " (the paper's)")
+             + f"; ε̂ per seed: {', '.join(f'{e:.3f}' for e in eps)}.", "",
              "| Method | " + " | ".join(c[1] for c in cols) + " |",
              "|---|" + "---|" * len(cols)]
     names = {"latentsafe": "LatentSafe (w/o F_ood)", "unisafe": "UNISafe (w/ F_ood)"}
@@ -79,14 +84,26 @@ def main(argv=None) -> dict:
     P.add_uq_method_arg(p)
     args = p.parse_args(argv)
     sizes = P.sizes_from_args(args)
-    run = P.start(p, args, sizes, "obstacle", "dubins_obstacle")
-    out, seeds, pipe, gt_rec, gt = run.out, run.seeds, run.pipe, run.gt_rec, run.gt
+    return run(P.start(p, args, sizes, "obstacle", "dubins_obstacle"), sizes,
+               P.uq_method_for(sizes.stage_preset, args.uq_method))
 
+
+def experiment(sizes: P.Sizes, out, seeds=(0,), uq_method: str | None = None, progress: bool = False) -> dict:
+    """The whole obstacle experiment from Python: ``experiment(P.SIZES["quick"], "runs/obstacle",
+    seeds=[0, 1, 2])`` (stages cached under ``out/stages``; ``uq_method`` None: the preset's, see
+    ``P.DEFAULT_UQ_METHOD``). Returns results.json's dict."""
+    uq_method = P.uq_method_for(sizes.stage_preset, uq_method)
+    return run(P.start_run(sizes, out, seeds, "obstacle", "dubins_obstacle", progress=progress), sizes, uq_method)
+
+
+def run(ctx: P.Run, sizes: P.Sizes, uq_method: str) -> dict:
+    """LatentSafe and UNISafe on every seed of ``ctx``; writes results, pictures and a saved filter."""
+    out, seeds, pipe, gt_rec, gt = ctx.out, ctx.seeds, ctx.pipe, ctx.gt_rec, ctx.gt
     per_seed = {v: [] for v in VARIANTS}
     eps_list, evals, cal_scores = [], {}, None
     datas = [pipe.dataset("obstacle", gt_rec, seed) for seed in seeds]
     wms = pipe.world_models(datas, seeds)                    # several seeds: one vmapped training
-    uqs = [pipe.uncertainty(wm, data, args.uq_method, seed) for wm, data, seed in zip(wms, datas, seeds)]
+    uqs = [pipe.uncertainty(wm, data, uq_method, seed) for wm, data, seed in zip(wms, datas, seeds)]
     us = [pipe.obj(uq) for uq in uqs]
     eps_list = [float(u.epsilon_hat) for u in us]
     reaches = {v: pipe.reachability_seeds(wms, datas, v, seeds, "obstacle", uqs=uqs if v == "unisafe" else None)
@@ -116,9 +133,9 @@ def main(argv=None) -> dict:
     if cal_scores is not None:
         calibration_histogram(out / "calibration_histogram.png", cal_scores, eps_list[0])
     floor = P.monitor_floor(gt, sizes, "obstacle")
-    results = run.finish({"uq_method": args.uq_method, "epsilon_hat": eps_list, "per_seed": per_seed, "summary": summary,
+    results = ctx.finish({"uq_method": uq_method, "epsilon_hat": eps_list, "per_seed": per_seed, "summary": summary,
                           "monitor_floor": floor, "paper": _paper_numbers.OBSTACLE},
-                         markdown(summary, sizes, seeds, eps_list, floor, per_seed))
+                         markdown(summary, sizes, seeds, eps_list, floor, per_seed, uq_method))
     return results
 
 

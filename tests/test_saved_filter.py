@@ -7,25 +7,12 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from unisafe_jax.filter import load_filter, save_filter
-from unisafe_jax.reachability import api as R
-from unisafe_jax.reachability.imagination import StartPool
-from unisafe_jax.uncertainty import Uncertainty
-from unisafe_jax.uncertainty.ensemble import EnsembleConfig, init_ensemble
-from unisafe_jax.world_model import WorldModel, init_world_model, stoch_dim, world_model_preset
+from unisafe_jax.filter import SafetyFilter, load_filter, save_filter
 
 
 @pytest.fixture(scope="module")
-def parts():
-    cfg = world_model_preset("smoke", (("image", (16, 16, 3), "uint8"),), 3)
-    wm = WorldModel(cfg, init_world_model(cfg, jax.random.PRNGKey(0)))
-    ecfg = EnsembleConfig(num_members=3, d_in=stoch_dim(cfg) + cfg.deter + 3, d_out=cfg.deter, hidden_mults=(1, 1, 1, 1))
-    u = Uncertainty("pairwise_cs", init_ensemble(ecfg, jax.random.PRNGKey(1)), ecfg, epsilon_hat=2.0, score_scale=0.5)
-    pool = StartPool(stoch=jax.random.normal(jax.random.PRNGKey(2), (32, stoch_dim(cfg))),
-                     deter=jax.random.normal(jax.random.PRNGKey(3), (32, cfg.deter)))
-    value = R.fit(R.ReachabilityConfig(variant="unisafe", solver="ddqn", preset="smoke", updates=20), jax.random.PRNGKey(4),
-                  wm, u, pool, progress=False)
-    return wm, u, value
+def parts(dubins_parts):
+    return dubins_parts
 
 
 def _decisions(flt, seed=0):
@@ -69,3 +56,17 @@ def test_mismatched_filter_is_refused(parts, tmp_path):
         load_filter(tmp_path / "f")
     with pytest.raises(FileNotFoundError, match="not a saved safety filter"):
         load_filter(tmp_path / "nothing")
+
+
+def test_public_entries_check_shapes(parts):
+    """chex shape checks at the library boundary: a wrong batch or width fails before tracing."""
+    wm, u, value = parts
+    flt = SafetyFilter.from_parts(wm, u, value)
+    f = u.model_config.d_in - 3
+    with pytest.raises(AssertionError):
+        u.score(jnp.zeros((4, f)), jnp.zeros((5, 3)))                # batch 4 vs 5
+    with pytest.raises(AssertionError):
+        wm.failure_margin(jnp.zeros((4, f + 1)))                     # feature width
+    with pytest.raises(AssertionError):
+        flt(flt.init(4), {"image": jnp.zeros((4, 16, 16, 3), jnp.uint8)}, jnp.array([0, 1]))  # 2 actions, batch 4
+    assert u.score(jnp.zeros((4, f)), jnp.zeros((4, 3))).shape == (4,)

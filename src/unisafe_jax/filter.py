@@ -302,6 +302,11 @@ class SafetyFilter:
         return init_filter_state(initial_state(self.world_model_config, (batch,)), self.action_dim, prev_action)
 
     def __call__(self, state: FilterState, obs, a_task):
+        """One decision for a batch: ``(state, obs {key: (B, ...)}, a_task (B, A) or (B,) indices)
+        -> (a_exec, state, info)`` (see :func:`make_safety_filter`)."""
+        import chex
+
+        chex.assert_equal_shape_prefix([state.prev_action, a_task], 1)
         return self._call(self.params, state, obs, a_task)
 
 

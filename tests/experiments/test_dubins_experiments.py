@@ -17,7 +17,8 @@ def obstacle_run(tmp_path_factory):
     from experiments import dubins_obstacle
 
     out = tmp_path_factory.mktemp("dubins")
-    return out, dubins_obstacle.main(["--preset", "smoke", "--out", str(out)])
+    # the Python API, in this process: no argv, no subprocess
+    return out, dubins_obstacle.experiment(P.SIZES["smoke"], out, seeds=[0])
 
 
 def _common_checks(out, results):
@@ -113,3 +114,11 @@ def test_budget_overrides():
     assert s.num_expert == P.SIZES["paper"].num_expert
     with pytest.raises(ValueError, match="--wm-steps must be >= 1"):
         P.sizes_from_args(p.parse_args(["--preset", "quick", "--wm-steps", "0"] + o))
+
+
+def test_api_rejects_unknown_uq_method_before_any_work(tmp_path):
+    from experiments import dubins_obstacle
+
+    with pytest.raises(ValueError, match="unknown uq_method 'entropy'"):
+        dubins_obstacle.experiment(P.SIZES["smoke"], tmp_path / "run", uq_method="entropy")
+    assert not (tmp_path / "run").exists()

@@ -149,9 +149,10 @@ def test_scan_chunk_matches_host_loop(cfg, dot_train):
 def test_vmapped_seeds_match_separate_runs(cfg, dot_train):
     """fit_seeds trains S world models in one vmapped step; each equals its own single run (same key,
     same data) up to floating-point reassociation -- also when the seeds' datasets differ in their
-    numbers of valid steps (the window sampler then draws only from each seed's own starts)."""
+    numbers of trajectories, steps and valid steps (zero-padded; the window sampler draws only from
+    each seed's own starts)."""
     tc = dataclasses.replace(TRAIN, steps=10)
-    datasets = [dot_train, moving_dot(64, t=16, seed=5)]
+    datasets = [dot_train, moving_dot(48, t=12, seed=5)]
     keys = jax.random.split(jax.random.PRNGKey(3), 2)
     models = wm.fit_seeds(cfg, tc, keys, datasets, progress=False)
     assert len(models) == 2 and models[0].metrics["seeds"] == 2

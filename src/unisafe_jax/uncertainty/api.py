@@ -231,13 +231,22 @@ class Uncertainty:
 
     def score(self, feat, action):
         """Jitted scores of transitions: feat (B, F), action (B, A) -> (B,)."""
+        import chex
+
         from unisafe_jax.uncertainty.interface import make_uncertainty_fn
+
+        chex.assert_rank([feat, action], 2)
+        chex.assert_equal_shape_prefix([feat, action], 1)
 
         return make_uncertainty_fn(self.method, self.params, self.model_config)(feat, action)
 
     def score_all_actions(self, feat, actions):
         """Every candidate action for every latent: feat (B, F), actions (nA, A) -> (B, nA)."""
+        import chex
+
         from unisafe_jax.uncertainty.interface import make_uncertainty_fn_all_actions
+
+        chex.assert_rank([feat, actions], 2)
 
         return make_uncertainty_fn_all_actions(self.method, self.params, self.model_config)(feat, actions)
 

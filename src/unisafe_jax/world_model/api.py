@@ -37,7 +37,13 @@ class WorldModel:
 
     def observe(self, obs: dict, action, is_first, key=None, sample: bool = False):
         """(posterior, prior) RSSM states (B, T) of observation sequences (see ``model.observe``)."""
+        import chex
+
         from unisafe_jax.world_model.model import observe
+
+        chex.assert_rank([action, is_first], [3, 2])
+        chex.assert_axis_dimension(action, -1, self.config.action_dim)
+        chex.assert_equal_shape_prefix([action, is_first], 2)
 
         return observe(self.params, self.config, obs, action, is_first,
                        jax.random.PRNGKey(0) if key is None else key, sample)
@@ -52,7 +58,12 @@ class WorldModel:
 
     def failure_margin(self, feat):
         """l_z(z) in [-1, 1] of features (..., F); negative = predicted failure."""
+        import chex
+
+        from unisafe_jax.world_model.config import feat_dim
         from unisafe_jax.world_model.model import failure_margin
+
+        chex.assert_axis_dimension(feat, -1, feat_dim(self.config))
 
         return failure_margin(self.params, self.config, feat)
 

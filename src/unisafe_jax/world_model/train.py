@@ -126,13 +126,24 @@ def init_train_states(config: WorldModelConfig, train_config: TrainConfig, keys)
     return jax.tree_util.tree_map(lambda *x: jnp.stack(x), *states)
 
 
+def _pad_to(x, n: int, t: int | None):
+    """Zero-pad ``x`` (N, [T, ...]) to (n, [t, ...]): padding rows are never sampled."""
+    pad = [(0, n - x.shape[0])] + ([(0, t - x.shape[1])] if t is not None and x.ndim >= 2 else [])
+    pad += [(0, 0)] * (x.ndim - len(pad))
+    return jnp.pad(x, pad)
+
+
 def stack_datasets(config: WorldModelConfig, trajectories) -> tuple[dict, jax.Array, jax.Array]:
-    """(data, starts, class_weights) of S datasets stacked on a leading seed axis. The datasets
-    must agree in shape (trajectories x steps); their numbers of valid steps may differ."""
+    """(data, starts, class_weights) of S datasets stacked on a leading seed axis. Datasets of
+    different sizes (trajectories x steps) are zero-padded to the largest; each seed's window sampler
+    draws only from its own valid starts (``data["num_starts"]``, traced), so padding is never seen."""
     datas = [sampler.device_dataset(config, t) for t in trajectories]
-    shapes = {jax.tree_util.tree_map(lambda x: x.shape, d)["action"] for d in datas}
-    if len(shapes) != 1:
-        raise ValueError(f"seeds' datasets differ in shape (trajectories x steps x actions): {sorted(shapes)}")
+    shapes = [tuple(d["action"].shape) for d in datas]
+    if len({s[2:] for s in shapes}) != 1:
+        raise ValueError(f"seeds' datasets differ in their action size: {sorted(set(shapes))}")
+    n, t = max(s[0] for s in shapes), max(s[1] for s in shapes)
+    datas = [{**jax.tree_util.tree_map(lambda x: _pad_to(x, n, t), {k: v for k, v in d.items() if k != "length"}),
+              "length": _pad_to(d["length"], n, None)} for d in datas]
     counts = [int(np.sum(np.asarray(t.length))) for t in trajectories]
     starts = jnp.stack([sampler.valid_starts(t.length, pad_to=max(counts)) for t in trajectories])
     data = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *datas)

@@ -1,0 +1,31 @@
+"""How an environment's action and a filter's action meet (shared by the brax and gym wrappers).
+
+Discrete filters (DDQN, the Dubins car) decide over action *indices*; environments take vectors.
+The default mapping reads an environment action (n,) as scores (index = argmax) and hands the
+environment the one-hot vector of the executed index; continuous filters (SAC) pass vectors through.
+A HALT of a discrete filter (index -1) has no action of its own: the environment gets the filter's
+safe action and the wrapper ends the episode (``halt_ends_episode``), as the paper's "stop operation".
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+
+def to_filter_action(discrete: bool, action: jax.Array) -> jax.Array:
+    """Environment action (..., n) -> filter action: int index (...) (discrete) or float (..., n)."""
+    a = jnp.asarray(action)
+    if discrete:
+        return a.astype(jnp.int32) if jnp.issubdtype(a.dtype, jnp.integer) and a.ndim == 0 else \
+            jnp.argmax(a, axis=-1).astype(jnp.int32)
+    return a.astype(jnp.float32)
+
+
+def to_env_action(discrete: bool, a_exec: jax.Array, safe_action: jax.Array, halted: jax.Array,
+                  action_size: int) -> jax.Array:
+    """Filter's executed action -> environment action (..., action_size)."""
+    if discrete:
+        idx = jnp.where(halted, safe_action, a_exec).astype(jnp.int32)
+        return jax.nn.one_hot(idx, action_size, dtype=jnp.float32)
+    return a_exec.astype(jnp.float32)

@@ -1,0 +1,114 @@
+"""``BraxSafetyFilter``: a safety filter inside a brax environment's jitted ``step``.
+
+    from unisafe_jax.filter import load_filter
+    from unisafe_jax.wrappers import BraxSafetyFilter
+    env = BraxSafetyFilter(DubinsEnv(DubinsEnvConfig(image_size=32)), load_filter("runs/obstacle/filter_unisafe"))
+    state = jax.jit(jax.vmap(env.reset))(keys)                # or brax's VmapWrapper / training wrappers
+    state = jax.jit(jax.vmap(env.step))(state, task_actions)  # the filter decides, then the env steps
+
+Per step the wrapper reads the observation of the *current* state (``obs_fn(state)``, default
+``state.obs``), lets the filter decide on the task action (allow / fall back / HALT), steps the
+wrapped environment with the executed action, and writes into ``state.info``:
+``filter_allowed``, ``filter_intervened``, ``filter_halted``, ``filter_invalid`` (0/1),
+``filter_q`` (Q of the task action), ``filter_u`` (its uncertainty), ``filter_value`` (Q of the
+fallback), ``filter_task_action``, ``filter_action`` (what the environment received), and ``cost``:
+the wrapped environment's own ``info['cost']`` if it has one, else the intervention indicator
+(``filter_intervened or filter_halted``). The filter's recurrent state lives in
+``state.info['safety_filter']`` (batch 1 per environment, so ``jax.vmap`` batches it). A state whose
+``done`` is set (an auto-reset episode boundary, brax's ``AutoResetWrapper`` keeps ``done`` on the
+first state of the next episode) restarts the filter: fresh posterior, HALT cleared.
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+from brax.envs.base import Env, State, Wrapper
+
+from unisafe_jax.filter import SafetyFilter, decide, reset_filter_state
+from unisafe_jax.wrappers._actions import to_env_action, to_filter_action
+
+INFO_KEY = "safety_filter"
+
+
+class BraxSafetyFilter(Wrapper):
+    """Filter every action of ``env`` with ``safety_filter`` (see the module docstring).
+
+    obs_fn: ``state -> {key: array}`` of one environment (default ``state.obs``), matching the
+      filter's observation spec (keys, shapes, dtypes). halt_ends_episode: a HALT sets ``done``
+      (default: True for discrete filters, whose HALT has no action; False for continuous ones,
+      whose HALT holds / zeroes the command and keeps the episode running, latched)."""
+
+    def __init__(self, env: Env, safety_filter: SafetyFilter, obs_fn: Callable[[State], dict] | None = None,
+                 halt_ends_episode: bool | None = None):
+        super().__init__(env)
+        self.safety_filter = safety_filter
+        self.obs_fn = obs_fn if obs_fn is not None else (lambda s: s.obs)
+        self.discrete = bool(safety_filter.fns.discrete)
+        self.halt_ends_episode = self.discrete if halt_ends_episode is None else bool(halt_ends_episode)
+        if not self.discrete and env.action_size != safety_filter.action_dim:
+            raise ValueError(f"BraxSafetyFilter: the environment takes {env.action_size}-D actions, the filter's "
+                             f"world model {safety_filter.action_dim}-D")
+
+    @property
+    def _env_has_cost(self) -> bool:
+        """Whether the wrapped environment writes its own ``info['cost']`` (traced once, shapes only)."""
+        has = self.__dict__.get("_has_cost")
+        if has is None:
+            has = "cost" in jax.eval_shape(self.env.reset, jax.random.PRNGKey(0)).info
+            self.__dict__["_has_cost"] = has
+        return has
+
+    def _check_obs(self, obs) -> dict:
+        spec = self.safety_filter.obs_spec
+        if not isinstance(obs, dict) or set(obs) != set(spec):
+            got = sorted(obs) if isinstance(obs, dict) else type(obs).__name__
+            raise ValueError(f"BraxSafetyFilter: obs_fn gives {got}, the filter expects keys {sorted(spec)}; "
+                             f"pass obs_fn=lambda state: {{...}}")
+        for k, (shape, dtype) in spec.items():
+            if tuple(obs[k].shape) != tuple(shape) or jnp.dtype(obs[k].dtype) != jnp.dtype(dtype):
+                raise ValueError(f"BraxSafetyFilter: obs[{k!r}] is {obs[k].dtype}{tuple(obs[k].shape)} per "
+                                 f"environment, the filter expects {jnp.dtype(dtype)}{tuple(shape)}")
+        return {k: v[None] for k, v in obs.items()}
+
+    def reset(self, rng: jax.Array) -> State:
+        state = self.env.reset(rng)
+        self._check_obs(self.obs_fn(state))
+        zero = jnp.zeros(())
+        info = {**state.info, INFO_KEY: self.safety_filter.init(1),
+                "filter_allowed": zero, "filter_intervened": zero, "filter_halted": zero, "filter_invalid": zero,
+                "filter_q": zero, "filter_u": zero, "filter_value": zero,
+                "filter_task_action": jnp.zeros((self.env.action_size,)),
+                "filter_action": jnp.zeros((self.env.action_size,))}
+        if not self._env_has_cost:
+            info["cost"] = zero
+        return state.replace(info=info)
+
+    def step(self, state: State, action: jax.Array) -> State:
+        flt = self.safety_filter
+        fstate = state.info[INFO_KEY]
+        fresh = flt.init(1)
+        fstate = reset_filter_state(fstate, jnp.reshape(state.done > 0, (1,)), fresh.latent)
+        obs = self._check_obs(self.obs_fn(state))
+        a_task = to_filter_action(self.discrete, action)[None]
+        a_exec, fstate, d = decide(flt.fns, flt.config, flt.params, fstate, obs, a_task)
+        halted = d["halted"][0]
+        env_action = to_env_action(self.discrete, a_exec[0], d["safe_action"][0], halted, self.env.action_size)
+        nxt = self.env.step(state, env_action)
+        f32 = lambda x: jnp.asarray(x, jnp.float32)
+        done = jnp.maximum(nxt.done, f32(halted)) if self.halt_ends_episode else nxt.done
+        intervention = f32(d["intervened"][0] | halted)
+        info = {**nxt.info, INFO_KEY: fstate,
+                "filter_allowed": f32(d["allowed"][0]), "filter_intervened": f32(d["intervened"][0]),
+                "filter_halted": f32(halted), "filter_invalid": f32(d["invalid"][0]),
+                "filter_q": d["q_task"][0], "filter_u": d["u_task"][0], "filter_value": d["value"][0],
+                "filter_task_action": f32(jnp.reshape(action, (-1,))[: self.env.action_size]),
+                "filter_action": f32(env_action)}
+        if not self._env_has_cost:
+            info["cost"] = intervention
+        return nxt.replace(done=done, info=info)
+
+
+__all__ = ["BraxSafetyFilter", "INFO_KEY"]

@@ -1,0 +1,95 @@
+"""BraxSafetyFilter: per-environment decisions under jit(vmap) equal the batched filter's, brax's
+training wrappers compose, a HALT ends a discrete episode, bad observations are refused."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from unisafe_jax.envs.dubins_brax import DubinsEnv, DubinsEnvConfig
+from unisafe_jax.wrappers import BraxSafetyFilter
+
+from tests.conftest import SIZE
+from tests.wrappers.conftest import make_filter
+
+B, T = 4, 6
+
+
+@pytest.fixture(scope="module")
+def env():
+    return DubinsEnv(DubinsEnvConfig(image_size=SIZE, max_steps=50))
+
+
+def _task_actions(t):
+    """Scores (B, 3) whose argmax cycles through the three actions."""
+    return jax.nn.one_hot((jnp.arange(B) + t) % 3, 3)
+
+
+def test_vmapped_wrapper_matches_the_batched_filter(dubins_parts, env):
+    flt = make_filter(dubins_parts)
+    wrapped = BraxSafetyFilter(env, flt)
+    reset, step = jax.jit(jax.vmap(wrapped.reset)), jax.jit(jax.vmap(wrapped.step))
+    state = reset(jax.random.split(jax.random.PRNGKey(0), B))
+    fstate = flt.init(B)                      # the reference: one batched filter over the same frames
+    for t in range(T):
+        obs = state.obs
+        a_ref, fstate, d = flt(fstate, obs, jnp.argmax(_task_actions(t), -1).astype(jnp.int32))
+        state = step(state, _task_actions(t))
+        np.testing.assert_array_equal(np.asarray(state.info["filter_allowed"]) > 0, np.asarray(d["allowed"]))
+        np.testing.assert_array_equal(np.asarray(state.info["filter_halted"]) > 0, np.asarray(d["halted"]))
+        np.testing.assert_allclose(state.info["filter_q"], d["q_task"], rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(state.info["filter_u"], d["u_task"], rtol=1e-5, atol=1e-6)
+        # exactly one branch per environment, and the environment received what was decided
+        branches = sum(np.asarray(state.info[k]) for k in ("filter_allowed", "filter_intervened", "filter_halted"))
+        np.testing.assert_array_equal(branches, 1.0)
+        executed = np.where(np.asarray(d["halted"]), np.asarray(d["safe_action"]), np.asarray(a_ref))
+        np.testing.assert_array_equal(np.argmax(np.asarray(state.info["filter_action"]), -1), executed)
+        if bool(np.any(np.asarray(state.done))):
+            break
+
+
+def test_allowed_task_action_passes_unchanged(dubins_parts, env):
+    flt = make_filter(dubins_parts, delta=-1e9, epsilon=1e30)       # everything allowed
+    wrapped = BraxSafetyFilter(env, flt)
+    state = jax.jit(jax.vmap(wrapped.reset))(jax.random.split(jax.random.PRNGKey(1), B))
+    plain = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(1), B))
+    step, plain_step = jax.jit(jax.vmap(wrapped.step)), jax.jit(jax.vmap(env.step))
+    for t in range(3):
+        state, plain = step(state, _task_actions(t)), plain_step(plain, _task_actions(t))
+        np.testing.assert_array_equal(state.info["filter_allowed"], 1.0)
+        np.testing.assert_allclose(state.pipeline_state, plain.pipeline_state, atol=1e-6)
+        np.testing.assert_array_equal(state.info["cost"], plain.info["cost"])    # the env's own cost is kept
+
+
+def test_halt_ends_a_discrete_episode(dubins_parts, env):
+    flt = make_filter(dubins_parts, epsilon=-1e30)                  # every transition OOD -> HALT
+    wrapped = BraxSafetyFilter(env, flt)
+    state = jax.jit(jax.vmap(wrapped.reset))(jax.random.split(jax.random.PRNGKey(2), B))
+    state = jax.jit(jax.vmap(wrapped.step))(state, _task_actions(0))
+    np.testing.assert_array_equal(state.info["filter_halted"], 1.0)
+    np.testing.assert_array_equal(state.done, 1.0)
+
+
+def test_brax_training_wrappers_compose_and_reset_the_filter(dubins_parts, env):
+    from brax.envs.wrappers.training import wrap
+
+    flt = make_filter(dubins_parts, epsilon=-1e30)                  # HALT at once: every step ends an episode
+    env_t = wrap(BraxSafetyFilter(env, flt), episode_length=5, action_repeat=1)
+    state = jax.jit(env_t.reset)(jax.random.split(jax.random.PRNGKey(3), B))
+    step = jax.jit(env_t.step)
+    for t in range(3):
+        state = step(state, _task_actions(t))
+        # auto-reset keeps done on the new episode's first state; the filter's HALT latch is cleared
+        # by the next step's reset, so every step halts afresh rather than staying latched forever
+        np.testing.assert_array_equal(state.done, 1.0)
+        np.testing.assert_array_equal(state.info["filter_halted"], 1.0)
+    assert state.info["safety_filter"].halted.shape == (B, 1)
+
+
+def test_wrong_observations_are_refused(dubins_parts):
+    flt = make_filter(dubins_parts)
+    big = DubinsEnv(DubinsEnvConfig(image_size=2 * SIZE))
+    with pytest.raises(ValueError, match=r"obs\['image'\] is uint8\(32, 32, 3\)"):
+        BraxSafetyFilter(big, flt).reset(jax.random.PRNGKey(0))
+    with pytest.raises(ValueError, match="obs_fn gives"):
+        BraxSafetyFilter(big, flt, obs_fn=lambda s: s.obs["image"]).reset(jax.random.PRNGKey(0))

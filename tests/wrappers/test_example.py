@@ -1,0 +1,45 @@
+"""examples/filter_your_policy.py runs at smoke size on a saved filter and writes its outputs."""
+
+import importlib.util
+import json
+from pathlib import Path
+
+import pytest
+
+from unisafe_jax.filter import save_filter
+
+EXAMPLE = Path(__file__).resolve().parents[2] / "examples" / "filter_your_policy.py"
+
+
+def _load():
+    spec = importlib.util.spec_from_file_location("filter_your_policy", EXAMPLE)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_example_runs_on_a_saved_filter(dubins_parts, tmp_path):
+    save_filter(tmp_path / "filter", *dubins_parts)
+    summary = _load().main(["--preset", "smoke", "--filter", str(tmp_path / "filter"), "--out", str(tmp_path / "ex")])
+    on_disk = json.loads((tmp_path / "ex" / "summary.json").read_text())
+    assert on_disk == summary
+    for k in ("failure_rate_unfiltered", "failure_rate_filtered", "halt_rate", "fallback_step_share"):
+        assert 0.0 <= summary[k] <= 1.0, k
+    assert (tmp_path / "ex" / "trajectories.png").stat().st_size > 5000
+
+
+def test_unsafe_policy_heads_for_the_disc():
+    """Without a filter the example's policy reaches the disc from most starts (it is the point)."""
+    import jax
+
+    from unisafe_jax.envs.dubins_brax import DubinsEnv, DubinsEnvConfig
+
+    mod = _load()
+    pose, fail, alive, _, _ = mod.rollout(DubinsEnv(DubinsEnvConfig(image_size=8, max_steps=40, start_heading="goal")),
+                                          jax.random.PRNGKey(0), 32, 40)
+    assert fail.any(0).mean() > 0.8
+
+
+def test_example_refuses_a_missing_filter(tmp_path):
+    with pytest.raises(Exception, match="filter"):
+        _load().main(["--preset", "smoke", "--filter", str(tmp_path / "nothing"), "--out", str(tmp_path / "ex")])
