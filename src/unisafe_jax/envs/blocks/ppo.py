@@ -2,9 +2,13 @@
 
 ``train_ppo(PPOConfig(...), seed) -> dict(params, metrics, final_reward, wall_s)`` runs
 ``brax.training.agents.ppo.train`` on ``BlockPluckEnv`` (vector obs, episode end at failure or
-success, Brax's vmap / episode / auto-reset wrappers). ``save_policy`` / ``load_policy`` store
-the policy as msgpack (flax serialization) next to its JSON config; ``load_policy`` returns a
-rollout policy (``init`` / ``act``, deterministic mean action) for ``rollout.make_rollout``.
+success, Brax's vmap / episode / auto-reset wrappers). With ``out`` the run checkpoints through
+brax's own PPO checkpointing (``save_checkpoint_path``, one orbax checkpoint per evaluation under
+``out/checkpoints/from_<step>/<step>``) next to its JSON config, and a rerun with the same ``out``
+resumes: it restores the latest checkpoint (``restore_checkpoint_path``: normalizer, policy and
+value parameters) and trains the remaining timesteps (brax restores parameters only, so the Adam
+moments restart). ``load_policy`` returns a rollout policy (``init`` / ``act``, deterministic mean
+action) for ``rollout.make_rollout`` from the latest checkpoint.
 """
 
 from __future__ import annotations
@@ -18,11 +22,10 @@ from typing import Callable, Optional
 
 import jax
 import jax.numpy as jnp
-from flax import serialization
 
 from unisafe_jax.envs.blocks import task
 from unisafe_jax.envs.blocks.env import BlockPluckEnv, BlocksConfig
-from unisafe_jax.io import atomic_write_bytes, write_json
+from unisafe_jax.io import write_json
 
 
 @dataclasses.dataclass(frozen=True)
@@ -67,12 +70,40 @@ def _brax_jax_compat() -> None:
         jax.device_put_replicated = device_put_replicated
 
 
+def latest_checkpoint(out: Path) -> tuple[Path | None, int]:
+    """(directory, environment step) of the newest PPO checkpoint under ``out/checkpoints`` (None, 0 if none).
+    Each (re)started run writes ``from_<s>/<k>``: ``k`` steps after resuming at step ``s``."""
+    best, best_step = None, 0
+    root = Path(out) / "checkpoints"
+    for seg in root.glob("from_*") if root.is_dir() else ():
+        for ck in seg.iterdir():
+            if ck.is_dir() and ck.name.isdigit() and (ck / "ppo_network_config.json").exists():
+                step = int(seg.name[5:]) + int(ck.name)
+                if step >= best_step:
+                    best, best_step = ck, step
+    return best, best_step
+
+
 def train_ppo(cfg: PPOConfig = PPOConfig(), seed: int = 0, log: Callable = lambda *a: None,
-              out: Optional[Path] = None) -> dict:
-    """Train and (if ``out``) save the policy; returns params, eval metrics and wall-clock."""
+              out: Optional[Path] = None, env=None) -> dict:
+    """Train (resuming from ``out``'s latest checkpoint, if any) and checkpoint into ``out``; returns
+    params, eval metrics, wall-clock and ``resumed_from`` (environment steps already done).
+    ``env``: any vector-observation brax Env (default: the block task of ``cfg``)."""
+    from brax.training.agents.ppo import checkpoint as brax_ckpt
     from brax.training.agents.ppo import train as ppo_train
     _brax_jax_compat()
-    env = make_env(cfg)
+    env = make_env(cfg) if env is None else env
+    restore, done = (None, 0)
+    if out is not None:
+        out = Path(out)
+        out.mkdir(parents=True, exist_ok=True)
+        write_json(out / "config.json", cfg)
+        restore, done = latest_checkpoint(out)
+        if restore is not None:
+            log(f"[ppo] resuming from {restore} ({done} of {cfg.num_timesteps} environment steps done)")
+        if done >= cfg.num_timesteps:
+            return dict(params=brax_ckpt.load(str(restore)), metrics=[], final_reward=None, wall_s=0.0,
+                        resumed_from=done)
     history = []
     t0 = time.perf_counter()
 
@@ -88,26 +119,18 @@ def train_ppo(cfg: PPOConfig = PPOConfig(), seed: int = 0, log: Callable = lambd
             f"at {wall:.1f} s{rate}")
 
     make_policy, params, _ = ppo_train.train(
-        environment=env, num_timesteps=cfg.num_timesteps, num_envs=cfg.num_envs,
+        environment=env, num_timesteps=cfg.num_timesteps - done, num_envs=cfg.num_envs,
         episode_length=cfg.episode_length, batch_size=cfg.batch_size, unroll_length=cfg.unroll_length,
         num_minibatches=cfg.num_minibatches, num_updates_per_batch=cfg.num_updates_per_batch,
         discounting=cfg.discounting, learning_rate=cfg.learning_rate, entropy_cost=cfg.entropy_cost,
         reward_scaling=cfg.reward_scaling, normalize_observations=True, num_evals=cfg.num_evals,
-        num_eval_envs=min(128, cfg.num_envs), network_factory=_network_factory(cfg), seed=seed,
-        progress_fn=progress)
+        num_eval_envs=min(128, cfg.num_envs), network_factory=_network_factory(cfg), seed=seed + done,
+        progress_fn=progress,
+        save_checkpoint_path=None if out is None else str((out / "checkpoints" / f"from_{done}").resolve()),
+        restore_checkpoint_path=None if restore is None else str(restore.resolve()))
     wall = time.perf_counter() - t0
-    if out is not None:
-        save_policy(out, cfg, params)
     final = history[-1].get("eval/episode_reward") if history else None
-    return dict(params=params, metrics=history, final_reward=final, wall_s=wall)
-
-
-def save_policy(path: Path, cfg: PPOConfig, params) -> None:
-    """``params`` = (normalizer state, policy params, value params) as returned by Brax PPO."""
-    path = Path(path)
-    path.mkdir(parents=True, exist_ok=True)
-    atomic_write_bytes(path / "params.msgpack", serialization.to_bytes(jax.device_get(params)))
-    write_json(path / "config.json", cfg)
+    return dict(params=params, metrics=history, final_reward=final, wall_s=wall, resumed_from=done)
 
 
 def _template(cfg: PPOConfig):
@@ -127,8 +150,12 @@ def load_policy(path: Path, env: BlockPluckEnv):
     raw = json.loads((path / "config.json").read_text())
     raw["hidden"] = tuple(raw["hidden"])
     cfg = PPOConfig(**raw)
-    nets, template = _template(cfg)
-    params = serialization.from_bytes(template, (path / "params.msgpack").read_bytes())
+    nets, _ = _template(cfg)
+    from brax.training.agents.ppo import checkpoint as brax_ckpt
+    ck, _ = latest_checkpoint(path)
+    if ck is None:
+        raise FileNotFoundError(f"{path}: no PPO checkpoint under {path / 'checkpoints'}")
+    params = brax_ckpt.load(str(ck.resolve()))
     inference = ppo_networks.make_inference_fn(nets)(params[:2], deterministic=True)
     return _BrainPolicy(inference)
 
