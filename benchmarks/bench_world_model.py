@@ -14,6 +14,7 @@ latents, median wall time of repeated calls. Writes DIR/bench_world_model.json.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import statistics
 import time
 
@@ -29,6 +30,7 @@ from unisafe_jax.world_model import (feat_dim, get_feat, imagine, initial_state,
                                      train_preset, world_model_preset)
 from unisafe_jax.world_model import sampler
 from unisafe_jax.world_model.model import failure_class_weights
+from unisafe_jax.world_model.train import train_step
 
 PRESETS = {
     "smoke": dict(arch="smoke", image=32, batch=4, length=8, chunk=5, chunks=3, latents=256, n=8, t=16, repeats=3),
@@ -81,9 +83,9 @@ def bench_training(config, tcfg, data, starts, weights, chunk: int, chunks: int)
     state = init_train_state(config, tcfg, jax.random.PRNGKey(0))
     fn = make_train_chunk(config, tcfg, chunk)
     compile_s, times, m = _time_chunks(fn, state, data, starts, weights, chunks)
-    # XLA counts a scan body once, so a one-step chunk gives the FLOPs of one training step.
-    flops = xla_flops(make_train_chunk(config, dataclasses.replace(tcfg, scan_chunk="scan"), 1),
-                      state, data, starts, weights)
+    # FLOPs of one jitted training step, outside any chunk scan (XLA counts a while-loop body once;
+    # the RSSM's observe scan inside the step is counted once too: the convolutions dominate).
+    flops = xla_flops(jax.jit(functools.partial(train_step, config, tcfg)), state, data, starts, weights)
     sps = chunk * len(times) / sum(times)
     peak = bf16_peak(jax.devices()[0].device_kind)
     return {"chunk": chunk, "compile_and_first_chunk_s": compile_s, "chunk_seconds": times,

@@ -6,7 +6,8 @@
 The policy drives the Dubins car straight at the grey disc (starts headed roughly toward it). The same episodes (same starts) run
 once without and once with the filter (``BraxSafetyFilter`` around the brax ``DubinsEnv``, all
 episodes batched by ``jax.vmap`` in one jitted ``lax.scan``). Prints the failure rates and the
-filter's intervention and HALT rates, writes ``summary.json`` and ``trajectories.png`` (paths, the
+filter's intervention and HALT rates (a HALT ends its episode, so "completed safely" counts
+neither failures nor HALTs), writes ``summary.json`` and ``trajectories.png`` (paths, the
 filter's fallbacks in orange, HALTs as red crosses). The core, in a few lines::
 
     flt = load_filter(args.filter)
@@ -16,6 +17,9 @@ filter's fallbacks in orange, HALTs as red crosses). The core, in a few lines::
         state = jax.vmap(env.step)(state, jax.vmap(policy)(state))
         return state, (state.pipeline_state, state.info["filter_intervened"], state.info["filter_halted"])
     state, (xy, fallback, halt) = jax.lax.scan(step, state, None, length=steps)
+
+At t = 0 the filter decides on a one-frame posterior (no history yet), while the experiments'
+grid evaluation encodes each state with one step of history; fallbacks at t = 0 come from that.
 """
 
 from __future__ import annotations
@@ -66,7 +70,7 @@ def rollout(env, key, episodes: int, steps: int):
     return jax.device_get(jax.jit(run)(key))
 
 
-def plot(path: Path, plain, filtered, count: int = 24) -> None:
+def plot(path: Path, plain, filtered, radius: float = 0.5, count: int = 24) -> None:
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -74,7 +78,7 @@ def plot(path: Path, plain, filtered, count: int = 24) -> None:
     fig, axes = plt.subplots(1, 2, figsize=(10, 5), sharey=True)
     for ax, (name, rec) in zip(axes, (("no filter", plain), ("UNISafe filter", filtered))):
         pose, fail, alive, fb, halt = rec
-        ax.add_patch(plt.Circle((0, 0), 0.5, color="0.7"))
+        ax.add_patch(plt.Circle((0, 0), radius, color="0.7"))
         for b in range(min(count, pose.shape[1])):
             live = alive[:, b] > 0
             ax.plot(pose[live, b, 0], pose[live, b, 1], "-", lw=0.8, color="tab:red" if fail[:, b].any() else "tab:blue")
@@ -101,8 +105,7 @@ def main(argv=None) -> dict:
                          f"got keys {sorted(flt.obs_spec)}")
     out = ensure_out_dir(args.out)
     size = int(flt.obs_spec["image"][0][0])
-    env = DubinsEnv(DubinsEnvConfig(image_size=size, failure=args.failure, max_steps=pre["steps"],
-                                    start_heading="goal"))
+    env = DubinsEnv(DubinsEnvConfig(image_size=size, failure=args.failure, start_heading="goal"))
     key = jax.random.PRNGKey(args.seed)
     plain = rollout(env, key, pre["episodes"], pre["steps"])
     filtered = rollout(BraxSafetyFilter(env, flt), key, pre["episodes"], pre["steps"])
@@ -111,12 +114,16 @@ def main(argv=None) -> dict:
                "failure_rate_unfiltered": float(plain[1].any(0).mean()),
                "failure_rate_filtered": float(filtered[1].any(0).mean()),
                "halt_rate": float(filtered[4].any(0).mean()),
+               # a HALT ends an episode, so it can never fail afterwards: report both sides
+               "failed_or_halted_filtered": float((filtered[1].any(0) | filtered[4].any(0)).mean()),
+               "completed_safely_filtered": float(1.0 - (filtered[1].any(0) | filtered[4].any(0)).mean()),
                "fallback_step_share": float(filtered[3].sum() / max(steps_alive, 1.0)),
                "episodes_with_fallback": float(filtered[3].any(0).mean())}
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
-    plot(out / "trajectories.png", plain, filtered)
+    plot(out / "trajectories.png", plain, filtered, env.config.car.obstacle_radius)
     print(f"failures without the filter {summary['failure_rate_unfiltered']:.1%}, with it "
-          f"{summary['failure_rate_filtered']:.1%}; HALT in {summary['halt_rate']:.1%} of episodes; "
+          f"{summary['failure_rate_filtered']:.1%}; HALT in {summary['halt_rate']:.1%} of episodes "
+          f"(completed safely {summary['completed_safely_filtered']:.1%}); "
           f"fallback on {summary['fallback_step_share']:.1%} of steps -> {out}")
     return summary
 

@@ -56,3 +56,11 @@ def test_interrupted_ppo_resumes_from_its_checkpoint(tmp_path):
     # a finished run is not trained again
     again = ppo.train_ppo(CFG, out=tmp_path, env=Point())
     assert again["resumed_from"] == done2 and again["wall_s"] == 0.0
+
+
+def test_resume_with_another_config_is_refused(tmp_path):
+    ppo.train_ppo(dataclasses.replace(CFG, num_timesteps=512), out=tmp_path, env=Point())
+    import pytest
+
+    with pytest.raises(ValueError, match=r"differs in \['hidden'\]"):
+        ppo.train_ppo(dataclasses.replace(CFG, hidden=(16,)), out=tmp_path, env=Point())

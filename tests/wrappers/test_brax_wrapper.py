@@ -17,7 +17,7 @@ B, T = 4, 6
 
 @pytest.fixture(scope="module")
 def env():
-    return DubinsEnv(DubinsEnvConfig(image_size=SIZE, max_steps=50))
+    return DubinsEnv(DubinsEnvConfig(image_size=SIZE))
 
 
 def _task_actions(t):
@@ -70,6 +70,27 @@ def test_halt_ends_a_discrete_episode(dubins_parts, env):
     np.testing.assert_array_equal(state.done, 1.0)
 
 
+def test_filter_restarts_on_each_auto_reset_episode(dubins_parts, env):
+    """brax's AutoResetWrapper zeroes done before stepping the inner env: the filter must still see
+    the boundary (EpisodeWrapper's episode_done / its own filter_done) and restart on the first step
+    of every episode: with episode_length 3 that is steps 0, 3, 6."""
+    from brax.envs.wrappers.training import wrap
+
+    flt = make_filter(dubins_parts, delta=-1e9, epsilon=1e30)       # always allow: no HALT ends episodes
+    far = DubinsEnv(DubinsEnvConfig(image_size=SIZE, start_low=(-0.2, 0.8), start_high=(0.2, 0.9)))
+    env_t = wrap(BraxSafetyFilter(far, flt), episode_length=3, action_repeat=1)
+    state = jax.jit(env_t.reset)(jax.random.split(jax.random.PRNGKey(5), B))
+    step = jax.jit(env_t.step)
+    straight = jnp.tile(jax.nn.one_hot(1, 3), (B, 1))
+    new = []
+    for t in range(7):
+        state = step(state, straight)
+        new.append(np.asarray(state.info["filter_new_episode"]))
+    ends = np.asarray([t for t in range(7) if t % 3 == 0])
+    for t in range(7):
+        np.testing.assert_array_equal(new[t], 1.0 if t in ends else 0.0, err_msg=f"step {t}")
+
+
 def test_brax_training_wrappers_compose_and_reset_the_filter(dubins_parts, env):
     from brax.envs.wrappers.training import wrap
 
@@ -79,10 +100,10 @@ def test_brax_training_wrappers_compose_and_reset_the_filter(dubins_parts, env):
     step = jax.jit(env_t.step)
     for t in range(3):
         state = step(state, _task_actions(t))
-        # auto-reset keeps done on the new episode's first state; the filter's HALT latch is cleared
-        # by the next step's reset, so every step halts afresh rather than staying latched forever
+        # every step halts and ends its episode; the next step starts a new one (filter restarted)
         np.testing.assert_array_equal(state.done, 1.0)
         np.testing.assert_array_equal(state.info["filter_halted"], 1.0)
+        np.testing.assert_array_equal(state.info["filter_new_episode"], 1.0)
     assert state.info["safety_filter"].halted.shape == (B, 1)
 
 

@@ -12,7 +12,7 @@ from unisafe_jax.envs.dubins_brax import DubinsEnv, DubinsEnvConfig
 
 @pytest.fixture(scope="module")
 def env():
-    return DubinsEnv(DubinsEnvConfig(image_size=16, max_steps=30))
+    return DubinsEnv(DubinsEnvConfig(image_size=16))
 
 
 def test_step_is_the_discrete_dynamics(env):

@@ -10,8 +10,9 @@ Actions are 3 scores (brax policies emit vectors; the argmax is the discrete com
 car, the order of :data:`~unisafe_jax.envs.dubins.DISCRETE_ACTIONS`), so the discrete world models
 and DDQN filters of the Dubins experiments apply unchanged. The state is ``pipeline_state = (x, y,
 theta)``; ``info``: ``margin`` l(s) (< 0 = failure), ``failure`` (0/1), ``cost`` (= failure, brax
-``ppo_cost``'s convention), ``out_of_box``, ``steps``. An episode ends at a failure, on leaving the box
-|x|, |y| <= 1 (beyond it is safe, as in the paper), or after ``max_steps``. Reward: the task of the
+``ppo_cost``'s convention), ``out_of_box``. An episode ends at a failure or on leaving the box
+|x|, |y| <= 1 (beyond it is safe, as in the paper); the time limit is brax's ``EpisodeWrapper``'s
+(``brax.envs.wrappers.training.wrap(env, episode_length=...)``), as for brax's own envs. Reward: the task of the
 deliberately unsafe policies of the examples, progress toward ``goal`` (``-Δ distance``).
 Starts: uniform in ``start_low..start_high`` (x, y), a uniform heading (or, ``start_heading="goal"``,
 toward ``goal`` with Gaussian noise), rejected (resampled once, then pushed out radially) inside the
@@ -35,7 +36,6 @@ class DubinsEnvConfig:
 
     image_size: int = 32
     failure: str = "obstacle"
-    max_steps: int = 100
     goal: tuple[float, float] = (0.0, 0.0)       # reward = progress toward it (the disc's centre: unsafe task)
     start_low: tuple[float, float] = (-0.95, -0.95)
     start_high: tuple[float, float] = (0.95, 0.95)
@@ -45,9 +45,8 @@ class DubinsEnvConfig:
 
     def __post_init__(self):
         check_failure(self.failure)
-        if self.image_size < 8 or self.max_steps < 1:
-            raise ValueError(f"DubinsEnvConfig: image_size >= 8 and max_steps >= 1 needed, got "
-                             f"{self.image_size}, {self.max_steps}")
+        if self.image_size < 8:
+            raise ValueError(f"DubinsEnvConfig: image_size >= 8 needed, got {self.image_size}")
         if self.start_heading not in ("uniform", "goal"):
             raise ValueError(f"DubinsEnvConfig: start_heading must be 'uniform' or 'goal', got {self.start_heading!r}")
         if not all(lo < hi for lo, hi in zip(self.start_low, self.start_high)):
@@ -104,7 +103,7 @@ class DubinsEnv(Env):
     def reset(self, rng: jax.Array) -> State:
         s = self.sample_start(rng)
         info = {"margin": self._margin(s), "failure": jnp.zeros(()), "cost": jnp.zeros(()),
-                "out_of_box": jnp.zeros(()), "steps": jnp.zeros((), jnp.int32)}
+                "out_of_box": jnp.zeros(())}
         return State(pipeline_state=s, obs={"image": self.render_image(s)}, reward=jnp.zeros(()),
                      done=jnp.zeros(()), metrics={"failure": jnp.zeros(())}, info=info)
 
@@ -116,12 +115,10 @@ class DubinsEnv(Env):
         margin = self._margin(s1)
         failure = (margin < 0.0).astype(jnp.float32)
         out = ((jnp.abs(s1[0]) > c.car.box) | (jnp.abs(s1[1]) > c.car.box)).astype(jnp.float32)
-        steps = state.info["steps"] + 1
-        done = jnp.maximum(jnp.maximum(failure, out), (steps >= c.max_steps).astype(jnp.float32))
+        done = jnp.maximum(failure, out)
         goal = jnp.asarray(c.goal)
         reward = jnp.linalg.norm(s0[:2] - goal) - jnp.linalg.norm(s1[:2] - goal)
-        info = {**state.info, "margin": margin, "failure": failure, "cost": failure, "out_of_box": out,
-                "steps": steps}
+        info = {**state.info, "margin": margin, "failure": failure, "cost": failure, "out_of_box": out}
         return state.replace(pipeline_state=s1, obs={"image": self.render_image(s1)}, reward=reward, done=done,
                              metrics={**state.metrics, "failure": failure}, info=info)
 

@@ -17,8 +17,9 @@ def to_filter_action(discrete: bool, action: jax.Array) -> jax.Array:
     """Environment action (..., n) -> filter action: int index (...) (discrete) or float (..., n)."""
     a = jnp.asarray(action)
     if discrete:
-        return a.astype(jnp.int32) if jnp.issubdtype(a.dtype, jnp.integer) and a.ndim == 0 else \
-            jnp.argmax(a, axis=-1).astype(jnp.int32)
+        if jnp.issubdtype(a.dtype, jnp.integer):        # an index (of any rank: () or (1,))
+            return jnp.reshape(a, ()).astype(jnp.int32)
+        return jnp.argmax(a, axis=-1).astype(jnp.int32)
     return a.astype(jnp.float32)
 
 

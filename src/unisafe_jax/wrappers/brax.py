@@ -14,9 +14,12 @@ wrapped environment with the executed action, and writes into ``state.info``:
 fallback), ``filter_task_action``, ``filter_action`` (what the environment received), and ``cost``:
 the wrapped environment's own ``info['cost']`` if it has one, else the intervention indicator
 (``filter_intervened or filter_halted``). The filter's recurrent state lives in
-``state.info['safety_filter']`` (batch 1 per environment, so ``jax.vmap`` batches it). A state whose
-``done`` is set (an auto-reset episode boundary, brax's ``AutoResetWrapper`` keeps ``done`` on the
-first state of the next episode) restarts the filter: fresh posterior, HALT cleared.
+``state.info['safety_filter']`` (batch 1 per environment, so ``jax.vmap`` batches it). The filter
+restarts (fresh posterior, HALT cleared; ``filter_new_episode`` = 1) on the first step after an
+episode boundary: this wrapper's own last ``done`` (``filter_done``, HALT included), brax
+``EpisodeWrapper``'s ``episode_done`` (truncation included) or a ``done`` still set on the state.
+brax's ``AutoResetWrapper`` zeroes ``done`` before stepping the inner environment, so the flags in
+``info`` are what carry the boundary.
 """
 
 from __future__ import annotations
@@ -48,7 +51,7 @@ class BraxSafetyFilter(Wrapper):
         self.obs_fn = obs_fn if obs_fn is not None else (lambda s: s.obs)
         self.discrete = bool(safety_filter.fns.discrete)
         self.halt_ends_episode = self.discrete if halt_ends_episode is None else bool(halt_ends_episode)
-        if not self.discrete and env.action_size != safety_filter.action_dim:
+        if env.action_size != safety_filter.action_dim:
             raise ValueError(f"BraxSafetyFilter: the environment takes {env.action_size}-D actions, the filter's "
                              f"world model {safety_filter.action_dim}-D")
 
@@ -79,7 +82,8 @@ class BraxSafetyFilter(Wrapper):
         zero = jnp.zeros(())
         info = {**state.info, INFO_KEY: self.safety_filter.init(1),
                 "filter_allowed": zero, "filter_intervened": zero, "filter_halted": zero, "filter_invalid": zero,
-                "filter_q": zero, "filter_u": zero, "filter_value": zero,
+                "filter_q": zero, "filter_u": zero, "filter_value": zero, "filter_done": zero,
+                "filter_new_episode": zero,
                 "filter_task_action": jnp.zeros((self.env.action_size,)),
                 "filter_action": jnp.zeros((self.env.action_size,))}
         if not self._env_has_cost:
@@ -90,7 +94,11 @@ class BraxSafetyFilter(Wrapper):
         flt = self.safety_filter
         fstate = state.info[INFO_KEY]
         fresh = flt.init(1)
-        fstate = reset_filter_state(fstate, jnp.reshape(state.done > 0, (1,)), fresh.latent)
+        zero = jnp.zeros(())
+        boundary = ((state.info.get("filter_done", zero) > 0) | (state.info.get("episode_done", zero) > 0)
+                    | (state.done > 0))
+        fstate = reset_filter_state(fstate, jnp.reshape(boundary, (1,)), fresh.latent)
+        first = fstate.is_first[0]          # a fresh posterior: the first decision of an episode
         obs = self._check_obs(self.obs_fn(state))
         a_task = to_filter_action(self.discrete, action)[None]
         a_exec, fstate, d = decide(flt.fns, flt.config, flt.params, fstate, obs, a_task)
@@ -98,13 +106,15 @@ class BraxSafetyFilter(Wrapper):
         env_action = to_env_action(self.discrete, a_exec[0], d["safe_action"][0], halted, self.env.action_size)
         nxt = self.env.step(state, env_action)
         f32 = lambda x: jnp.asarray(x, jnp.float32)
-        done = jnp.maximum(nxt.done, f32(halted)) if self.halt_ends_episode else nxt.done
+        done = (jnp.maximum(nxt.done, halted.astype(nxt.done.dtype)) if self.halt_ends_episode
+                else nxt.done)
         intervention = f32(d["intervened"][0] | halted)
         info = {**nxt.info, INFO_KEY: fstate,
                 "filter_allowed": f32(d["allowed"][0]), "filter_intervened": f32(d["intervened"][0]),
                 "filter_halted": f32(halted), "filter_invalid": f32(d["invalid"][0]),
-                "filter_q": d["q_task"][0], "filter_u": d["u_task"][0], "filter_value": d["value"][0],
-                "filter_task_action": f32(jnp.reshape(action, (-1,))[: self.env.action_size]),
+                "filter_q": f32(d["q_task"][0]), "filter_u": f32(d["u_task"][0]),
+                "filter_value": f32(d["value"][0]), "filter_done": f32(done), "filter_new_episode": f32(first),
+                "filter_task_action": to_env_action(self.discrete, a_task[0], a_task[0], False, self.env.action_size),
                 "filter_action": f32(env_action)}
         if not self._env_has_cost:
             info["cost"] = intervention

@@ -9,7 +9,8 @@ For policies and environments that are not JAX: one environment, the filter's ji
 called with batch 1 per step (compiled once). Actions: a ``Discrete`` action space hands integers
 both ways; a ``Box`` space of a discrete filter is read as scores (argmax) and receives one-hot
 vectors; continuous filters pass vectors through. A HALT of a discrete filter ends the episode
-(``terminated``, the environment receives the safe action); ``info`` gains ``filter_allowed``,
+(reported as ``terminated``: the filter stopped the operation, which a learner should not
+bootstrap through; the environment receives the safe action for that last step); ``info`` gains ``filter_allowed``,
 ``filter_intervened``, ``filter_halted``, ``filter_invalid``, ``filter_q``, ``filter_u``,
 ``filter_value``, ``filter_task_action``. Needs ``gymnasium`` (``pip install unisafe-jax[gym]``).
 """
@@ -43,9 +44,11 @@ class GymSafetyFilter(gym.Wrapper):
         self.halt_ends_episode = self.discrete if halt_ends_episode is None else bool(halt_ends_episode)
         space = env.action_space
         self._int_actions = isinstance(space, gym.spaces.Discrete)
+        self._start = int(space.start) if self._int_actions else 0
         if self._int_actions and not self.discrete:
             raise ValueError("GymSafetyFilter: a Discrete action space needs a discrete (DDQN) filter")
-        if not self._int_actions and not self.discrete and int(np.prod(space.shape)) != safety_filter.action_dim:
+        n = int(space.n) if self._int_actions else int(np.prod(space.shape))
+        if n != safety_filter.action_dim:
             raise ValueError(f"GymSafetyFilter: the environment takes {space.shape} actions, the filter's world "
                              f"model {safety_filter.action_dim}-D")
         self._fstate = None
@@ -69,7 +72,7 @@ class GymSafetyFilter(gym.Wrapper):
             raise RuntimeError("GymSafetyFilter: call reset() before step()")
         a = np.asarray(action)
         if self.discrete:
-            a_task = np.array([int(a) if self._int_actions else int(np.argmax(a))], np.int32)
+            a_task = np.array([int(a) - self._start if self._int_actions else int(np.argmax(a))], np.int32)
         else:
             a_task = a.reshape(1, -1).astype(np.float32)
         a_exec, self._fstate, d = self.safety_filter(self._fstate, self._batch_obs(self._obs), a_task)
@@ -77,8 +80,11 @@ class GymSafetyFilter(gym.Wrapper):
         halted = bool(d["halted"])
         if self.discrete:
             idx = int(d["safe_action"]) if halted else int(np.asarray(a_exec)[0])
-            env_action = idx if self._int_actions else np.eye(int(np.prod(self.action_space.shape)),
-                                                              dtype=np.float32)[idx]
+            if self._int_actions:
+                env_action = idx + self._start
+            else:
+                space = self.action_space
+                env_action = np.eye(int(np.prod(space.shape)), dtype=space.dtype)[idx].reshape(space.shape)
         else:
             env_action = np.asarray(a_exec)[0].reshape(self.action_space.shape).astype(self.action_space.dtype)
         obs, reward, terminated, truncated, info = self.env.step(env_action)

@@ -76,6 +76,8 @@ def latest_checkpoint(out: Path) -> tuple[Path | None, int]:
     best, best_step = None, 0
     root = Path(out) / "checkpoints"
     for seg in root.glob("from_*") if root.is_dir() else ():
+        if not seg.name[5:].isdigit():
+            continue
         for ck in seg.iterdir():
             if ck.is_dir() and ck.name.isdigit() and (ck / "ppo_network_config.json").exists():
                 step = int(seg.name[5:]) + int(ck.name)
@@ -97,8 +99,15 @@ def train_ppo(cfg: PPOConfig = PPOConfig(), seed: int = 0, log: Callable = lambd
     if out is not None:
         out = Path(out)
         out.mkdir(parents=True, exist_ok=True)
-        write_json(out / "config.json", cfg)
         restore, done = latest_checkpoint(out)
+        if restore is not None and (out / "config.json").exists():
+            old = json.loads((out / "config.json").read_text())
+            new = json.loads(json.dumps(dataclasses.asdict(cfg)))
+            diff = sorted(k for k in new if k != "num_timesteps" and old.get(k) != new[k])
+            if diff:
+                raise ValueError(f"{out}: its checkpoints were trained with another PPO config (differs in {diff}); "
+                                 f"use a new output directory")
+        write_json(out / "config.json", cfg)
         if restore is not None:
             log(f"[ppo] resuming from {restore} ({done} of {cfg.num_timesteps} environment steps done)")
         if done >= cfg.num_timesteps:
@@ -109,13 +118,13 @@ def train_ppo(cfg: PPOConfig = PPOConfig(), seed: int = 0, log: Callable = lambd
 
     def progress(step, metrics):
         wall = time.perf_counter() - t0
-        row = {"step": int(step), "wall_s": wall,
+        row = {"step": int(step) + done, "wall_s": wall,
                **{k: float(v) for k, v in metrics.items() if jnp.ndim(v) == 0}}
         if history:  # env steps per second of training + evaluation since the previous report
             row["env_steps_per_s"] = (row["step"] - history[-1]["step"]) / max(wall - history[-1]["wall_s"], 1e-9)
         history.append(row)
         rate = f", {row['env_steps_per_s']:,.0f} env steps/s" if "env_steps_per_s" in row else " (incl. compile)"
-        log(f"[ppo] step {step}: eval reward {row.get('eval/episode_reward', float('nan')):.2f} "
+        log(f"[ppo] step {int(step) + done}: eval reward {row.get('eval/episode_reward', float('nan')):.2f} "
             f"at {wall:.1f} s{rate}")
 
     make_policy, params, _ = ppo_train.train(
