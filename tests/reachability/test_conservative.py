@@ -114,3 +114,27 @@ def test_conservative_modes_need_a_dataset():
         ddqn.ddqn_train(cfg, _toy_env(), jax.random.PRNGKey(0), progress=False)
     with pytest.raises(ValueError, match="conservative"):
         ddqn.DDQNConfig(conservative="bear")
+
+
+def test_cql_delta_is_chosen_on_calibration_data(dubins_parts):
+    """CQL / COMBO's filter threshold delta comes from calibration trajectories (the paper's rule):
+    without them fit refuses before training; with one class only, delta cannot be chosen."""
+    import dataclasses
+
+    import jax
+
+    from unisafe_jax.reachability import api as R
+    from unisafe_jax.reachability.imagination import StartPool
+    from unisafe_jax.world_model import stoch_dim
+
+    wm, _, value = dubins_parts
+    pool = StartPool(stoch=jax.numpy.zeros((8, stoch_dim(wm.config))), deter=jax.numpy.zeros((8, wm.config.deter)))
+    with pytest.raises(ValueError, match="calibration trajectories"):
+        R.fit(R.ReachabilityConfig(variant="cql", solver="ddqn", preset="smoke", updates=1), jax.random.PRNGKey(0),
+              wm, None, pool, dataset=object(), calibration=None, progress=False)
+    from tests.world_model.synthetic import moving_dot
+
+    all_safe = moving_dot(4, t=8, size=16, seed=0)
+    all_safe = dataclasses.replace(all_safe, label=np.ones_like(np.asarray(all_safe.label)))
+    with pytest.raises(ValueError, match="both future-safe and doomed"):
+        R._delta(value, wm, all_safe, jax.random.PRNGKey(1))

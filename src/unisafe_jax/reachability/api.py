@@ -284,6 +284,9 @@ def fit(config: ReachabilityConfig, key, world_model, uncertainty, starts: Start
     env, margin_info = make_env(config, world_model, uncertainty, starts, solver == "ddqn", privileged)
     if variant.conservative and dataset is None:
         raise ValueError(f"variant {variant.name!r} needs real dataset transitions (offline_transitions)")
+    if variant.conservative and calibration is None:   # checked before any training
+        raise ValueError(f"variant {variant.name!r} picks its filter threshold delta on calibration trajectories "
+                         f"(the paper's rule): pass calibration=")
     train = ddqn.ddqn_train if solver == "ddqn" else sac.sac_train
     t0 = time.perf_counter()
     state, history, seconds = train(sc, env, key, workdir=workdir, progress=progress,
@@ -305,8 +308,6 @@ def fit(config: ReachabilityConfig, key, world_model, uncertainty, starts: Start
                         score_scale=margin_info["score_scale"], kappa=config.kappa, ood_form=config.ood_form,
                         metrics=metrics)
     if variant.conservative:
-        if calibration is None:
-            raise ValueError(f"variant {variant.name!r} picks its filter threshold delta on calibration trajectories")
         delta, bacc, source = _delta(value, world_model, calibration, jax.random.fold_in(key, 3))
         value = dataclasses.replace(value, delta=delta, metrics={**metrics, "delta_balanced_accuracy": bacc,
                                                                  "delta_source": source})
