@@ -67,6 +67,11 @@ class Sizes:
     num_id_eval: int | None = None   # None: num_calibration // 5
 
 
+# quick departs from the paper to run on a 2-core CPU (paper keeps the paper's settings): 100 expert + 10
+# random trajectories (paper 1000 + 50), 50 calibration (500), 32x32 images with the car sprite drawn x2
+# (128x128), a CPU-sized world model with kernel-2 convolutions, Adam 1e-3, batch 16 x 16, 2000 steps
+# (paper: deter 512, 4x4 convs, 1e-4, 16 x 32, 100k), ensemble 1000 steps, DDQN 8000 updates, and UNISafe
+# scored by the pairwise Cauchy-Schwarz divergence instead of log |JRD| (DEFAULT_UQ_METHOD says why).
 SIZES = {
     "smoke": Sizes("smoke", gt_grid=17, num_expert=6, num_random=2, num_calibration=8, image_size=64,
                    wm_steps=20, uq_steps=20, reach_updates=100, render_starts=64, eval_xy=9, eval_theta=2,
