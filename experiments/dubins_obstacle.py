@@ -126,7 +126,7 @@ def run(ctx: P.Run, sizes: P.Sizes, uq_method: str) -> dict:
                   f"(min: {res['balanced_accuracy_min']:.3f} / {res['fpr_min']:.3f}) "
                   f"safe {res['safe_total']:.3f} / challenging {res['safe_challenging']:.3f}")
             if seed == seeds[0]:
-                evals[v] = dict(np.load(out / f"eval_{v}_s{seed}.npz"))
+                evals[v] = dict(np.load(out / f"eval_{v}_s{seed}.npz", allow_pickle=False))
     cal_scores = P.calibration_trajectory_scores(us[0], sizes.alpha_trans)
     from unisafe_jax.filter import save_filter
     save_filter(out / "filter_unisafe", pipe.obj(wms[0]), us[0], pipe.obj(reaches["unisafe"][0]))  # load_filter(DIR)

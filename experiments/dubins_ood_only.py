@@ -120,7 +120,7 @@ def main(argv=None) -> dict:
                 uq_info[name] = {k: info.get(k) for k in ("auroc_ood", "tpr_ood", "fpr_id", "calibration")}
                 uq_info[name]["epsilon_hat"] = u.epsilon_hat
                 if name in ("jrd", "jrd_floor", "total", "density_za", "pairwise_cs"):
-                    evals[name] = dict(np.load(out / f"eval_{name}_s{seed}.npz"))
+                    evals[name] = dict(np.load(out / f"eval_{name}_s{seed}.npz", allow_pickle=False))
                 if name == "jrd":
                     cal_scores = P.calibration_trajectory_scores(u, sizes.alpha_trans)
 

@@ -406,6 +406,6 @@ def load_ensemble(path: str | Path) -> tuple[EnsembleParams, EnsembleConfig]:
     cfg = read_json(path / "ensemble_config.json")
     cfg["hidden_mults"] = tuple(cfg["hidden_mults"])
     config = EnsembleConfig(**cfg)
-    with np.load(path / "ensemble_params.npz") as f:
+    with np.load(path / "ensemble_params.npz", allow_pickle=False) as f:
         tree = unflatten_dict({k: jnp.asarray(f[k]) for k in f.files}, sep="/")
     return EnsembleParams(members=tree["members"], norm=tree["norm"]), config

@@ -189,6 +189,6 @@ def load_flow(path: str | Path) -> tuple[FlowParams, FlowConfig]:
 
     path = Path(path)
     config = FlowConfig(**read_json(path / "flow_config.json"))
-    with np.load(path / "flow_params.npz") as f:
+    with np.load(path / "flow_params.npz", allow_pickle=False) as f:
         tree = unflatten_dict({k: jnp.asarray(f[k]) for k in f.files}, sep="/")
     return FlowParams(net=tree["net"], mean=tree["mean"], std=tree["std"]), config
