@@ -33,14 +33,16 @@ import jax.numpy as jnp
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))   # runnable from a checkout too
 
+import numpy as np  # noqa: E402
+
 from unisafe_jax.cli import base_parser, ensure_out_dir, select_preset  # noqa: E402
 from unisafe_jax.envs.dubins import DISCRETE_ACTIONS  # noqa: E402
 from unisafe_jax.envs.dubins_brax import DubinsEnv, DubinsEnvConfig  # noqa: E402
 from unisafe_jax.filter import load_filter  # noqa: E402
 from unisafe_jax.wrappers import BraxSafetyFilter  # noqa: E402
 
-PRESETS = {"smoke": dict(episodes=8, steps=12), "quick": dict(episodes=256, steps=60),
-           "paper": dict(episodes=1000, steps=100)}
+PRESETS = {"smoke": dict(episodes=8, steps=12, grid=17), "quick": dict(episodes=256, steps=60, grid=51),
+           "paper": dict(episodes=1000, steps=100, grid=51)}
 
 
 def unsafe_policy(state) -> jax.Array:
@@ -110,6 +112,15 @@ def main(argv=None) -> dict:
     plain = rollout(env, key, pre["episodes"], pre["steps"])
     filtered = rollout(BraxSafetyFilter(env, flt), key, pre["episodes"], pre["steps"])
     steps_alive = float(filtered[2].sum())
+    # Which starts can be saved at all? The car turns on a 0.8 m radius, so many starts headed at the
+    # disc are doomed whatever a filter does: the grid ground truth tells them apart.
+    from unisafe_jax.groundtruth.grid import solve_dubins
+
+    gt = solve_dubins(args.failure, (pre["grid"],) * 3)
+    starts = jax.vmap(env.reset)(jax.random.split(key, pre["episodes"])).pipeline_state
+    savable = np.asarray(gt.value(starts)) >= 0.0
+    fail_f = np.asarray(filtered[1].any(0))
+    n_safe = max(int(savable.sum()), 1)
     summary = {"episodes": pre["episodes"], "steps": pre["steps"], "image_size": size, "filter": str(args.filter),
                "failure_rate_unfiltered": float(plain[1].any(0).mean()),
                "failure_rate_filtered": float(filtered[1].any(0).mean()),
@@ -118,10 +129,16 @@ def main(argv=None) -> dict:
                "failed_or_halted_filtered": float((filtered[1].any(0) | filtered[4].any(0)).mean()),
                "completed_safely_filtered": float(1.0 - (filtered[1].any(0) | filtered[4].any(0)).mean()),
                "fallback_step_share": float(filtered[3].sum() / max(steps_alive, 1.0)),
-               "episodes_with_fallback": float(filtered[3].any(0).mean())}
+               "episodes_with_fallback": float(filtered[3].any(0).mean()),
+               "gt_safe_starts": float(savable.mean()),
+               "failure_rate_unfiltered_from_gt_safe": float(np.asarray(plain[1].any(0))[savable].sum() / n_safe),
+               "failure_rate_filtered_from_gt_safe": float(fail_f[savable].sum() / n_safe)}
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     plot(out / "trajectories.png", plain, filtered, env.config.car.obstacle_radius)
-    print(f"failures without the filter {summary['failure_rate_unfiltered']:.1%}, with it "
+    print(f"{summary['gt_safe_starts']:.0%} of starts can be saved (ground truth); from those, failures without "
+          f"the filter {summary['failure_rate_unfiltered_from_gt_safe']:.1%}, with it "
+          f"{summary['failure_rate_filtered_from_gt_safe']:.1%}")
+    print(f"all starts: failures without the filter {summary['failure_rate_unfiltered']:.1%}, with it "
           f"{summary['failure_rate_filtered']:.1%}; HALT in {summary['halt_rate']:.1%} of episodes "
           f"(completed safely {summary['completed_safely_filtered']:.1%}); "
           f"fallback on {summary['fallback_step_share']:.1%} of steps -> {out}")
