@@ -54,7 +54,8 @@ def unsafe_policy(state) -> jax.Array:
 
 def rollout(env, key, episodes: int, steps: int):
     """All episodes in one jitted scan. Returns per step (T, B): pose (T, B, 3), failure, alive,
-    fallback, halt (zeros for an unfiltered env). An episode stops counting at its first ``done``."""
+    fallback, halt (zeros for an unfiltered env), and the start poses (B, 3). An episode stops
+    counting at its first ``done``."""
     def run(key):
         state = jax.vmap(env.reset)(jax.random.split(key, episodes))
 
@@ -68,7 +69,7 @@ def rollout(env, key, episodes: int, steps: int):
             return (nxt, alive * (1.0 - nxt.done)), rec
 
         _, rec = jax.lax.scan(step, (state, jnp.ones((episodes,))), None, length=steps)
-        return rec
+        return (*rec, state.pipeline_state)
     return jax.device_get(jax.jit(run)(key))
 
 
@@ -79,7 +80,7 @@ def plot(path: Path, plain, filtered, radius: float = 0.5, count: int = 24) -> N
 
     fig, axes = plt.subplots(1, 2, figsize=(10, 5), sharey=True)
     for ax, (name, rec) in zip(axes, (("no filter", plain), ("UNISafe filter", filtered))):
-        pose, fail, alive, fb, halt = rec
+        pose, fail, alive, fb, halt, _ = rec
         ax.add_patch(plt.Circle((0, 0), radius, color="0.7"))
         for b in range(min(count, pose.shape[1])):
             live = alive[:, b] > 0
@@ -117,8 +118,7 @@ def main(argv=None) -> dict:
     from unisafe_jax.groundtruth.grid import solve_dubins
 
     gt = solve_dubins(args.failure, (pre["grid"],) * 3)
-    starts = jax.vmap(env.reset)(jax.random.split(key, pre["episodes"])).pipeline_state
-    savable = np.asarray(gt.value(starts)) >= 0.0
+    savable = np.asarray(gt.value(jnp.asarray(plain[5]))) >= 0.0          # the same starts in both runs
     fail_f = np.asarray(filtered[1].any(0))
     n_safe = max(int(savable.sum()), 1)
     summary = {"episodes": pre["episodes"], "steps": pre["steps"], "image_size": size, "filter": str(args.filter),

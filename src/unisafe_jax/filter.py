@@ -176,6 +176,20 @@ def decide(fns: FilterFns, config: FilterConfig, params, state: FilterState, obs
     return a_exec, new_state, info
 
 
+def check_obs(obs_spec: Mapping[str, tuple], obs, batch: tuple[int, ...], who: str) -> None:
+    """Raise ``ValueError`` naming the problem unless ``obs`` has exactly the spec's keys, each of shape
+    ``batch + shape`` and the spec's dtype (``obs_spec``: {key: (per-sample shape, dtype)})."""
+    if not isinstance(obs, Mapping) or set(obs) != set(obs_spec):
+        got = sorted(obs) if isinstance(obs, Mapping) else type(obs).__name__
+        raise ValueError(f"{who}: observation keys {got} != expected {sorted(obs_spec)}")
+    for k, (shape, dtype) in obs_spec.items():
+        x = obs[k]
+        if tuple(x.shape) != tuple(batch) + tuple(shape):
+            raise ValueError(f"{who}: obs[{k!r}] has shape {tuple(x.shape)}, expected {tuple(batch) + tuple(shape)}")
+        if jnp.dtype(x.dtype) != jnp.dtype(dtype):
+            raise ValueError(f"{who}: obs[{k!r}] has dtype {x.dtype}, expected {jnp.dtype(dtype)}")
+
+
 def make_safety_filter(fns: FilterFns, config: FilterConfig, obs_spec: Mapping[str, tuple] | None = None):
     """Jitted ``safety_filter(params, filter_state, obs, a_task) -> (a_exec, new_state, info)``.
 
@@ -187,15 +201,7 @@ def make_safety_filter(fns: FilterFns, config: FilterConfig, obs_spec: Mapping[s
     def safety_filter(params, filter_state: FilterState, obs, a_task):
         b = filter_state.is_first.shape[0]
         if obs_spec is not None:
-            if not isinstance(obs, Mapping) or set(obs) != set(obs_spec):
-                got = sorted(obs) if isinstance(obs, Mapping) else type(obs).__name__
-                raise ValueError(f"safety_filter: observation keys {got} != expected {sorted(obs_spec)}")
-            for k, (shape, dtype) in obs_spec.items():
-                x = obs[k]
-                if tuple(x.shape) != (b,) + tuple(shape):
-                    raise ValueError(f"safety_filter: obs[{k!r}] has shape {tuple(x.shape)}, expected {(b,) + tuple(shape)}")
-                if jnp.dtype(x.dtype) != jnp.dtype(dtype):
-                    raise ValueError(f"safety_filter: obs[{k!r}] has dtype {x.dtype}, expected {jnp.dtype(dtype)}")
+            check_obs(obs_spec, obs, (b,), "safety_filter")
         a = jnp.asarray(a_task)
         if fns.discrete:
             if a.shape != (b,) or not jnp.issubdtype(a.dtype, jnp.integer):
@@ -237,7 +243,7 @@ def world_model_fns(wm_config, u_apply: Callable, solver: str, solver_config, nu
     raise ValueError(f"unknown solver {solver!r}; choose 'ddqn' or 'sac'")
 
 
-__all__ = ["FilterFns", "FilterConfig", "FilterState", "init_filter_state", "reset_filter_state", "decide",
+__all__ = ["FilterFns", "FilterConfig", "FilterState", "init_filter_state", "reset_filter_state", "decide", "check_obs",
            "make_safety_filter", "world_model_fns", "hold_dims_halt"]
 
 
@@ -263,8 +269,6 @@ class SafetyFilter:
         """``config`` defaults to ``FilterConfig(delta=max(value.delta, 0.05), epsilon=uncertainty's
         epsilon_hat)``; an ``uncertainty`` of None (LatentSafe, CQL) never flags a transition as OOD."""
         import numpy as np
-
-        from unisafe_jax.reachability import ddqn, sac
 
         wm_config = world_model.config
         if uncertainty is None:

@@ -2,8 +2,6 @@ import dataclasses
 
 from unisafe_jax.filter import SafetyFilter
 
-from tests.conftest import SIZE  # noqa: F401  (the parts' image size)
-
 
 def make_filter(parts, delta=None, epsilon=None) -> SafetyFilter:
     """The parts' filter; ``delta`` / ``epsilon`` override the thresholds (to force a branch)."""

@@ -110,7 +110,7 @@ def test_brax_training_wrappers_compose_and_reset_the_filter(dubins_parts, env):
 def test_wrong_observations_are_refused(dubins_parts):
     flt = make_filter(dubins_parts)
     big = DubinsEnv(DubinsEnvConfig(image_size=2 * SIZE))
-    with pytest.raises(ValueError, match=r"obs\['image'\] is uint8\(32, 32, 3\)"):
+    with pytest.raises(ValueError, match=r"obs\['image'\] has shape \(32, 32, 3\), expected \(16, 16, 3\)"):
         BraxSafetyFilter(big, flt).reset(jax.random.PRNGKey(0))
-    with pytest.raises(ValueError, match="obs_fn gives"):
+    with pytest.raises(ValueError, match="observation keys"):
         BraxSafetyFilter(big, flt, obs_fn=lambda s: s.obs["image"]).reset(jax.random.PRNGKey(0))

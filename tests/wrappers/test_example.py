@@ -35,9 +35,10 @@ def test_unsafe_policy_heads_for_the_disc():
     from unisafe_jax.envs.dubins_brax import DubinsEnv, DubinsEnvConfig
 
     mod = _load()
-    pose, fail, alive, _, _ = mod.rollout(DubinsEnv(DubinsEnvConfig(image_size=8, start_heading="goal")),
+    pose, fail, alive, _, _, start = mod.rollout(DubinsEnv(DubinsEnvConfig(image_size=8, start_heading="goal")),
                                           jax.random.PRNGKey(0), 32, 40)
     assert fail.any(0).mean() > 0.8
+    assert start.shape == (32, 3)
 
 
 def test_example_refuses_a_missing_filter(tmp_path):

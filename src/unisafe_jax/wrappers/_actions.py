@@ -23,10 +23,21 @@ def to_filter_action(discrete: bool, action: jax.Array) -> jax.Array:
     return a.astype(jnp.float32)
 
 
+def executed_index(a_exec: jax.Array, safe_action: jax.Array, halted: jax.Array) -> jax.Array:
+    """A discrete filter's executed index: its decision, or the safe action where it HALTed (-1)."""
+    return jnp.where(halted, safe_action, a_exec).astype(jnp.int32)
+
+
+def one_hot_action(discrete: bool, a: jax.Array, action_size: int) -> jax.Array:
+    """A filter action as the environment's vector (..., action_size): one-hot of an index, or ``a``."""
+    if discrete:
+        return jax.nn.one_hot(a, action_size, dtype=jnp.float32)
+    return jnp.asarray(a).astype(jnp.float32)
+
+
 def to_env_action(discrete: bool, a_exec: jax.Array, safe_action: jax.Array, halted: jax.Array,
                   action_size: int) -> jax.Array:
     """Filter's executed action -> environment action (..., action_size)."""
     if discrete:
-        idx = jnp.where(halted, safe_action, a_exec).astype(jnp.int32)
-        return jax.nn.one_hot(idx, action_size, dtype=jnp.float32)
-    return a_exec.astype(jnp.float32)
+        a_exec = executed_index(a_exec, safe_action, halted)
+    return one_hot_action(discrete, a_exec, action_size)

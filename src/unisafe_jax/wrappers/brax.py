@@ -30,8 +30,8 @@ import jax
 import jax.numpy as jnp
 from brax.envs.base import Env, State, Wrapper
 
-from unisafe_jax.filter import SafetyFilter, decide, reset_filter_state
-from unisafe_jax.wrappers._actions import to_env_action, to_filter_action
+from unisafe_jax.filter import SafetyFilter, check_obs, decide, reset_filter_state
+from unisafe_jax.wrappers._actions import one_hot_action, to_env_action, to_filter_action
 
 INFO_KEY = "safety_filter"
 
@@ -65,15 +65,8 @@ class BraxSafetyFilter(Wrapper):
         return has
 
     def _check_obs(self, obs) -> dict:
-        spec = self.safety_filter.obs_spec
-        if not isinstance(obs, dict) or set(obs) != set(spec):
-            got = sorted(obs) if isinstance(obs, dict) else type(obs).__name__
-            raise ValueError(f"BraxSafetyFilter: obs_fn gives {got}, the filter expects keys {sorted(spec)}; "
-                             f"pass obs_fn=lambda state: {{...}}")
-        for k, (shape, dtype) in spec.items():
-            if tuple(obs[k].shape) != tuple(shape) or jnp.dtype(obs[k].dtype) != jnp.dtype(dtype):
-                raise ValueError(f"BraxSafetyFilter: obs[{k!r}] is {obs[k].dtype}{tuple(obs[k].shape)} per "
-                                 f"environment, the filter expects {jnp.dtype(dtype)}{tuple(shape)}")
+        """One environment's observation, checked against the filter's spec -> a batch of 1."""
+        check_obs(self.safety_filter.obs_spec, obs, (), "BraxSafetyFilter (obs_fn of one environment)")
         return {k: v[None] for k, v in obs.items()}
 
     def reset(self, rng: jax.Array) -> State:
@@ -114,7 +107,7 @@ class BraxSafetyFilter(Wrapper):
                 "filter_halted": f32(halted), "filter_invalid": f32(d["invalid"][0]),
                 "filter_q": f32(d["q_task"][0]), "filter_u": f32(d["u_task"][0]),
                 "filter_value": f32(d["value"][0]), "filter_done": f32(done), "filter_new_episode": f32(first),
-                "filter_task_action": to_env_action(self.discrete, a_task[0], a_task[0], False, self.env.action_size),
+                "filter_task_action": one_hot_action(self.discrete, a_task[0], self.env.action_size),
                 "filter_action": f32(env_action)}
         if not self._env_has_cost:
             info["cost"] = intervention

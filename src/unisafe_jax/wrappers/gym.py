@@ -27,6 +27,7 @@ except ImportError as e:   # pragma: no cover - the optional extra is missing
     raise ImportError("GymSafetyFilter needs gymnasium: pip install 'unisafe-jax[gym]'") from e
 
 from unisafe_jax.filter import SafetyFilter
+from unisafe_jax.wrappers._actions import executed_index, to_env_action, to_filter_action
 
 
 class GymSafetyFilter(gym.Wrapper):
@@ -71,22 +72,18 @@ class GymSafetyFilter(gym.Wrapper):
         if self._fstate is None:
             raise RuntimeError("GymSafetyFilter: call reset() before step()")
         a = np.asarray(action)
-        if self.discrete:
-            a_task = np.array([int(a) - self._start if self._int_actions else int(np.argmax(a))], np.int32)
-        else:
-            a_task = a.reshape(1, -1).astype(np.float32)
+        if self._int_actions:
+            a = a - self._start
+        a_task = np.asarray(to_filter_action(self.discrete, a))[None]
         a_exec, self._fstate, d = self.safety_filter(self._fstate, self._batch_obs(self._obs), a_task)
         d = {k: np.asarray(v)[0] for k, v in d.items()}
         halted = bool(d["halted"])
-        if self.discrete:
-            idx = int(d["safe_action"]) if halted else int(np.asarray(a_exec)[0])
-            if self._int_actions:
-                env_action = idx + self._start
-            else:
-                space = self.action_space
-                env_action = np.eye(int(np.prod(space.shape)), dtype=space.dtype)[idx].reshape(space.shape)
+        space = self.action_space
+        if self._int_actions:
+            env_action = int(executed_index(np.asarray(a_exec)[0], d["safe_action"], halted)) + self._start
         else:
-            env_action = np.asarray(a_exec)[0].reshape(self.action_space.shape).astype(self.action_space.dtype)
+            vec = to_env_action(self.discrete, np.asarray(a_exec)[0], d["safe_action"], halted, self.safety_filter.action_dim)
+            env_action = np.asarray(vec).reshape(space.shape).astype(space.dtype)
         obs, reward, terminated, truncated, info = self.env.step(env_action)
         self._obs = obs
         info = {**info, "filter_allowed": bool(d["allowed"]), "filter_intervened": bool(d["intervened"]),

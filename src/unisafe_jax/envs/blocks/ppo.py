@@ -142,14 +142,12 @@ def train_ppo(cfg: PPOConfig = PPOConfig(), seed: int = 0, log: Callable = lambd
     return dict(params=params, metrics=history, final_reward=final, wall_s=wall, resumed_from=done)
 
 
-def _template(cfg: PPOConfig):
-    from brax.training.acme import running_statistics, specs
+def _networks(cfg: PPOConfig):
+    """The PPO networks of ``cfg`` for the block task (parameters come from a checkpoint)."""
+    from brax.training.acme import running_statistics
     env = make_env(cfg)
-    nets = _network_factory(cfg)(env.observation_size, env.action_size,
+    return _network_factory(cfg)(env.observation_size, env.action_size,
                                  preprocess_observations_fn=running_statistics.normalize)
-    key = jax.random.PRNGKey(0)
-    norm = running_statistics.init_state(specs.Array((env.observation_size,), jnp.dtype("float32")))
-    return nets, (norm, nets.policy_network.init(key), nets.value_network.init(key))
 
 
 def load_policy(path: Path, env: BlockPluckEnv):
@@ -159,7 +157,7 @@ def load_policy(path: Path, env: BlockPluckEnv):
     raw = json.loads((path / "config.json").read_text())
     raw["hidden"] = tuple(raw["hidden"])
     cfg = PPOConfig(**raw)
-    nets, _ = _template(cfg)
+    nets = _networks(cfg)
     from brax.training.agents.ppo import checkpoint as brax_ckpt
     ck, _ = latest_checkpoint(path)
     if ck is None:
