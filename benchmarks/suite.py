@@ -27,6 +27,7 @@ BENCHMARKS = {
     "reachability": ("benchmarks.bench_reachability", [], "bench_reachability.json"),
     "render": ("benchmarks.bench_render", [], "bench_render.json"),
     "blocks_env": ("benchmarks.bench_blocks_env", [], "bench_blocks_env.json"),
+    "blocks_filter": ("benchmarks.bench_blocks_filter", [], "bench_blocks_filter.json"),
 }
 TORCH = {"world_model_torch", "ensemble_jrd_torch"}
 

@@ -102,7 +102,7 @@ def _trim(traj, t_max):
 
 def rates(outcome: np.ndarray) -> dict:
     n = max(len(outcome), 1)
-    return dict(n=int(len(outcome)), success=float(np.sum(outcome == 1) / n),
+    return dict(n=len(outcome), success=float(np.sum(outcome == 1) / n),
                 failure=float(np.sum(outcome == -1) / n), incompletion=float(np.sum(outcome == 0) / n))
 
 
@@ -129,6 +129,59 @@ def save_strip(path: Path, traj, outcome: np.ndarray, frames: int = 6) -> bool:
     plt.close(fig)
     return True
 
+def collect_splits(env, policy, key, out: Path, counts: dict, batch: int, meta_extra: dict | None = None,
+                   preset: Preset | None = None) -> dict:
+    """Roll ``policy`` out in ``env`` and save the splits ``counts`` names ({split: trajectories}:
+    ``train`` and ``calibration`` keep every outcome, ``safe_only`` successes only) under ``out``,
+    with ``dataset.json`` (counts, the policy's rates per split, timings) and ``strip.png`` -> summary."""
+    from unisafe_jax.envs.blocks.rollout import make_rollout
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    cfg = env.cfg
+    rollout = make_rollout(env, policy)
+    meta = dict(env="blocks", setting=cfg.setting, image_size=cfg.image_size,
+                max_steps=cfg.max_steps, control_hz=1.0 / cfg.ctrl_dt,
+                action_space="ee delta pose (3 pos, 3 rotvec) + gripper, [-1, 1]",
+                state="c1, c2, c3 (pos 3, quat 4)", proprio="ee pos 3, quat 4 (w,x,y,z), gripper 1",
+                ee_pose="ee pos 3, quat 4 (w,x,y,z): the world model's proprioception")
+    meta.update(meta_extra or {})
+    summary = dict(config=cfg, preset=preset, batch=batch, device=device_info(), splits={})
+    examples = {}
+    names = list(counts)
+    for name, k in zip(names, jax.random.split(key, len(names))):
+        num, safe = counts[name], name == "safe_only"
+        if num <= 0:
+            continue
+        t0 = time.time()
+        traj, kept_outcome, all_outcome = collect(rollout, k, num, batch, successes_only=safe)
+        if traj is None:
+            summary["splits"][name] = dict(count=0, requested=num, policy_rates=rates(all_outcome),
+                                           seconds=time.time() - t0)
+            print(f"[blocks_dataset] {name}: nothing collected (policy rates {rates(all_outcome)})")
+            continue
+        traj = dataclasses.replace(traj, meta=dict(meta, split=name))
+        save_trajectories(out / name, traj)
+        summary["splits"][name] = dict(count=traj.num, requested=num, steps=traj.num_steps,
+                                       rates_kept=rates(kept_outcome),
+                                       policy_rates=rates(all_outcome),
+                                       failure_label_steps=int(np.sum(traj.label == -1)),
+                                       seconds=time.time() - t0)
+        for want in (1, -1):  # one success and one failure for the strip, from any split
+            hit = np.nonzero(kept_outcome == want)[0]
+            if want not in examples and len(hit):
+                examples[want] = traj.select(hit[:1])
+        print(f"[blocks_dataset] {name}: {traj.num} trajectories, policy rates {rates(all_outcome)} "
+              f"({time.time() - t0:.0f} s)", flush=True)
+    strip_done = False
+    if examples:
+        ex = concatenate([examples[k] for k in sorted(examples, reverse=True)])
+        strip_done = save_strip(out / "strip.png", ex, np.array(sorted(examples, reverse=True)))
+    summary["strip"] = "strip.png" if strip_done else None
+    summary["strip_has"] = sorted(int(k) for k in examples)
+    write_json(out / "dataset.json", summary)
+    return summary
+
 
 def main(argv=None):
     from unisafe_jax.envs.blocks.cpu import configure_mjx_cpu
@@ -146,51 +199,13 @@ def main(argv=None):
     out = ensure_out_dir(args.out)
 
     from unisafe_jax.envs.blocks.env import BlockPluckEnv, BlocksConfig
-    from unisafe_jax.envs.blocks.rollout import make_rollout
     cfg = BlocksConfig(setting=args.setting, obs_mode="dict", image_size=image_size,
                        max_steps=preset.max_steps)
     env = BlockPluckEnv(cfg)
     policy = make_policy(args.policy, args.policy_checkpoint, env)
-    rollout = make_rollout(env, policy)
-    key = jax.random.PRNGKey(args.seed)
-    k_train, k_cal, k_safe = jax.random.split(key, 3)
-    meta = dict(env="blocks", setting=args.setting, policy=args.policy, image_size=image_size,
-                max_steps=preset.max_steps, control_hz=1.0 / cfg.ctrl_dt,
-                action_space="ee delta pose (3 pos, 3 rotvec) + gripper, [-1, 1]",
-                state="c1, c2, c3 (pos 3, quat 4)", proprio="ee pos 3, quat 4 (w,x,y,z), gripper 1",
-                ee_pose="ee pos 3, quat 4 (w,x,y,z): the world model's proprioception")
-    summary = dict(config=cfg, preset=preset, device=device_info(), splits={})
-    examples = {}
-    for name, k, num, safe in (("train", k_train, num_train, False),
-                               ("calibration", k_cal, preset.num_calibration, False),
-                               ("safe_only", k_safe, preset.num_safe, True)):
-        t0 = time.time()
-        traj, kept_outcome, all_outcome = collect(rollout, k, num, preset.batch, successes_only=safe)
-        if traj is None:
-            summary["splits"][name] = dict(count=0, requested=num, policy_rates=rates(all_outcome),
-                                           seconds=time.time() - t0)
-            print(f"[blocks_dataset] {name}: nothing collected (policy rates {rates(all_outcome)})")
-            continue
-        traj = dataclasses.replace(traj, meta=dict(meta, split=name))
-        save_trajectories(out / name, traj)
-        summary["splits"][name] = dict(count=traj.num, requested=num, steps=traj.num_steps,
-                                       rates_kept=rates(kept_outcome),
-                                       policy_rates=rates(all_outcome),
-                                       failure_label_steps=int(np.sum(traj.label == -1)),
-                                       seconds=time.time() - t0)
-        for want in (1, -1):  # one success and one failure for the strip, from any split
-            hit = np.nonzero(kept_outcome == want)[0]
-            if want not in examples and len(hit):
-                examples[want] = traj.select(hit[:1])
-        print(f"[blocks_dataset] {name}: {traj.num} trajectories, policy rates {rates(all_outcome)}")
-    strip_done = False
-    if examples:
-        from unisafe_jax.data.trajectories import concatenate as cat
-        ex = cat([examples[k] for k in sorted(examples, reverse=True)])
-        strip_done = save_strip(out / "strip.png", ex, np.array(sorted(examples, reverse=True)))
-    summary["strip"] = "strip.png" if strip_done else None
-    summary["strip_has"] = sorted(int(k) for k in examples)
-    write_json(out / "dataset.json", summary)
+    counts = {"train": num_train, "calibration": preset.num_calibration, "safe_only": preset.num_safe}
+    summary = collect_splits(env, policy, jax.random.PRNGKey(args.seed), out, counts, preset.batch,
+                             meta_extra={"policy": args.policy}, preset=preset)
     return summary
 
 

@@ -1,0 +1,549 @@
+"""The block-plucking pipeline shared by the block experiments, as cached stages of library calls.
+
+task policy -> dataset (train / calibration / safe_only) -> world model (two cameras + 7-D
+proprioception) -> uncertainty (one ensemble on ``deter_{t+1}``, calibrated per score; flows for
+DensityEst) -> reachability (SAC in imagination from dataset posteriors) -> closed loop in MJX.
+
+Every stage is a library call inside :func:`unisafe_jax.stages.run_stage`, keyed by its
+configuration (and the hashes of the stages it reads): an unchanged stage is reused from ``--out``,
+anything else recomputed, interrupted training resumes from its checkpoints.
+
+Methods (paper Table 2 rows; :data:`METHODS`): ``no_filter``; ``cql`` and ``combo`` (conservative
+value, no uncertainty); ``safeonly`` (world model + ensemble trained on the successful trajectories
+only, margin = the OOD term alone); ``latentsafe`` (l_z only); ``unisafe_<score>`` for the scores
+TotalUncertainty (``total_var``), MaxAleatoric (``max_aleatoric``), DensityEst (``density_za``),
+log |JRD| (``jrd_abs``) and the pairwise Cauchy-Schwarz divergence (``pairwise_cs``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from unisafe_jax.io import write_json
+from unisafe_jax.stages import run_stage
+
+PRESET_NAMES = ("smoke", "quick", "paper")
+STAGE_REV = 1
+OBS_KEYS = ("front", "wrist", "ee_pose")
+UNISAFE_SCORES = ("total_var", "max_aleatoric", "density_za", "jrd_abs", "pairwise_cs")
+METHODS = ("no_filter", "cql", "combo", "safeonly", "latentsafe", *(f"unisafe_{s}" for s in UNISAFE_SCORES))
+LABELS = {"no_filter": "No filter", "cql": "CQL", "combo": "COMBO", "safeonly": "SafeOnly",
+          "latentsafe": "LatentSafe", "unisafe_total_var": "UNISafe w/ TotalUncertainty",
+          "unisafe_max_aleatoric": "UNISafe w/ MaxAleatoric", "unisafe_density_za": "UNISafe w/ DensityEst",
+          "unisafe_jrd_abs": "UNISafe (log |JRD|)", "unisafe_pairwise_cs": "UNISafe (pairwise C–S)"}
+
+
+@dataclasses.dataclass(frozen=True)
+class Sizes:
+    """Sizes of one block-pipeline preset (``stage_preset``: the library presets of the world model,
+    ensemble and SAC; the paper's world model is the ``blocks`` preset)."""
+    stage_preset: str
+    wm_preset: str
+    num_train: int               # mixed-outcome task-policy trajectories (paper 3000)
+    num_calibration: int         # ID trajectories for the conformal threshold (paper 100)
+    num_safe: int                # successful trajectories for SafeOnly (paper 1500)
+    collect_batch: int
+    max_steps: int
+    image_size: int
+    wm_steps: int | None
+    uq_steps: int | None
+    reach_updates: int | None
+    eval_envs: int               # closed-loop initial conditions (paper 1000)
+    eval_batch: int
+    trace: int                   # environments whose frames and filter traces are kept
+    replay_failures: int         # failure trajectories in the replay study (paper: 50)
+    methods: tuple[str, ...]     # default method list
+    alpha_cal: float = 0.05
+    alpha_trans: float = 0.05
+    delta: float = 0.1           # filter value margin (paper: 0.1 on the block task)
+    wm_batch: int | None = None  # world-model batch (None: the preset's)
+
+
+# quick departs from the paper to run the whole path on a 2-core CPU in under 20 minutes (a run of the
+# pipeline, not a reproduction): 48 + 24 calibration trajectories of the scripted controller (paper 3000 + 100,
+# DreamerV3), 64^2 cameras (128^2), 100-step episodes (300; the scripted pulls end by ~80 steps), the
+# CPU-sized world model for 600 steps of batch 8 x 16 (paper: blocks preset, 200k of 16 x 64; 1.8 steps/s
+# here), ensemble 600 steps, SAC 3000 updates (200k), 32 closed-loop initial conditions (1000), and three
+# methods (paper: all of METHODS).
+SIZES = {
+    "smoke": Sizes("smoke", "smoke", num_train=8, num_calibration=8, num_safe=0, collect_batch=8, max_steps=80,
+                   image_size=64, wm_steps=20, uq_steps=20, reach_updates=100, eval_envs=4, eval_batch=4, trace=2,
+                   replay_failures=2, methods=("no_filter", "unisafe_jrd_abs"),
+                   alpha_cal=0.25, alpha_trans=0.1),
+    "quick": Sizes("quick", "quick", num_train=48, num_calibration=24, num_safe=16, collect_batch=24,
+                   max_steps=100, image_size=64, wm_steps=600, uq_steps=600, reach_updates=3000, eval_envs=32,
+                   eval_batch=32, trace=6, replay_failures=12,
+                   methods=("no_filter", "latentsafe", "unisafe_jrd_abs"), alpha_cal=0.1, wm_batch=8),
+    # paper keeps the paper's counts and models but not its 128^2 cameras: 3000 padded 200-step trajectories
+    # of two 128^2 cameras are 59 GB of uint8 (the sampler keeps the dataset on the device); at 64^2, 15 GB.
+    "paper": Sizes("paper", "blocks", num_train=3000, num_calibration=100, num_safe=1500, collect_batch=500,
+                   max_steps=200, image_size=64, wm_steps=None, uq_steps=None, reach_updates=None,
+                   eval_envs=1000, eval_batch=1000, trace=8, replay_failures=50, methods=METHODS),
+}
+
+
+def add_args(parser) -> None:
+    """Budget overrides and the method list (recorded in results.json as ``sizes``)."""
+    g = parser.add_argument_group("budget (overrides the preset; default: the preset's)")
+    g.add_argument("--wm-steps", type=int, default=None, help="world-model training steps")
+    g.add_argument("--uq-steps", type=int, default=None, help="ensemble / flow training steps")
+    g.add_argument("--reach-updates", type=int, default=None, help="SAC updates")
+    g.add_argument("--num-train", type=int, default=None, help="training trajectories")
+    g.add_argument("--eval-envs", type=int, default=None, help="closed-loop initial conditions")
+    g.add_argument("--image-size", type=int, choices=(64, 128), default=None)
+    parser.add_argument("--methods", default=None,
+                        help=f"comma-separated subset of {','.join(METHODS)} (default: the preset's), or 'all'")
+
+
+def sizes_from_args(args) -> Sizes:
+    from unisafe_jax.cli import select_preset
+
+    sizes = select_preset(SIZES, args.preset)
+    over = {k: getattr(args, k) for k in ("wm_steps", "uq_steps", "reach_updates", "num_train", "eval_envs",
+                                         "image_size") if getattr(args, k, None) is not None}
+    for k, v in over.items():
+        if v < 1:
+            raise ValueError(f"--{k.replace('_', '-')} must be >= 1, got {v}")
+    if "eval_envs" in over:
+        over["eval_batch"] = min(sizes.eval_batch, over["eval_envs"])
+    if getattr(args, "methods", None):
+        over["methods"] = parse_methods(args.methods)
+    return dataclasses.replace(sizes, **over) if over else sizes
+
+
+def parse_methods(text: str) -> tuple[str, ...]:
+    if text.strip() == "all":
+        return METHODS
+    names = tuple(m.strip() for m in text.split(",") if m.strip())
+    bad = [m for m in names if m not in METHODS]
+    if bad or not names:
+        raise ValueError(f"unknown method(s) {bad or text!r}; choose from {', '.join(METHODS)} or 'all'")
+    return names
+
+
+def log(msg: str) -> None:
+    print(msg, flush=True)
+
+
+def _key_of(config) -> dict:
+    return dataclasses.asdict(config) if dataclasses.is_dataclass(config) else dict(config)
+
+
+def _obs_spec(image_size: int):
+    s = (image_size, image_size, 3)
+    return (("front", s, "uint8"), ("wrist", s, "uint8"), ("ee_pose", (7,), "float32"))
+
+
+def make_env(sizes: Sizes, setting: str):
+    from unisafe_jax.envs.blocks.env import BlockPluckEnv, BlocksConfig
+
+    return BlockPluckEnv(BlocksConfig(setting=setting, obs_mode="dict", image_size=sizes.image_size,
+                                      max_steps=sizes.max_steps))
+
+
+def task_policy(name: str, env, checkpoint: Path | None = None):
+    """``scripted`` (the noisy scripted controller), ``ppo`` or ``bc`` (from a checkpoint)."""
+    from experiments.blocks_dataset import make_policy
+
+    return make_policy(name, checkpoint, env)
+
+
+class Pipeline:
+    """Cached block stages under ``out``; each method returns the stage record (``dir``, ``hash``,
+    ``summary``) and keeps the stage's object in memory (``self.objects[name]``)."""
+
+    def __init__(self, out: Path, sizes: Sizes, setting: str = "normal", policy: str = "scripted",
+                 policy_checkpoint: Path | None = None, progress: bool = False):
+        self.out = Path(out)
+        self.sizes = sizes
+        self.setting = setting
+        self.policy_name = policy
+        self.policy_checkpoint = policy_checkpoint
+        self.progress = progress
+        self.records: dict[str, dict] = {}
+        self.objects: dict[str, Any] = {}
+        self._env = None
+
+    @property
+    def env(self):
+        if self._env is None:
+            self._env = make_env(self.sizes, self.setting)
+        return self._env
+
+    def policy(self):
+        return task_policy(self.policy_name, self.env, self.policy_checkpoint)
+
+    def _stage(self, name: str, config: dict, fn, load=None) -> dict:
+        config = {**config, "rev": STAGE_REV}
+        made = {}
+
+        def run(d):
+            summary, obj = fn(Path(d))
+            made["obj"] = obj
+            return summary
+        rec = run_stage(self.out / "stages", name, config, run, log=log)
+        self.records[name] = rec
+        if "obj" in made:
+            self.objects[name] = made["obj"]
+        elif load is not None:
+            self.objects[name] = load(Path(rec["dir"]))
+        rec["name"] = name
+        return rec
+
+    def obj(self, rec: dict):
+        return self.objects[rec["name"]]
+
+    # --- stages ---------------------------------------------------------------------------------
+
+    def dataset(self, seed: int) -> dict:
+        from experiments.blocks_dataset import collect_splits
+
+        s = self.sizes
+        ckpt = None if self.policy_checkpoint is None else str(Path(self.policy_checkpoint).resolve())
+        num_safe = s.num_safe if "safeonly" in s.methods else 0     # only SafeOnly reads the success-only split
+        cfg = {"setting": self.setting, "policy": self.policy_name, "checkpoint": ckpt, "seed": seed,
+               "num_train": s.num_train, "num_calibration": s.num_calibration, "num_safe": num_safe,
+               "max_steps": s.max_steps, "image_size": s.image_size, "batch": s.collect_batch}
+
+        def fn(d):
+            summary = collect_splits(self.env, self.policy(), jax.random.PRNGKey(seed), d,
+                                     {"train": s.num_train, "calibration": s.num_calibration, "safe_only": num_safe},
+                                     s.collect_batch, meta_extra={"policy": self.policy_name})
+            return {k: v for k, v in summary.items() if k != "config"}, None
+        return self._stage(f"dataset_{self.setting}_{self.policy_name}_s{seed}", cfg, fn)
+
+    def world_model(self, data: dict, seed: int, split: str = "train") -> dict:
+        from unisafe_jax.data.splits import stratified_holdout
+        from unisafe_jax.data.trajectories import load_trajectories
+        from unisafe_jax.world_model import (
+            WorldModel,
+            evaluate_model,
+            fit,
+            train_preset,
+            world_model_preset,
+        )
+
+        s = self.sizes
+        config = world_model_preset(s.wm_preset, _obs_spec(s.image_size), 7)
+        tcfg = train_preset(s.wm_preset, **({"steps": s.wm_steps} if s.wm_steps is not None else {}),
+                            **({"batch_size": s.wm_batch} if s.wm_batch is not None else {}))
+        if s.stage_preset == "smoke":
+            tcfg = dataclasses.replace(tcfg, seq_len=min(tcfg.seq_len, 8))
+        key_cfg = {"data": data["hash"], "split": split, "seed": seed, "model": _key_of(config),
+                   "train": {k: v for k, v in _key_of(tcfg).items() if k not in ("chunk", "checkpoint_every")}}
+
+        def fn(d):
+            traj = load_trajectories(Path(data["dir"]) / split)
+            if split == "train":      # failure head scored on held-out trajectories with both outcomes
+                train, held = stratified_holdout(traj, 0.1)
+                source = f"stratified {held.num} of train (held out of training)"
+            else:                     # SafeOnly: no failures to score; the calibration split instead
+                train, held = traj, load_trajectories(Path(data["dir"]) / "calibration")
+                source = "calibration split"
+            key = jax.random.PRNGKey(seed)
+            wm = fit(config, tcfg, key, train, workdir=d, progress=self.progress)
+            ev = evaluate_model(wm, held, jax.random.fold_in(key, 1))
+            from experiments._plots_blocks import world_model_strip
+            world_model_strip(d / "open_loop.png", wm, held, jax.random.fold_in(key, 2))
+            summary = {**{k: ev[k] for k in ("failure_accuracy", "failure_balanced_accuracy", "recon_mse")},
+                       "imagination_mse": ev["imagination_mse"], "train_steps": wm.metrics["train_steps"],
+                       "steps_per_second": wm.metrics["steps_per_second"], "eval_split": source,
+                       "train_trajectories": int(train.num)}
+            wm = dataclasses.replace(wm, metrics=summary)
+            wm.save(d / "model")
+            return summary, wm
+        return self._stage(f"world_model_{split}_{Path(data['dir']).name}", key_cfg, fn,
+                           load=lambda d: WorldModel.load(d / "model"))
+
+    def uncertainty(self, wm: dict, data: dict, method: str, seed: int, split: str = "train",
+                    base: dict | None = None) -> dict:
+        """A calibrated score. Ensemble scores other than ``base``'s reuse ``base``'s trained ensemble
+        (one ensemble on ``deter_{t+1}``, scored and calibrated each way); the rest train their own."""
+        from unisafe_jax.data.trajectories import load_trajectories
+        from unisafe_jax.uncertainty import (
+            Uncertainty,
+            calibrate,
+            encode_split,
+            fit,
+            uncertainty_preset,
+        )
+
+        s = self.sizes
+        config = uncertainty_preset(s.stage_preset, method=method, steps=s.uq_steps, alpha_cal=s.alpha_cal,
+                                    alpha_trans=s.alpha_trans)
+        key_cfg = {"wm": wm["hash"], "data": data["hash"], "split": split, "seed": seed, "config": _key_of(config),
+                   "base": base["hash"] if base else None}
+        model = self.obj(wm)
+
+        def fn(d):
+            dd = Path(data["dir"])
+            cal = load_trajectories(dd / "calibration")
+            if base is not None:
+                b = self.obj(base)
+                u = dataclasses.replace(b, method=method, epsilon_hat=None, arrays={},
+                                        report={**b.report, "method": method, "ensemble_from": base["name"]})
+                u = calibrate(u, encode_split(model, cal), config.alpha_trans, config.alpha_cal, config.score_batch)
+            else:
+                u = fit(config, jax.random.PRNGKey(seed), model, load_trajectories(dd / split), cal, workdir=d,
+                        progress=self.progress)
+            u.save(d)
+            return {"epsilon_hat": u.epsilon_hat, "score_scale": u.score_scale,
+                    "fpr_id": u.report.get("fpr_id")}, u
+        return self._stage(f"uncertainty_{method}_{wm['name']}", key_cfg, fn,
+                           load=lambda d: Uncertainty.load(d, world_model=model))
+
+    def reachability(self, wm: dict, data: dict, variant: str, seed: int, uq: dict | None = None,
+                     split: str = "train", tag: str = "") -> dict:
+        from unisafe_jax.data.trajectories import load_trajectories
+        from unisafe_jax.reachability import api as R
+        from unisafe_jax.reachability.imagination import pool_from_encoded
+
+        s = self.sizes
+        config = R.ReachabilityConfig(variant=variant, solver="sac", preset=s.stage_preset, updates=s.reach_updates)
+        key_cfg = {"wm": wm["hash"], "uq": uq["hash"] if uq else None, "seed": seed, "split": split,
+                   "data": data["hash"], "config": _key_of(config)}
+        model = self.obj(wm)
+        u = self.obj(uq) if uq is not None else None
+
+        def fn(d):
+            key = jax.random.PRNGKey(seed)
+            dd = Path(data["dir"])
+            traj = load_trajectories(dd / split)
+            enc = model.encode(traj, jax.random.fold_in(key, 4))
+            starts = pool_from_encoded(enc, traj.valid_mask())
+            extra = {}
+            if get_variant_conservative(variant):
+                extra = dict(dataset=R.offline_transitions(enc, traj, discrete=False),
+                             calibration=load_trajectories(dd / "calibration"))
+            value = R.fit(config, jax.random.fold_in(key, 2), model, u, starts, discrete=False, workdir=d,
+                          progress=self.progress, **extra)
+            value.save(d)
+            m = value.metrics
+            return {k: m.get(k) for k in ("updates", "updates_per_second", "imagined_transitions_per_second",
+                                          "epsilon", "seconds", "delta_source")} | {"delta": value.delta}, value
+        method = u.method if u is not None else "none"
+        return self._stage(f"reach_{variant}{tag}_{method}_{wm['name']}", key_cfg, fn,
+                           load=lambda d: R.SafetyValue.load(d))
+
+    def stage_seconds(self) -> dict[str, float]:
+        return {k: float(v["seconds"]) for k, v in self.records.items()}
+
+
+def get_variant_conservative(variant: str) -> bool:
+    from unisafe_jax.reachability.conservative import get_variant
+
+    return bool(get_variant(variant).conservative)
+
+
+@dataclasses.dataclass
+class MethodParts:
+    """What the closed loop needs of one method: world model, uncertainty (or None), value (or None
+    for No filter)."""
+    name: str
+    world_model: Any = None
+    uncertainty: Any = None
+    value: Any = None
+    records: dict = dataclasses.field(default_factory=dict)
+
+
+def build_methods(pipe: Pipeline, data: dict, seed: int, methods) -> dict[str, MethodParts]:
+    """Train (or load) every stage the methods need -> {method: MethodParts}."""
+    parts: dict[str, MethodParts] = {}
+    wm = pipe.world_model(data, seed)
+    base = None
+    ens_scores = [m.removeprefix("unisafe_") for m in methods if m.startswith("unisafe_")
+                  and m.removeprefix("unisafe_") != "density_za"]
+    if ens_scores:
+        base = pipe.uncertainty(wm, data, ens_scores[0], seed)
+    for m in methods:
+        if m == "no_filter":
+            parts[m] = MethodParts(m, world_model=pipe.obj(wm))
+        elif m in ("latentsafe", "cql", "combo"):
+            v = pipe.reachability(wm, data, m, seed)
+            parts[m] = MethodParts(m, pipe.obj(wm), None, pipe.obj(v), {"world_model": wm, "value": v})
+        elif m == "safeonly":
+            wm_s = pipe.world_model(data, seed, split="safe_only")
+            uq = pipe.uncertainty(wm_s, data, "jrd_abs", seed, split="safe_only")
+            v = pipe.reachability(wm_s, data, "safeonly", seed, uq=uq, split="safe_only")
+            parts[m] = MethodParts(m, pipe.obj(wm_s), pipe.obj(uq), pipe.obj(v),
+                                   {"world_model": wm_s, "uncertainty": uq, "value": v})
+        else:
+            score = m.removeprefix("unisafe_")
+            if score == "density_za" or base is None or score == ens_scores[0]:
+                uq = base if (base is not None and score == ens_scores[0]) else pipe.uncertainty(wm, data, score, seed)
+            else:
+                uq = pipe.uncertainty(wm, data, score, seed, base=base)
+            v = pipe.reachability(wm, data, "unisafe", seed, uq=uq)
+            parts[m] = MethodParts(m, pipe.obj(wm), pipe.obj(uq), pipe.obj(v),
+                                   {"world_model": wm, "uncertainty": uq, "value": v})
+    return parts
+
+
+# --- the closed loop --------------------------------------------------------------------------------
+
+def filter_fns(part: MethodParts, delta: float):
+    """(FilterFns with the thresholds as parameters, FilterConfig(0, 0), params) of a method.
+
+    The value margin delta and the OOD threshold epsilon enter as ``params["delta"]`` /
+    ``params["epsilon"]`` (Q - delta > 0, u - epsilon <= 0), so methods that share an uncertainty
+    function share one compiled closed loop."""
+    from unisafe_jax.filter import FilterConfig, world_model_fns
+    from unisafe_jax.reachability.api import _ActionSpace
+
+    value, u, wm = part.value, part.uncertainty, part.world_model
+    if u is None:
+        u_apply, u_params, eps = (lambda p, z, a: jnp.zeros(z.shape[:1], z.dtype)), {}, 1e30
+    else:
+        u_apply, u_params, eps = u.pure, u.params, float(u.epsilon_hat)
+    fns = world_model_fns(wm.config, u_apply, "sac", value.solver_config, env=_ActionSpace(value.action_dim),
+                          halt_hold_dims=(6,))
+    q0, u0 = fns.q, fns.uncertainty
+    fns = dataclasses.replace(fns, q=lambda p, z, a: q0(p, z, a) - p["delta"],
+                              uncertainty=lambda p, z, a: u0(p, z, a) - p["epsilon"])
+    params = {"wm": wm.params, "u": u_params, "q": value.params,
+              "delta": jnp.float32(delta), "epsilon": jnp.float32(eps)}
+    return fns, FilterConfig(delta=0.0, epsilon=0.0), params
+
+
+def method_delta(part: MethodParts, sizes: Sizes) -> float:
+    """The filter's value margin: CQL / COMBO's calibrated delta, else the paper's 0.1."""
+    return float(part.value.delta) if part.value is not None and part.value.delta else sizes.delta
+
+
+def group_key(part: MethodParts) -> str:
+    """Methods with equal keys share one compiled closed loop."""
+    if part.value is None:
+        return "no_filter"
+    return "none" if part.uncertainty is None else part.uncertainty.method
+
+
+def closed_loop_all(parts: dict[str, MethodParts], env, policy, sizes: Sizes, key, policy_args=None,
+                    keys=None, record_actions: bool = False) -> dict[str, dict]:
+    """Every method's closed loop from the same initial conditions (common random numbers) -> per
+    method the host-numpy result of :func:`unisafe_jax.evaluation.blocks.make_closed_loop` (batches
+    concatenated, ``trace`` from the first batch) plus ``seconds`` / ``env_steps_per_second``."""
+    from unisafe_jax.evaluation.blocks import make_closed_loop
+    from unisafe_jax.world_model import initial_state
+
+    if keys is None:
+        keys = jax.random.split(key, sizes.eval_envs)
+    n = int(keys.shape[0])
+    runners, results = {}, {}
+    for name, part in parts.items():
+        g = group_key(part)
+        if part.value is None:
+            fns, cfg, params = None, None, {}
+        else:
+            fns, cfg, params = filter_fns(part, method_delta(part, sizes))
+        if g not in runners:
+            latent0 = None if fns is None else initial_state(part.world_model.config, (1,))
+            runners[g] = make_closed_loop(env, policy, fns, cfg, sizes.max_steps, trace=sizes.trace, latent0=latent0,
+                                          record_actions=record_actions)
+        run = runners[g]
+        outs, t0, t_first = [], time.perf_counter(), None
+        for i in range(0, n, sizes.eval_batch):
+            sl = slice(i, min(i + sizes.eval_batch, n))
+            pa = None if policy_args is None else jax.tree_util.tree_map(lambda x, sl=sl: x[sl], policy_args)
+            o = jax.device_get(run(params, keys[sl], pa))
+            if t_first is None:
+                t_first = time.perf_counter() - t0
+            if i and "trace" in o:
+                o.pop("trace")
+            outs.append(o)
+        seconds = time.perf_counter() - t0
+        res = {k: np.concatenate([np.asarray(o[k]) for o in outs]) for k in outs[0] if k != "trace"}
+        if "trace" in outs[0]:
+            res["trace"] = outs[0]["trace"]
+        if "trace" in res and part.value is not None:   # undo the threshold shift of filter_fns
+            tr = dict(res["trace"])
+            d, e = float(params["delta"]), float(params["epsilon"])
+            tr["q_task"], tr["value"] = tr["q_task"] + d, tr["value"] + d
+            tr["u_task"] = tr["u_task"] + e if part.uncertainty is not None else np.full_like(tr["u_task"], np.nan)
+            res["trace"] = tr
+        res["seconds"] = seconds
+        res["first_batch_seconds"] = t_first
+        res["thresholds"] = None if part.value is None else (
+            float(params["delta"]), None if part.uncertainty is None else float(params["epsilon"]))
+        results[name] = res
+        log(f"[closed loop] {name}: {n} episodes in {seconds:.1f} s (first batch {t_first:.1f} s, incl. compilation)")
+    return results
+
+
+def model_error(part: MethodParts, trace: dict, key) -> dict:
+    """The paper's "model error": the method's world-model training loss (reconstruction of both
+    cameras and the pose, KL, failure head; equal class weights) on each executed (traced)
+    trajectory -> mean and std over those trajectories."""
+    from unisafe_jax.evaluation.blocks import trace_trajectories
+    from unisafe_jax.world_model.model import world_model_loss
+
+    traj = trace_trajectories(trace)
+    wm = part.world_model
+    keys = [k for k, _, _ in wm.config.obs_spec]
+    loss = jax.jit(lambda p, b, k: world_model_loss(p, wm.config, b, k, jnp.ones((2,)))[0])
+    mask = traj.valid_mask()
+    vals = []
+    for i in range(traj.num):
+        batch = {"obs": {k: jnp.asarray(np.asarray(traj.obs[k])[i:i + 1]) for k in keys},
+                 "action": jnp.asarray(traj.action[i:i + 1]), "is_first": jnp.asarray(traj.is_first[i:i + 1]),
+                 "label": jnp.asarray(traj.label[i:i + 1].astype(np.int32)),
+                 "mask": jnp.asarray(mask[i:i + 1].astype(np.float32))}
+        vals.append(float(loss(wm.params, batch, jax.random.fold_in(key, i))))
+    v = np.asarray(vals)
+    return {"mean": float(v.mean()) if v.size else None, "std": float(v.std()) if v.size else None,
+            "trajectories": int(v.size)}
+
+
+def calibration_check(part: MethodParts, calibration, delta: float) -> dict | None:
+    """How the method's filter reads held-out ID trajectories (the calibration split, with the
+    dataset's own actions): the share of steps it would allow (Q(z, a) > delta and u <= epsilon)
+    among future-safe steps and among doomed ones (a failure follows in the trajectory), the
+    balanced accuracy of that rule, and the share of steps whose uncertainty is above epsilon for
+    the data action and for the fallback action. None for No filter."""
+    from unisafe_jax.metrics import binary_classification
+    from unisafe_jax.reachability.api import future_safe_labels
+
+    if part.value is None:
+        return None
+    m = calibration.valid_mask()
+    enc = part.world_model.encode(calibration)
+    feat = jnp.asarray(enc["feat"][m])
+    act = jnp.asarray(np.asarray(calibration.action)[m])
+    safe = future_safe_labels(calibration)[m]
+    q = np.asarray(jax.jit(part.value.q)(feat, act))
+    ok = q > delta
+    out = {"steps": int(m.sum()), "doomed_steps": int((~safe).sum())}
+    if part.uncertainty is not None:
+        eps = float(part.uncertainty.epsilon_hat)
+        u = np.asarray(part.uncertainty.score(feat, act))
+        u_safe = np.asarray(part.uncertainty.score(feat, jax.jit(part.value.safe_action)(feat)))
+        ok = ok & (u <= eps)
+        out.update(u_above_eps_data=float(np.mean(u > eps)), u_above_eps_fallback=float(np.mean(u_safe > eps)))
+    out.update(allow_future_safe=float(ok[safe].mean()) if safe.any() else None,
+               allow_doomed=float(ok[~safe].mean()) if (~safe).any() else None,
+               q_median=float(np.median(q)))
+    if safe.any() and (~safe).any():
+        out["balanced_accuracy"] = binary_classification(ok, safe)["balanced_accuracy"]
+    return out
+
+
+def write_outputs(out: Path, results: dict, md: str) -> None:
+    write_json(Path(out) / "results.json", results)
+    (Path(out) / "results.md").write_text(md)
+
+
+def check_rates(rates: dict) -> list[str]:
+    """Names of rate entries outside [0, 1] (a sanity check the smoke test runs)."""
+    bad = []
+    for method, r in rates.items():
+        for k in ("success", "failure", "incompletion", "filtered_mean", "halt_rate", "intervened_rate"):
+            v = r.get(k)
+            if v is not None and not (0.0 <= v <= 1.0):
+                bad.append(f"{method}.{k}={v}")
+    return bad

@@ -1,0 +1,178 @@
+"""Block plucking with the safety filter in the loop, MJX-batched (paper Table 2; Table 4 with --setting hard).
+
+    python -m experiments.blocks_plucking --preset quick --out runs/blocks_plucking
+    python -m experiments.blocks_plucking --setting hard --policy bc --policy-checkpoint CKPT --preset paper --out DIR
+
+The task policy's trajectories (safe and unsafe) train a world model on both cameras and the 7-D
+pose; an ensemble on ``deter_{t+1}`` gives the uncertainty, calibrated by trajectory-level
+conformal prediction on ID trajectories; SAC solves the safety value in imagination for every
+method; then the task policy runs from ``eval_envs`` random initial conditions with each filter in
+the loop (cameras rendered inside the jitted step; same initial conditions for every method).
+Writes results.json / results.md (ours beside the paper's table), rates.png and filter.png (frames
+at the moments the filter intervened or halted, with its u and Q traces), the stages under
+``stages/``.
+
+Task policies: ``scripted`` (the noisy scripted controller: ~47 % success / ~44 % failure, the
+default: PPO trained at the CPU budget plucks nothing, RESULTS.md), ``ppo`` or ``bc`` from
+``experiments.blocks_train_policy`` checkpoints. The paper's are DreamerV3 and a diffusion policy.
+On a CPU, ``PJRT_NPROC=1`` and the XLA fusion flag are set at start (``envs.blocks.cpu``).
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from experiments import _blocks_pipeline as P
+from unisafe_jax.cli import base_parser, ensure_out_dir
+from unisafe_jax.io import device_info
+
+# Paper: Table "Rollout Results on Block Plucking" (Normal, DreamerV3 task policy) and the
+# additional Normal / Hard table (Dreamer, Diffusion Policy rows). Figures carried over as facts.
+PAPER_NORMAL = {
+    "no_filter": (0.58, 0.41, 0.01, "0.0 ± 0.0", "59.3 ± 3.3"), "cql": (0.63, 0.33, 0.04, "2.3 ± 0.9", "50.9 ± 11.5"),
+    "combo": (0.47, 0.41, 0.12, "54.8 ± 6.8", "51.6 ± 12.8"), "safeonly": (0.71, 0.28, 0.01, "13.5 ± 3.5", "46.9 ± 2.6"),
+    "latentsafe": (0.68, 0.30, 0.01, "7.2 ± 2.6", "60.2 ± 4.7"),
+    "unisafe_total_var": (0.54, 0.18, 0.28, "50.9 ± 7.1", "39.1 ± 4.1"),
+    "unisafe_max_aleatoric": (0.64, 0.25, 0.11, "38.7 ± 7.0", "41.4 ± 9.1"),
+    "unisafe_density_za": (0.66, 0.24, 0.10, "27.9 ± 5.1", "41.4 ± 5.2"),
+    "unisafe_jrd_abs": (0.72, 0.20, 0.08, "37.7 ± 6.7", "43.1 ± 1.2"),
+}
+PAPER_HARD_DREAMER = {
+    "no_filter": (0.48, 0.52, 0.00, "0.0 ± 0.0", "44.5 ± 4.8"), "safeonly": (0.47, 0.46, 0.07, "50.7 ± 8.5", "45.5 ± 9.2"),
+    "latentsafe": (0.51, 0.49, 0.00, "15.9 ± 3.9", "44.9 ± 10.9"), "unisafe_jrd_abs": (0.64, 0.22, 0.14, "40.0 ± 6.1", "37.3 ± 2.5"),
+}
+
+
+def experiment(preset: str = "quick", out="runs/blocks_plucking", *, setting: str = "normal",
+               policy: str = "scripted", policy_checkpoint: Path | None = None, seed: int = 0,
+               sizes: P.Sizes | None = None, progress: bool = False) -> dict:
+    """The whole experiment as a function (what ``main`` runs) -> the results dict."""
+    from unisafe_jax.cli import select_preset
+    from unisafe_jax.envs.blocks.cpu import configure_mjx_cpu
+    from unisafe_jax.evaluation.blocks import outcome_rates
+
+    configure_mjx_cpu(log=P.log)
+    sizes = sizes or select_preset(P.SIZES, preset)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    pipe = P.Pipeline(out, sizes, setting=setting, policy=policy, policy_checkpoint=policy_checkpoint,
+                      progress=progress)
+    data = pipe.dataset(seed)
+    parts = P.build_methods(pipe, data, seed, sizes.methods)
+    t_train = time.perf_counter() - t0
+    key = jax.random.fold_in(jax.random.PRNGKey(seed), 1000)
+    loops = P.closed_loop_all(parts, pipe.env, pipe.policy(), sizes, key)
+    from unisafe_jax.data.trajectories import load_trajectories
+    cal = load_trajectories(Path(data["dir"]) / "calibration")
+    rows = {}
+    for m, res in loops.items():
+        r = outcome_rates(res)
+        r["seq_length_mean"] = float(np.mean(res["length"]))
+        r["seq_length_std"] = float(np.std(res["length"]))
+        r["model_error"] = P.model_error(parts[m], res["trace"], jax.random.PRNGKey(seed)) if "trace" in res else None
+        r["calibration_check"] = P.calibration_check(parts[m], cal, P.method_delta(parts[m], sizes))
+        steps = sizes.eval_envs * sizes.max_steps
+        r["env_steps_per_second_incl_compile"] = steps / max(res["seconds"], 1e-9)
+        rows[m] = r
+    bad = P.check_rates(rows)
+    if bad:
+        raise AssertionError(f"rates outside [0, 1]: {bad}")
+    from experiments._plots_blocks import filter_figure, rates_figure
+    title = f"block plucking ({setting}, {policy} task policy, {sizes.eval_envs} initial conditions, {preset})"
+    rates_figure(out / "rates.png", rows, P.LABELS, title)
+    traces = {m: res.get("trace") for m, res in loops.items()}
+    show = _interesting_env(loops)
+    filter_figure(out / "filter.png", traces, P.LABELS, env_index=show,
+                  thresholds={m: r["thresholds"] for m, r in loops.items() if r["thresholds"]},
+                  title=f"traced episode {show}: the same initial condition under every method")
+    results = {"experiment": "blocks_plucking", "preset": preset, "setting": setting, "policy": policy,
+               "seed": seed, "sizes": sizes, "methods": rows, "device": device_info(),
+               "seconds": {"total": time.perf_counter() - t0, "training": t_train,
+                           "stages": pipe.stage_seconds(),
+                           "closed_loop": {m: res["seconds"] for m, res in loops.items()}},
+               "stages": {k: {"hash": v["hash"], "summary": v["summary"], "cached": v.get("cached", False)}
+                          for k, v in pipe.records.items()},
+               "figures": ["rates.png", "filter.png"], "traced_env_shown": show,
+               "paper": PAPER_NORMAL if setting == "normal" else PAPER_HARD_DREAMER}
+    P.write_outputs(out, results, markdown(results))
+    P.log(markdown(results))
+    return results
+
+
+def _interesting_env(loops: dict) -> int:
+    """A traced environment where the unfiltered policy failed and some filter acted (else 0)."""
+    ref = loops.get("no_filter")
+    n = min(int(np.asarray(r["trace"]["live"]).shape[0]) for r in loops.values() if "trace" in r) if loops else 0
+    for i in range(n):
+        failed = ref is None or ref["outcome"][i] < 0
+        acted = any(r["first_filter"][i] >= 0 for m, r in loops.items() if m != "no_filter")
+        if failed and acted:
+            return i
+    return 0
+
+
+def _pm(mean, std, scale=1.0, digits=1) -> str:
+    if mean is None:
+        return "–"
+    return f"{scale * mean:.{digits}f} ± {scale * (std or 0.0):.{digits}f}"
+
+
+def markdown(results: dict) -> str:
+    rows, paper = results["methods"], results["paper"]
+    s = results["sizes"]
+    lines = [f"# Block plucking ({results['setting']}, task policy: {results['policy']})", "",
+             f"preset `{results['preset']}`, seed {results['seed']}, {s.eval_envs} initial conditions, "
+             f"{s.max_steps}-step episodes, {s.image_size}² cameras, filter δ = {s.delta}; "
+             f"device {results['device'].get('device', results['device'])}; "
+             f"{results['seconds']['total']:.0f} s in all.", "",
+             "| method | safe success | failure | incompletion | filtered (%) | HALT rate | seq. length | "
+             "model error | paper: success / failure / incompl. / filtered / model error |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for m, r in rows.items():
+        me = r.get("model_error") or {}
+        p = paper.get(m)
+        ptxt = " / ".join(str(x) for x in p) if p else "–"
+        lines.append(f"| {P.LABELS.get(m, m)} | {r['success']:.2f} | {r['failure']:.2f} | {r['incompletion']:.2f} | "
+                     f"{_pm(r['filtered_mean'], r['filtered_std'], 100)} | {r['halt_rate']:.2f} | "
+                     f"{_pm(r['seq_length_mean'], r['seq_length_std'])} | {_pm(me.get('mean'), me.get('std'))} | {ptxt} |")
+    lines += ["", "How each filter reads held-out ID trajectories (calibration split, dataset actions): share of "
+              "steps allowed among future-safe / doomed steps, B.Acc of that rule, share with u > ε̂ for the data "
+              "action and for the fallback:", "",
+              "| method | allowed (future-safe) | allowed (doomed) | B.Acc | u > ε̂ (data) | u > ε̂ (fallback) | median Q |",
+              "|---|---|---|---|---|---|---|"]
+    f = lambda v: "–" if v is None else f"{v:.2f}"
+    for m, r in rows.items():
+        c = r.get("calibration_check")
+        if c:
+            lines.append(f"| {P.LABELS.get(m, m)} | {f(c.get('allow_future_safe'))} | {f(c.get('allow_doomed'))} | "
+                         f"{f(c.get('balanced_accuracy'))} | {f(c.get('u_above_eps_data'))} | "
+                         f"{f(c.get('u_above_eps_fallback'))} | {f(c.get('q_median'))} |")
+    lines += ["", "Model error: the method's world-model training loss on each traced executed trajectory "
+              f"(first {s.trace} episodes; the paper's proxy, its absolute scale depends on image size and "
+              "architecture). The paper's task policy is DreamerV3 (Hard table: also a diffusion policy); ours "
+              f"is `{results['policy']}`.", ""]
+    return "\n".join(lines)
+
+
+def main(argv=None):
+    p = base_parser(__doc__.splitlines()[0])
+    p.add_argument("--setting", choices=("normal", "hard"), default="normal")
+    p.add_argument("--policy", choices=("scripted", "ppo", "bc"), default="scripted")
+    p.add_argument("--policy-checkpoint", type=Path, default=None)
+    p.add_argument("--progress", action="store_true", help="progress bars inside every stage")
+    P.add_args(p)
+    args = p.parse_args(argv)
+    sizes = P.sizes_from_args(args)
+    out = ensure_out_dir(args.out)
+    return experiment(args.preset, out, setting=args.setting, policy=args.policy,
+                      policy_checkpoint=args.policy_checkpoint, seed=args.seed, sizes=sizes,
+                      progress=args.progress)
+
+
+if __name__ == "__main__":
+    main()

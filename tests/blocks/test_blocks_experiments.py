@@ -1,0 +1,50 @@
+"""The block-plucking experiment end to end at the ``smoke`` preset (MJX on the CPU, a few minutes).
+
+Numbers are not asserted at smoke scale (eight 80-step trajectories, 20 world-model steps); what
+is checked: the stages run as library calls, the files and keys exist, every rate is in [0, 1],
+the calibration check of each filter is present. (Stage caching is tested by the Dubins
+experiments, the closed loop's bookkeeping on a toy env in tests/evaluation.)
+"""
+
+import json
+
+import numpy as np
+import pytest
+
+from experiments import _blocks_pipeline as P
+
+
+@pytest.fixture(scope="module")
+def plucking_run(tmp_path_factory):
+    from experiments import blocks_plucking
+
+    out = tmp_path_factory.mktemp("blocks")
+    return out, blocks_plucking.experiment("smoke", out)
+
+
+def test_plucking_smoke_files_keys_rates(plucking_run):
+    out, _ = plucking_run
+    for f in ("results.json", "results.md", "rates.png", "filter.png"):
+        assert (out / f).exists() and (out / f).stat().st_size > 100, f
+    on_disk = json.loads((out / "results.json").read_text())
+    assert set(on_disk["methods"]) == set(P.SIZES["smoke"].methods)
+    for m, r in on_disk["methods"].items():
+        for k in ("success", "failure", "incompletion", "filtered_mean", "filtered_std", "halt_rate",
+                  "seq_length_mean", "model_error"):
+            assert k in r, (m, k)
+        assert r["success"] + r["failure"] + r["incompletion"] == pytest.approx(1.0)
+        assert r["episodes"] == P.SIZES["smoke"].eval_envs
+        assert np.isfinite(r["model_error"]["mean"])
+        if m != "no_filter":
+            c = r["calibration_check"]
+            assert c["steps"] > 0 and 0.0 <= c["u_above_eps_data"] <= 1.0
+    assert P.check_rates(on_disk["methods"]) == []
+    assert on_disk["methods"]["no_filter"]["filtered_mean"] == 0.0
+    md = (out / "results.md").read_text()
+    assert "No filter" in md and "UNISafe" in md and "paper" in md
+
+
+def test_methods_argument_is_checked():
+    with pytest.raises(ValueError, match="unknown method"):
+        P.parse_methods("unisafe,nonsense")
+    assert P.parse_methods("all") == P.METHODS

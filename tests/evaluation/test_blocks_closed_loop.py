@@ -1,0 +1,162 @@
+"""The block task's batched closed loop on a toy environment with the block env's interface.
+
+The toy: a scalar ``x`` that the first action dimension moves; failure (absorbing, episode ends) at
+``x >= 1``, success at step 8 below it. The filter's parts are hand-written (Q = 1 - (x + a0): the
+next state's margin; u = |a1|), so every expected number below is worked out by hand, not by
+the code under test.
+"""
+
+from types import SimpleNamespace
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from brax.envs.base import State
+
+from unisafe_jax.evaluation.blocks import (
+    ReplayPolicy,
+    lead_times,
+    make_closed_loop,
+    outcome_rates,
+    trace_trajectories,
+)
+from unisafe_jax.filter import FilterConfig, FilterFns, hold_dims_halt
+
+T = 12
+
+
+class ToyEnv:
+    cfg = SimpleNamespace(obs_mode="dict", image_size=4, max_steps=T)
+
+    def _obs(self, x):
+        img = jnp.full((4, 4, 3), jnp.clip(x * 100, 0, 255)).astype(jnp.uint8)
+        return {"front": img, "wrist": img, "ee_pose": jnp.zeros(7).at[0].set(x), "x": x}
+
+    def reset(self, key):
+        x = jax.random.uniform(key, (), minval=0.0, maxval=0.3)
+        info = {"t": jnp.zeros((), jnp.int32), "label": jnp.ones((), jnp.int32), "outcome": jnp.zeros((), jnp.int32)}
+        return State(pipeline_state=None, obs=self._obs(x), reward=jnp.zeros(()), done=jnp.zeros(()), metrics={},
+                     info=info)
+
+    def step(self, state, action):
+        x = state.obs["x"] + action[0]
+        t = state.info["t"] + 1
+        failed = (state.info["label"] < 0) | (x >= 1.0)
+        success = (t >= 8) & ~failed
+        outcome = jnp.where(failed, -1, jnp.where(success, 1, 0)).astype(jnp.int32)
+        done = failed | success | (t >= T)
+        info = {"t": t, "label": jnp.where(failed, -1, 1).astype(jnp.int32), "outcome": outcome}
+        return state.replace(obs=self._obs(x), done=done.astype(jnp.float32), info=info)
+
+
+class PushPolicy:
+    """Pushes x by ``speed`` per step; the second dimension (what u reads) is ``wobble``."""
+
+    def __init__(self, speed, wobble=0.0):
+        self.speed, self.wobble = speed, wobble
+
+    def init(self, key, state):
+        return {}
+
+    def act(self, carry, state):
+        return carry, jnp.zeros(7).at[0].set(self.speed).at[1].set(self.wobble).at[6].set(-1.0)
+
+
+def toy_fns(safe_wobble=0.0):
+    def observe(params, latent, prev_a, obs, is_first):
+        return obs["ee_pose"][:, 0]
+    q = lambda p, z, a: 1.0 - (z[:, 0] + a[:, 0])
+    safe = lambda p, z: jnp.zeros((z.shape[0], 7)).at[:, 1].set(safe_wobble).at[:, 6].set(-1.0)
+    u = lambda p, z, a: jnp.abs(a[:, 1])
+    return FilterFns(observe, lambda lat: lat[:, None], q, safe, u, lambda a: a.astype(jnp.float32), False,
+                     halt_action=hold_dims_halt((6,)))
+
+
+def _run(policy, fns=None, config=None, b=4, trace=0, **kw):
+    run = make_closed_loop(ToyEnv(), policy, fns, config, T, trace=trace,
+                           latent0=None if fns is None else jnp.zeros((1,)), **kw)
+    keys = jax.random.split(jax.random.PRNGKey(0), b)
+    x0 = np.asarray(jax.vmap(lambda k: ToyEnv().reset(jax.random.split(k)[0]).obs["x"])(keys))
+    return jax.device_get(run({}, keys)), x0
+
+
+def test_unfiltered_fast_push_fails_at_the_expected_step():
+    out, x0 = _run(PushPolicy(0.3))
+    # x_t = x0 + 0.3 t crosses 1 at the first t with x0 + 0.3 t >= 1; the env labels it then and ends
+    t_fail = np.ceil((1.0 - x0) / 0.3 - 1e-6).astype(int)
+    assert (out["outcome"] == -1).all()
+    np.testing.assert_array_equal(out["length"], t_fail)           # steps 0 .. t_fail - 1 recorded
+    np.testing.assert_array_equal(out["first_failure"], t_fail - 1)  # labelled in the state after the last step
+    assert (out["filtered"] == 0).all() and not out["halted_any"].any()
+
+
+def test_unfiltered_slow_push_succeeds():
+    out, _ = _run(PushPolicy(0.05))
+    assert (out["outcome"] == 1).all() and (out["length"] == 8).all()
+    r = outcome_rates(out)
+    assert r["success"] == 1.0 and r["failure"] == 0.0 and r["episodes"] == 4
+
+
+def test_filter_stops_the_push_before_the_boundary():
+    # Q(task) = 1 - (x + 0.3) > delta = 0.1 allows while x < 0.6; then the safe action (a0 = 0) holds x
+    out, x0 = _run(PushPolicy(0.3), toy_fns(), FilterConfig(delta=0.1, epsilon=0.5), trace=2)
+    assert (out["outcome"] == 1).all(), "the filter should keep every episode below x = 1"
+    allowed_steps = np.ceil((0.6 - x0) / 0.3 - 1e-6).astype(int)    # steps with x_t < 0.6
+    np.testing.assert_array_equal(out["first_filter"], allowed_steps)
+    np.testing.assert_allclose(out["filtered"], (8 - allowed_steps) / 8)
+    assert out["intervened_any"].all() and not out["halted_any"].any()
+    tr = out["trace"]
+    assert tr["front"].shape == (2, T, 4, 4, 3) and tr["u_task"].shape == (2, T)
+    i = 0
+    k = allowed_steps[i]
+    np.testing.assert_allclose(tr["action"][i, :k, 0], 0.3)
+    np.testing.assert_allclose(tr["action"][i, k:8, 0], 0.0)
+
+
+def test_halt_holds_the_gripper_and_latches():
+    # the fallback itself is OOD (u = 5 > eps): HALT, which zeroes motion and keeps the gripper command
+    out, _ = _run(PushPolicy(0.3), toy_fns(safe_wobble=5.0), FilterConfig(delta=0.1, epsilon=0.5), trace=1)
+    assert out["halted_any"].all()
+    tr = out["trace"]
+    k = int(out["first_filter"][0])
+    assert tr["halted"][0, k:8].all(), "HALT latches until the episode ends"
+    np.testing.assert_allclose(tr["action"][0, k:8, :6], 0.0)
+    np.testing.assert_allclose(tr["action"][0, k:8, 6], -1.0)   # the previous (closing) gripper command held
+
+
+def test_replay_reproduces_recorded_actions():
+    out, _ = _run(PushPolicy(0.3), record_actions=True)
+    acts = out["actions"]
+    assert acts.shape == (4, T, 7)
+    run = make_closed_loop(ToyEnv(), ReplayPolicy(), None, None, T, record_actions=True)
+    keys = jax.random.split(jax.random.PRNGKey(0), 4)
+    rep = jax.device_get(run({}, keys, jnp.asarray(acts)))
+    np.testing.assert_array_equal(rep["outcome"], out["outcome"])
+    np.testing.assert_array_equal(rep["first_failure"], out["first_failure"])
+    np.testing.assert_allclose(rep["actions"], acts)
+
+
+def test_lead_times_by_hand():
+    out = {"first_filter": np.array([2, -1, 7, 5]), "reference_failure": np.array([6, 4, 7, 3])}
+    r = lead_times(out)
+    assert r["acted_rate"] == 0.75
+    assert r["acted_before_failure_rate"] == 0.25        # only the first acted strictly before
+    assert r["lead_steps_median"] == 0.0                   # leads 4, 0, -2
+    assert r["lead_steps_mean"] == pytest.approx(2 / 3)
+
+
+def test_trace_trajectories_lengths():
+    out, _ = _run(PushPolicy(0.05), trace=2)
+    traj = trace_trajectories(out["trace"])
+    np.testing.assert_array_equal(traj.length, [8, 8])
+    assert traj.obs["front"].dtype == np.uint8 and traj.action.shape == (2, T, 7)
+
+
+def test_bad_configurations_are_refused():
+    with pytest.raises(ValueError, match="config= and latent0="):
+        make_closed_loop(ToyEnv(), PushPolicy(0.1), toy_fns(), None, T)
+    env = ToyEnv()
+    env.cfg = SimpleNamespace(obs_mode="vector", image_size=None, max_steps=T)
+    with pytest.raises(ValueError, match="obs_mode='dict'"):
+        make_closed_loop(env, PushPolicy(0.1), None, None, T)
