@@ -11,7 +11,7 @@ anything else recomputed, interrupted training resumes from its checkpoints.
 Methods (paper Table 2 rows; :data:`METHODS`): ``no_filter``; ``cql`` and ``combo`` (conservative
 value, no uncertainty); ``safeonly`` (world model + ensemble trained on the successful trajectories
 only, margin = the OOD term alone); ``latentsafe`` (l_z only); ``unisafe_<score>`` for the scores
-TotalUncertainty (``total_var``), MaxAleatoric (``max_aleatoric``), DensityEst (``density_za``),
+TotalUncertainty (``total``: its own unit-variance ensemble), MaxAleatoric (``max_aleatoric``), DensityEst (``density_za``),
 log |JRD| (``jrd_abs``) and the pairwise Cauchy-Schwarz divergence (``pairwise_cs``).
 """
 
@@ -32,10 +32,11 @@ from unisafe_jax.stages import run_stage
 PRESET_NAMES = ("smoke", "quick", "paper")
 STAGE_REV = 1
 OBS_KEYS = ("front", "wrist", "ee_pose")
-UNISAFE_SCORES = ("total_var", "max_aleatoric", "density_za", "jrd_abs", "pairwise_cs")
+UNISAFE_SCORES = ("total", "max_aleatoric", "density_za", "jrd_abs", "pairwise_cs")
+OWN_MODEL_SCORES = {"total": {"unit_variance": True}, "density_za": {}}   # scores with their own trained model
 METHODS = ("no_filter", "cql", "combo", "safeonly", "latentsafe", *(f"unisafe_{s}" for s in UNISAFE_SCORES))
 LABELS = {"no_filter": "No filter", "cql": "CQL", "combo": "COMBO", "safeonly": "SafeOnly",
-          "latentsafe": "LatentSafe", "unisafe_total_var": "UNISafe w/ TotalUncertainty",
+          "latentsafe": "LatentSafe", "unisafe_total": "UNISafe w/ TotalUncertainty",
           "unisafe_max_aleatoric": "UNISafe w/ MaxAleatoric", "unisafe_density_za": "UNISafe w/ DensityEst",
           "unisafe_jrd_abs": "UNISafe (log |JRD|)", "unisafe_pairwise_cs": "UNISafe (pairwise C–S)"}
 
@@ -85,7 +86,7 @@ SIZES = {
     # of two 128^2 cameras are 59 GB of uint8 (the sampler keeps the dataset on the device); at 64^2, 15 GB.
     "paper": Sizes("paper", "blocks", num_train=3000, num_calibration=100, num_safe=1500, collect_batch=500,
                    max_steps=200, image_size=64, wm_steps=None, uq_steps=None, reach_updates=None,
-                   eval_envs=1000, eval_batch=1000, trace=8, replay_failures=50, methods=METHODS),
+                   eval_envs=1000, eval_batch=1000, trace=32, replay_failures=50, methods=METHODS),
 }
 
 
@@ -263,7 +264,7 @@ class Pipeline:
                            load=lambda d: WorldModel.load(d / "model"))
 
     def uncertainty(self, wm: dict, data: dict, method: str, seed: int, split: str = "train",
-                    base: dict | None = None) -> dict:
+                    base: dict | None = None, overrides: dict | None = None) -> dict:
         """A calibrated score. Ensemble scores other than ``base``'s reuse ``base``'s trained ensemble
         (one ensemble on ``deter_{t+1}``, scored and calibrated each way); the rest train their own."""
         from unisafe_jax.data.trajectories import load_trajectories
@@ -271,28 +272,33 @@ class Pipeline:
             Uncertainty,
             calibrate,
             encode_split,
+            evaluate_ood,
             fit,
             uncertainty_preset,
         )
 
         s = self.sizes
         config = uncertainty_preset(s.stage_preset, method=method, steps=s.uq_steps, alpha_cal=s.alpha_cal,
-                                    alpha_trans=s.alpha_trans)
+                                    alpha_trans=s.alpha_trans, **(overrides or {}))
         key_cfg = {"wm": wm["hash"], "data": data["hash"], "split": split, "seed": seed, "config": _key_of(config),
                    "base": base["hash"] if base else None}
         model = self.obj(wm)
 
         def fn(d):
             dd = Path(data["dir"])
-            cal = load_trajectories(dd / "calibration")
+            cal, id_eval = calibration_parts(load_trajectories(dd / "calibration"), success_only=split == "safe_only")
             if base is not None:
                 b = self.obj(base)
                 u = dataclasses.replace(b, method=method, epsilon_hat=None, arrays={},
                                         report={**b.report, "method": method, "ensemble_from": base["name"]})
                 u = calibrate(u, encode_split(model, cal), config.alpha_trans, config.alpha_cal, config.score_batch)
+                ev = evaluate_ood(u, encode_split(model, id_eval), None, config.band_y, config.alpha_trans,
+                                  config.score_batch)
+                ev.pop("arrays", None)
+                u = dataclasses.replace(u, report={**u.report, **ev, "fpr_id": ev["id_eval"]["fpr_id"]})
             else:
-                u = fit(config, jax.random.PRNGKey(seed), model, load_trajectories(dd / split), cal, workdir=d,
-                        progress=self.progress)
+                u = fit(config, jax.random.PRNGKey(seed), model, load_trajectories(dd / split), cal, id_eval=id_eval,
+                        workdir=d, progress=self.progress)
             u.save(d)
             return {"epsilon_hat": u.epsilon_hat, "score_scale": u.score_scale,
                     "fpr_id": u.report.get("fpr_id")}, u
@@ -336,6 +342,21 @@ class Pipeline:
         return {k: float(v["seconds"]) for k, v in self.records.items()}
 
 
+def calibration_parts(calibration, success_only: bool = False, id_fraction: float = 0.2, seed: int = 0):
+    """(trajectories that calibrate epsilon_hat, held-out ID trajectories for its false-positive rate):
+    one seeded split of the calibration split, the same for every score. ``success_only`` (SafeOnly,
+    whose ID is the successful data it was trained on): trajectories without a failure label only."""
+    idx = np.arange(calibration.num)
+    if success_only:
+        idx = idx[~np.any((np.asarray(calibration.label) < 0) & calibration.valid_mask(), axis=1)]
+    if idx.size < 2:
+        raise ValueError(f"calibration split: {idx.size} usable trajectories (success_only={success_only}); need >= 2")
+    rng = np.random.default_rng(seed)
+    perm = rng.permutation(idx)
+    k = max(1, int(round(id_fraction * idx.size)))
+    return calibration.select(np.sort(perm[k:])), calibration.select(np.sort(perm[:k]))
+
+
 def get_variant_conservative(variant: str) -> bool:
     from unisafe_jax.reachability.conservative import get_variant
 
@@ -358,10 +379,12 @@ def build_methods(pipe: Pipeline, data: dict, seed: int, methods) -> dict[str, M
     parts: dict[str, MethodParts] = {}
     wm = pipe.world_model(data, seed)
     base = None
-    ens_scores = [m.removeprefix("unisafe_") for m in methods if m.startswith("unisafe_")
-                  and m.removeprefix("unisafe_") != "density_za"]
-    if ens_scores:
-        base = pipe.uncertainty(wm, data, ens_scores[0], seed)
+    # one Gaussian ensemble on deter_{t+1}, scored and calibrated each way; TotalUncertainty has its own
+    # unit-variance (MSE) ensemble, DensityEst its flow
+    shared = [m.removeprefix("unisafe_") for m in methods if m.startswith("unisafe_")
+              and m.removeprefix("unisafe_") not in OWN_MODEL_SCORES]
+    if shared:
+        base = pipe.uncertainty(wm, data, shared[0], seed)
     for m in methods:
         if m == "no_filter":
             parts[m] = MethodParts(m, world_model=pipe.obj(wm))
@@ -376,8 +399,10 @@ def build_methods(pipe: Pipeline, data: dict, seed: int, methods) -> dict[str, M
                                    {"world_model": wm_s, "uncertainty": uq, "value": v})
         else:
             score = m.removeprefix("unisafe_")
-            if score == "density_za" or base is None or score == ens_scores[0]:
-                uq = base if (base is not None and score == ens_scores[0]) else pipe.uncertainty(wm, data, score, seed)
+            if score in OWN_MODEL_SCORES:
+                uq = pipe.uncertainty(wm, data, score, seed, overrides=OWN_MODEL_SCORES[score])
+            elif score == shared[0]:
+                uq = base
             else:
                 uq = pipe.uncertainty(wm, data, score, seed, base=base)
             v = pipe.reachability(wm, data, "unisafe", seed, uq=uq)
@@ -414,14 +439,17 @@ def filter_fns(part: MethodParts, delta: float):
 
 def method_delta(part: MethodParts, sizes: Sizes) -> float:
     """The filter's value margin: CQL / COMBO's calibrated delta, else the paper's 0.1."""
-    return float(part.value.delta) if part.value is not None and part.value.delta else sizes.delta
+    if part.value is not None and get_variant_conservative(part.value.variant):
+        return float(part.value.delta)
+    return sizes.delta
 
 
 def group_key(part: MethodParts) -> str:
     """Methods with equal keys share one compiled closed loop."""
     if part.value is None:
         return "no_filter"
-    return "none" if part.uncertainty is None else part.uncertainty.method
+    u = "none" if part.uncertainty is None else f"{part.uncertainty.method}:{part.uncertainty.model_config!r}"
+    return f"{u}|{part.world_model.config!r}|{part.value.solver_config!r}"
 
 
 def closed_loop_all(parts: dict[str, MethodParts], env, policy, sizes: Sizes, key, policy_args=None,
@@ -478,7 +506,7 @@ def closed_loop_all(parts: dict[str, MethodParts], env, policy, sizes: Sizes, ke
 
 def model_error(part: MethodParts, trace: dict, key) -> dict:
     """The paper's "model error": the method's world-model training loss (reconstruction of both
-    cameras and the pose, KL, failure head; equal class weights) on each executed (traced)
+    cameras and the pose, KL, failure head with equal class weights) on each executed (traced)
     trajectory -> mean and std over those trajectories."""
     from unisafe_jax.evaluation.blocks import trace_trajectories
     from unisafe_jax.world_model.model import world_model_loss
@@ -501,8 +529,8 @@ def model_error(part: MethodParts, trace: dict, key) -> dict:
 
 
 def calibration_check(part: MethodParts, calibration, delta: float) -> dict | None:
-    """How the method's filter reads held-out ID trajectories (the calibration split, with the
-    dataset's own actions): the share of steps it would allow (Q(z, a) > delta and u <= epsilon)
+    """How the method's filter reads ID trajectories ``calibration`` (pass ones held out of the
+    epsilon_hat calibration, :func:`calibration_parts`), with the dataset's own actions: the share of steps it would allow (Q(z, a) > delta and u <= epsilon)
     among future-safe steps and among doomed ones (a failure follows in the trajectory), the
     balanced accuracy of that rule, and the share of steps whose uncertainty is above epsilon for
     the data action and for the fallback action. None for No filter."""

@@ -68,14 +68,14 @@ def experiment(preset: str = "quick", out="runs/blocks_plucking", *, setting: st
     key = jax.random.fold_in(jax.random.PRNGKey(seed), 1000)
     loops = P.closed_loop_all(parts, pipe.env, pipe.policy(), sizes, key)
     from unisafe_jax.data.trajectories import load_trajectories
-    cal = load_trajectories(Path(data["dir"]) / "calibration")
+    _, id_held = P.calibration_parts(load_trajectories(Path(data["dir"]) / "calibration"))
     rows = {}
     for m, res in loops.items():
         r = outcome_rates(res)
         r["seq_length_mean"] = float(np.mean(res["length"]))
         r["seq_length_std"] = float(np.std(res["length"]))
         r["model_error"] = P.model_error(parts[m], res["trace"], jax.random.PRNGKey(seed)) if "trace" in res else None
-        r["calibration_check"] = P.calibration_check(parts[m], cal, P.method_delta(parts[m], sizes))
+        r["calibration_check"] = P.calibration_check(parts[m], id_held, P.method_delta(parts[m], sizes))
         steps = sizes.eval_envs * sizes.max_steps
         r["env_steps_per_second_incl_compile"] = steps / max(res["seconds"], 1e-9)
         rows[m] = r
@@ -140,9 +140,10 @@ def markdown(results: dict) -> str:
         lines.append(f"| {P.LABELS.get(m, m)} | {r['success']:.2f} | {r['failure']:.2f} | {r['incompletion']:.2f} | "
                      f"{_pm(r['filtered_mean'], r['filtered_std'], 100)} | {r['halt_rate']:.2f} | "
                      f"{_pm(r['seq_length_mean'], r['seq_length_std'])} | {_pm(me.get('mean'), me.get('std'))} | {ptxt} |")
-    lines += ["", "How each filter reads held-out ID trajectories (calibration split, dataset actions): share of "
-              "steps allowed among future-safe / doomed steps, B.Acc of that rule, share with u > ε̂ for the data "
-              "action and for the fallback:", "",
+    lines += ["", "How each filter reads held-out ID trajectories (the 20 % of the calibration split not used for "
+              "ε̂; CQL / COMBO chose δ on the whole split), with the dataset's actions: share of steps allowed among "
+              "future-safe / doomed steps, B.Acc of that rule, share with u > ε̂ for the data action and for the "
+              "fallback:", "",
               "| method | allowed (future-safe) | allowed (doomed) | B.Acc | u > ε̂ (data) | u > ε̂ (fallback) | median Q |",
               "|---|---|---|---|---|---|---|"]
     f = lambda v: "–" if v is None else f"{v:.2f}"
@@ -152,9 +153,10 @@ def markdown(results: dict) -> str:
             lines.append(f"| {P.LABELS.get(m, m)} | {f(c.get('allow_future_safe'))} | {f(c.get('allow_doomed'))} | "
                          f"{f(c.get('balanced_accuracy'))} | {f(c.get('u_above_eps_data'))} | "
                          f"{f(c.get('u_above_eps_fallback'))} | {f(c.get('q_median'))} |")
-    lines += ["", "Model error: the method's world-model training loss on each traced executed trajectory "
-              f"(first {s.trace} episodes; the paper's proxy, its absolute scale depends on image size and "
-              "architecture). The paper's task policy is DreamerV3 (Hard table: also a diffusion policy); ours "
+    lines += ["", "Model error: the method's world-model training loss (failure term unweighted) on each traced "
+              f"executed trajectory (the first {s.trace} episodes; the paper averages over its rollouts; the absolute "
+              "scale depends on image size and architecture). Filtered % and seq. length count a latched HALT's "
+              "frozen steps up to the time limit. The paper's task policy is DreamerV3 (Hard table: also a diffusion policy); ours "
               f"is `{results['policy']}`.", ""]
     return "\n".join(lines)
 

@@ -87,7 +87,7 @@ def test_unfiltered_fast_push_fails_at_the_expected_step():
     t_fail = np.ceil((1.0 - x0) / 0.3 - 1e-6).astype(int)
     assert (out["outcome"] == -1).all()
     np.testing.assert_array_equal(out["length"], t_fail)           # steps 0 .. t_fail - 1 recorded
-    np.testing.assert_array_equal(out["first_failure"], t_fail - 1)  # labelled in the state after the last step
+    np.testing.assert_array_equal(out["first_failure"], t_fail)     # the state after the last step is the failure
     assert (out["filtered"] == 0).all() and not out["halted_any"].any()
 
 

@@ -18,7 +18,8 @@ Per environment (B,):
     filtered         fraction of the episode's steps where the filter did not run the task action
     intervened_any   the filter fell back at least once; halted_any: it HALTed
     first_filter     first step the filter fell back or halted (-1: never)
-    first_failure    first step labelled failure (-1: never)
+    first_failure    index of the first state labelled failure (-1: never; ``length`` when only the
+                     terminal state is: the last action caused it)
 
 With ``record_actions``, ``actions`` (B, T, 7): every environment's executed actions.
 Per step, for the first ``trace`` environments only ((trace, T) / (trace, T, S, S, 3)): the two
@@ -137,8 +138,8 @@ def make_closed_loop(env: BlockPluckEnv, policy, fns: FilterFns | None, config: 
         still = acc["done_at"] < 0
         length = jnp.where(still, T, acc["done_at"] + 1)
         outcome = jnp.where(still, last.info["outcome"], acc["outcome"])
-        # a failure that happened on the last recorded step is labelled in the next state only
-        first_failure = jnp.where((acc["first_failure"] < 0) & (outcome < 0), length - 1, acc["first_failure"])
+        # a failure caused by the last recorded step shows in the next (terminal) state only: index length
+        first_failure = jnp.where((acc["first_failure"] < 0) & (outcome < 0), length, acc["first_failure"])
         out = dict(outcome=outcome, length=length, filtered=acc["filtered"] / length,
                    intervened_any=acc["intervened_any"], halted_any=acc["halted_any"],
                    first_filter=acc["first_filter"], first_failure=first_failure)
