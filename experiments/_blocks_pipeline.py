@@ -561,9 +561,10 @@ def calibration_check(part: MethodParts, calibration, delta: float) -> dict | No
     return out
 
 
-def write_outputs(out: Path, results: dict, md: str) -> None:
-    write_json(Path(out) / "results.json", results)
-    (Path(out) / "results.md").write_text(md)
+def write_outputs(out: Path, results: dict, md: str, name: str = "results") -> None:
+    """``out/<name>.json`` and ``out/<name>.md`` (results.json is atomic; the markdown is derived)."""
+    write_json(Path(out) / f"{name}.json", results)
+    (Path(out) / f"{name}.md").write_text(md)
 
 
 def check_rates(rates: dict) -> list[str]:

@@ -10,8 +10,9 @@ filter in the loop. "No filter" replays them unchanged (MJX is deterministic: ev
 checked and reported as ``reproduced``). Per filter: failure rate, filtered %, HALT rate, and the
 lead time -- steps between the filter's first intervention or halt and the step the recorded
 episode failed (positive: before it). Stages (dataset, world model, uncertainty, values) are shared
-with ``experiments.blocks_plucking`` when both use the same ``--out``. Writes results.json /
-results.md and filter.png (one replayed failure under each filter).
+with ``experiments.blocks_plucking`` when both use the same ``--out``. Writes replay.json /
+replay.md and replay_filter.png (one replayed failure under each filter), beside, not over, the
+plucking experiment's results.
 """
 
 from __future__ import annotations
@@ -88,7 +89,7 @@ def experiment(preset: str = "quick", out="runs/blocks_replay", *, setting: str 
     if bad:
         raise AssertionError(f"rates outside [0, 1]: {bad}")
     from experiments._plots_blocks import filter_figure
-    filter_figure(out / "filter.png", {m: r.get("trace") for m, r in loops.items()}, P.LABELS, env_index=0,
+    filter_figure(out / "replay_filter.png", {m: r.get("trace") for m, r in loops.items()}, P.LABELS, env_index=0,
                   thresholds={m: r["thresholds"] for m, r in loops.items() if r["thresholds"]},
                   title="a recorded failure replayed open loop under each filter (dotted: first failure label)")
     results = {"experiment": "blocks_replay", "preset": preset, "setting": setting, "policy": policy, "seed": seed,
@@ -96,8 +97,8 @@ def experiment(preset: str = "quick", out="runs/blocks_replay", *, setting: str 
                "recorded_first_failure_median": float(np.median(rec["first_failure"])),
                "methods": rows, "device": device_info(),
                "seconds": {"total": time.perf_counter() - t0, "stages": pipe.stage_seconds()},
-               "figures": ["filter.png"]}
-    P.write_outputs(out, results, markdown(results))
+               "figures": ["replay_filter.png"]}
+    P.write_outputs(out, results, markdown(results), name="replay")
     P.log(markdown(results))
     return results
 

@@ -75,7 +75,7 @@ def test_world_model_training_survives_sigkill(tmp_path):
     p = _start(run, res)
     _finish(p)
     got, resumed_from = _leaves(res)
-    assert kills >= 1, "the child finished before any kill: lengthen the run"
+    assert kills == 3, f"only {kills} of 3 kills landed before the child finished: lengthen the run"
     assert resumed_from > 0, "the final run did not resume from a checkpoint"
     assert len(got) == len(ref)
     for a, b in zip(got, ref):
