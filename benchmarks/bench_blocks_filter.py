@@ -18,7 +18,6 @@ On a CPU, ``PJRT_NPROC=1`` and the XLA fusion flag are set at start (``envs.bloc
 from __future__ import annotations
 
 import dataclasses
-import time
 
 import jax
 import jax.numpy as jnp
@@ -73,21 +72,10 @@ def random_filter(wm_preset: str, image_size: int, members: int, key):
     return fns, FilterConfig(delta=0.1, epsilon=1e9), params, initial_state(wcfg, (1,))
 
 
-def _time(fn, *args, repeats: int):
-    t0 = time.perf_counter()
-    jax.block_until_ready(fn(*args))
-    compile_s = time.perf_counter() - t0
-    best = float("inf")
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        best = min(best, time.perf_counter() - t0)
-    return best, compile_s
-
-
 def run(preset: Preset, key=None) -> dict:
     from unisafe_jax.envs.blocks.env import BlockPluckEnv, BlocksConfig
     from unisafe_jax.envs.blocks.policies import ScriptedPolicy
+    from benchmarks.bench_blocks_env import _time
     from unisafe_jax.evaluation.blocks import make_closed_loop
 
     key = jax.random.PRNGKey(0) if key is None else key

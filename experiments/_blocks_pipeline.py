@@ -27,7 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from unisafe_jax.io import write_json
-from unisafe_jax.stages import run_stage
+from unisafe_jax.stages import StageCache
 
 PRESET_NAMES = ("smoke", "quick", "paper")
 STAGE_REV = 1
@@ -91,7 +91,12 @@ SIZES = {
 
 
 def add_args(parser) -> None:
-    """Budget overrides and the method list (recorded in results.json as ``sizes``)."""
+    """The task (setting, task policy), budget overrides and the method list (recorded in
+    results.json as ``sizes``), shared by the block experiments."""
+    parser.add_argument("--setting", choices=("normal", "hard"), default="normal")
+    parser.add_argument("--policy", choices=("scripted", "ppo", "bc"), default="scripted")
+    parser.add_argument("--policy-checkpoint", type=Path, default=None)
+    parser.add_argument("--progress", action="store_true", help="progress bars inside every stage")
     g = parser.add_argument_group("budget (overrides the preset; default: the preset's)")
     g.add_argument("--wm-steps", type=int, default=None, help="world-model training steps")
     g.add_argument("--uq-steps", type=int, default=None, help="ensemble / flow training steps")
@@ -156,20 +161,20 @@ def task_policy(name: str, env, checkpoint: Path | None = None):
     return make_policy(name, checkpoint, env)
 
 
-class Pipeline:
+class Pipeline(StageCache):
     """Cached block stages under ``out``; each method returns the stage record (``dir``, ``hash``,
     ``summary``) and keeps the stage's object in memory (``self.objects[name]``)."""
 
+    rev = STAGE_REV
+
     def __init__(self, out: Path, sizes: Sizes, setting: str = "normal", policy: str = "scripted",
                  policy_checkpoint: Path | None = None, progress: bool = False):
-        self.out = Path(out)
+        super().__init__(out, log=log)
         self.sizes = sizes
         self.setting = setting
         self.policy_name = policy
         self.policy_checkpoint = policy_checkpoint
         self.progress = progress
-        self.records: dict[str, dict] = {}
-        self.objects: dict[str, Any] = {}
         self._env = None
 
     @property
@@ -181,25 +186,6 @@ class Pipeline:
     def policy(self):
         return task_policy(self.policy_name, self.env, self.policy_checkpoint)
 
-    def _stage(self, name: str, config: dict, fn, load=None) -> dict:
-        config = {**config, "rev": STAGE_REV}
-        made = {}
-
-        def run(d):
-            summary, obj = fn(Path(d))
-            made["obj"] = obj
-            return summary
-        rec = run_stage(self.out / "stages", name, config, run, log=log)
-        self.records[name] = rec
-        if "obj" in made:
-            self.objects[name] = made["obj"]
-        elif load is not None:
-            self.objects[name] = load(Path(rec["dir"]))
-        rec["name"] = name
-        return rec
-
-    def obj(self, rec: dict):
-        return self.objects[rec["name"]]
 
     # --- stages ---------------------------------------------------------------------------------
 
@@ -338,8 +324,6 @@ class Pipeline:
         return self._stage(f"reach_{variant}{tag}_{method}_{wm['name']}", key_cfg, fn,
                            load=lambda d: R.SafetyValue.load(d))
 
-    def stage_seconds(self) -> dict[str, float]:
-        return {k: float(v["seconds"]) for k, v in self.records.items()}
 
 
 def calibration_parts(calibration, success_only: bool = False, id_fraction: float = 0.2, seed: int = 0):

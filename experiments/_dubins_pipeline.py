@@ -25,8 +25,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from unisafe_jax.io import read_json, write_json
-from unisafe_jax.stages import run_stage
+from unisafe_jax.io import write_json
+from unisafe_jax.stages import StageCache
 
 PRESET_NAMES = ("smoke", "quick", "paper")
 # Bumped when a stage's computation changes without its configuration changing (cached stages of an
@@ -150,36 +150,16 @@ def _key_of(config) -> dict:
     return dataclasses.asdict(config) if dataclasses.is_dataclass(config) else dict(config)
 
 
-class Pipeline:
+class Pipeline(StageCache):
     """Cached Dubins stages under ``out``; each method returns the stage record (``dir``, ``hash``,
     ``summary``) and keeps the stage's object in memory (``self.objects[name]``)."""
 
+    rev = STAGE_REV
+
     def __init__(self, out: Path, sizes: Sizes, progress: bool = False):
-        self.out = Path(out)
+        super().__init__(out, log=log)
         self.sizes = sizes
         self.progress = progress
-        self.records: dict[str, dict] = {}
-        self.objects: dict[str, Any] = {}
-
-    def _stage(self, name: str, config: dict, fn, load=None) -> dict:
-        config = {**config, "rev": STAGE_REV}
-        made = {}
-
-        def run(d):
-            summary, obj = fn(Path(d))
-            made["obj"] = obj
-            return summary
-        rec = run_stage(self.out / "stages", name, config, run, log=log)
-        self.records[name] = rec
-        if "obj" in made:
-            self.objects[name] = made["obj"]
-        elif load is not None:
-            self.objects[name] = load(Path(rec["dir"]))
-        rec["name"] = name
-        return rec
-
-    def obj(self, rec: dict):
-        return self.objects[rec["name"]]
 
     # --- stages ---------------------------------------------------------------------------------
 
@@ -395,8 +375,6 @@ class Pipeline:
             recs.append(r)
         return recs
 
-    def stage_seconds(self) -> dict[str, float]:
-        return {k: float(v["seconds"]) for k, v in self.records.items()}
 
 
 @dataclasses.dataclass

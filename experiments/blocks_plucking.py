@@ -163,10 +163,6 @@ def markdown(results: dict) -> str:
 
 def main(argv=None):
     p = base_parser(__doc__.splitlines()[0])
-    p.add_argument("--setting", choices=("normal", "hard"), default="normal")
-    p.add_argument("--policy", choices=("scripted", "ppo", "bc"), default="scripted")
-    p.add_argument("--policy-checkpoint", type=Path, default=None)
-    p.add_argument("--progress", action="store_true", help="progress bars inside every stage")
     P.add_args(p)
     args = p.parse_args(argv)
     sizes = P.sizes_from_args(args)

@@ -67,3 +67,44 @@ def run_stage(out: Path, name: str, config: Mapping[str, Any],
     write_json(record_path, record)
     log(f"[{name}] done in {seconds:.1f} s")
     return {**record, "cached": False, "dir": str(stage_dir)}
+
+
+class StageCache:
+    """A chain of cached stages under ``out/stages`` that keeps each stage's object in memory.
+
+    ``_stage(name, config, fn, load)`` runs ``fn(dir) -> (summary, object)`` through
+    :func:`run_stage` (``config`` extended with the subclass's ``rev``: bump it when a stage's
+    computation changes without its configuration changing); a cached stage's object comes from
+    ``load(dir)``. Returns the stage record (``name``, ``dir``, ``hash``, ``summary``, ``cached``);
+    ``obj(record)`` is the object, ``stage_seconds()`` the wall-clock per stage."""
+
+    rev: int = 0
+
+    def __init__(self, out, log: Callable[[str], None] = print):
+        self.out = Path(out)
+        self.log = log
+        self.records: dict[str, dict] = {}
+        self.objects: dict[str, Any] = {}
+
+    def _stage(self, name: str, config: Mapping[str, Any], fn, load=None) -> dict:
+        config = {**config, "rev": self.rev}
+        made = {}
+
+        def run(d):
+            summary, obj = fn(Path(d))
+            made["obj"] = obj
+            return summary
+        rec = run_stage(self.out / "stages", name, config, run, log=self.log)
+        self.records[name] = rec
+        if "obj" in made:
+            self.objects[name] = made["obj"]
+        elif load is not None:
+            self.objects[name] = load(Path(rec["dir"]))
+        rec["name"] = name
+        return rec
+
+    def obj(self, rec: dict):
+        return self.objects[rec["name"]]
+
+    def stage_seconds(self) -> dict[str, float]:
+        return {k: float(v["seconds"]) for k, v in self.records.items()}
