@@ -64,8 +64,10 @@ def test_world_model_training_survives_sigkill(tmp_path):
     for n_ckpt in (1, 3, 6):   # kill after the n-th checkpoint of this attempt, a random moment later
         p = _start(run, res)
         before = _checkpoints(run)
+        seen = set(before)           # old checkpoints are rotated away: count every name ever seen
         deadline = time.time() + 240
-        while p.poll() is None and len(_checkpoints(run) - before) < n_ckpt and time.time() < deadline:
+        while p.poll() is None and len(seen - before) < n_ckpt and time.time() < deadline:
+            seen |= _checkpoints(run)
             time.sleep(0.05)
         time.sleep(float(rng.uniform(0.0, 0.5)))    # inside a chunk or inside a checkpoint write
         if p.poll() is None:
