@@ -22,7 +22,7 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
-from unisafe_jax.cli import base_parser, ensure_out_dir, select_preset
+from unisafe_jax.cli import base_parser, ensure_out_dir, select_preset, with_devices
 from unisafe_jax.io import device_info, write_json
 
 
@@ -98,6 +98,7 @@ def run(preset: Preset, key=None) -> dict:
     return {"preset": dataclasses.asdict(preset), "rows": rows, "device": device_info()}
 
 
+@with_devices
 def main(argv=None):
     from unisafe_jax.envs.blocks.cpu import configure_mjx_cpu
 

@@ -19,7 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from unisafe_jax.cli import base_parser, ensure_out_dir, select_preset
+from unisafe_jax.cli import base_parser, ensure_out_dir, select_preset, with_devices
 from unisafe_jax.io import device_info, write_json
 from unisafe_jax.uncertainty.ensemble import (EnsembleConfig, ensemble_apply_logvar, inference_params,
                                               init_ensemble, pad_ensemble)
@@ -178,6 +178,7 @@ def accuracy_trained(config: EnsembleConfig, key, batch: int, steps: int) -> dic
             "id": id_row, "ood_x3": ood_row}
 
 
+@with_devices
 def main(argv=None):
     parser = base_parser(__doc__.splitlines()[0], default_preset="quick")
     parser.add_argument("--peak-bf16", type=float, default=989e12, help="dense bf16 matmul peak, FLOP/s (H100 SXM)")

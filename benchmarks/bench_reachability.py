@@ -24,7 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from benchmarks._xla import xla_flops
-from unisafe_jax.cli import base_parser, ensure_out_dir, select_preset
+from unisafe_jax.cli import base_parser, ensure_out_dir, select_preset, with_devices
 from unisafe_jax.io import device_info, write_json
 
 SIZES = {
@@ -166,6 +166,7 @@ def bench_filter(wcfg, wparams, ecfg, eparams, batch, reps, dtype: str = "float3
     return res
 
 
+@with_devices
 def main(argv=None) -> dict:
     p = base_parser(__doc__.splitlines()[0])
     p.add_argument("--skip", nargs="*", default=[], choices=["ddqn", "imagination", "latent_ddqn", "filter"])

@@ -23,7 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from benchmarks._xla import xla_flops
-from unisafe_jax.cli import base_parser, ensure_out_dir, select_preset
+from unisafe_jax.cli import base_parser, ensure_out_dir, select_preset, with_devices
 from unisafe_jax.data.trajectories import Trajectories
 from unisafe_jax.io import device_info, write_json
 from unisafe_jax.world_model import (feat_dim, get_feat, imagine, initial_state, init_train_state, make_train_chunk,
@@ -134,6 +134,7 @@ def bench_imagination(config, params, latents: int, repeats: int) -> dict:
     return out
 
 
+@with_devices
 def main(argv=None):
     p = base_parser(__doc__.splitlines()[0], default_preset="smoke")
     p.add_argument("--dtypes", default=None, help="comma-separated compute dtypes (default: float32 on CPU, "

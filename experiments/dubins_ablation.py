@@ -15,7 +15,7 @@ from pathlib import Path
 
 from experiments import _dubins_pipeline as P
 from experiments import _paper_numbers
-from unisafe_jax.cli import base_parser
+from unisafe_jax.cli import base_parser, with_devices
 from unisafe_jax.io import read_json
 
 PAPER_SIZES = (0, 10, 50, 100, 500, 1000)
@@ -41,6 +41,7 @@ def markdown(summary: dict, sizes, seeds, counts) -> str:
     return "\n".join(lines) + "\n"
 
 
+@with_devices
 def main(argv=None) -> dict:
     p = base_parser(__doc__.splitlines()[0])
     p.add_argument("--seeds", type=int, default=1)

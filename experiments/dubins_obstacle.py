@@ -24,7 +24,7 @@ import numpy as np
 from experiments import _dubins_pipeline as P
 from experiments import _paper_numbers
 from experiments._plots_results import calibration_histogram, uncertainty_heatmaps, value_slices
-from unisafe_jax.cli import base_parser
+from unisafe_jax.cli import base_parser, with_devices
 
 VARIANTS = ("latentsafe", "unisafe")
 
@@ -80,6 +80,7 @@ def markdown(summary: dict, sizes, seeds, eps: list, floor: dict, per_seed: dict
     return "\n".join(lines) + "\n"
 
 
+@with_devices
 def main(argv=None) -> dict:
     p = base_parser(__doc__.splitlines()[0])
     p.add_argument("--seeds", type=int, default=1, help="number of seeds (seed, seed+1, ...)")

@@ -26,7 +26,7 @@ import numpy as np
 from experiments import _dubins_pipeline as P
 from experiments import _paper_numbers
 from experiments._plots_results import calibration_histogram, uncertainty_heatmaps, value_slices
-from unisafe_jax.cli import base_parser
+from unisafe_jax.cli import base_parser, with_devices
 
 # name -> (uncertainty method, UncertaintyConfig overrides, epsilon offset, stage-name tag of the overrides)
 METHODS = {
@@ -71,6 +71,7 @@ def markdown(summary: dict, sizes, seeds, eps: dict, floor: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+@with_devices
 def main(argv=None) -> dict:
     p = base_parser(__doc__.splitlines()[0])
     p.add_argument("--seeds", type=int, default=1)

@@ -20,7 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from unisafe_jax.cli import base_parser, ensure_out_dir, select_preset
+from unisafe_jax.cli import base_parser, ensure_out_dir, select_preset, with_devices
 from unisafe_jax.envs import dubins
 from unisafe_jax.io import device_info, write_json
 from unisafe_jax.metrics import binary_classification
@@ -74,6 +74,7 @@ def plot_slices(path, gt_values, learned, states, thetas=(0, 2, 4, 6)) -> None:
     plt.close(fig)
 
 
+@with_devices
 def main(argv=None) -> dict:
     p = base_parser(__doc__.splitlines()[0])
     p.add_argument("--solver", choices=("ddqn", "sac"), default="ddqn")

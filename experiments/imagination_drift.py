@@ -18,7 +18,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from unisafe_jax.cli import base_parser, ensure_out_dir, select_preset
+from unisafe_jax.cli import base_parser, ensure_out_dir, select_preset, with_devices
 from unisafe_jax.io import device_info, write_json
 
 PRESETS = {"smoke": dict(trajectories=4, context=2, horizon=4),
@@ -26,6 +26,7 @@ PRESETS = {"smoke": dict(trajectories=4, context=2, horizon=4),
            "paper": dict(trajectories=200, context=5, horizon=30)}
 
 
+@with_devices
 def main(argv=None) -> dict:
     p = base_parser(__doc__.splitlines()[0])
     p.add_argument("--world-model", type=Path, required=True)

@@ -22,12 +22,13 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from unisafe_jax.cli import base_parser, ensure_out_dir
+from unisafe_jax.cli import base_parser, ensure_out_dir, with_devices
 from unisafe_jax.reachability import api as R
 from unisafe_jax.reachability.bellman import OOD_FORMS
 from unisafe_jax.reachability.conservative import VARIANTS, get_variant
 
 
+@with_devices
 def main(argv=None) -> dict:
     p = base_parser(__doc__.splitlines()[0])
     p.add_argument("--world-model", type=Path, required=True)

@@ -20,11 +20,12 @@ from pathlib import Path
 
 import jax
 
-from unisafe_jax.cli import base_parser, ensure_out_dir
+from unisafe_jax.cli import base_parser, ensure_out_dir, with_devices
 from unisafe_jax.uncertainty import METHODS, fit, uncertainty_preset
 from unisafe_jax.uncertainty.api import encode_dataset, load_encoded, save_encoded
 
 
+@with_devices
 def main(argv=None):
     p = base_parser(__doc__.splitlines()[0])
     p.add_argument("--world-model", type=Path, default=None, help="world-model directory")

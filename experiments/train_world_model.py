@@ -21,7 +21,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from unisafe_jax.cli import base_parser, ensure_out_dir
+from unisafe_jax.cli import base_parser, ensure_out_dir, with_devices
 from unisafe_jax.data.splits import EVAL_SPLITS, world_model_split
 from unisafe_jax.io import device_info, write_json
 from unisafe_jax.world_model import evaluate_model, fit, obs_spec_from_trajectories, train_preset, world_model_preset
@@ -31,6 +31,7 @@ from unisafe_jax.world_model.model import failure_class_weights
 MAX_EVAL = {"smoke": 8, "quick": 100, "paper": None}   # held-out trajectories evaluated per preset (None: all)
 
 
+@with_devices
 def main(argv=None):
     p = base_parser(__doc__.splitlines()[0])
     p.add_argument("--data", type=Path, required=True, help="dataset directory with train/ [calibration/]")

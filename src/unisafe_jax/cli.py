@@ -2,13 +2,16 @@
 
 Every module under ``experiments/`` and ``benchmarks/`` takes ``--preset {smoke,quick,paper}``
 and ``--out DIR``. ``smoke`` runs in seconds (CI), ``quick`` in minutes on a laptop CPU,
-``paper`` uses the paper's sizes and is meant for a GPU.
+``paper`` uses the paper's sizes and is meant for a GPU. ``--devices N`` (default: every visible
+device) runs the module's ``main`` inside :func:`unisafe_jax.sharding.data_parallel` (decorate it
+with :func:`with_devices`).
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import os
 from pathlib import Path
 from typing import Any, Mapping, TypeVar
@@ -25,7 +28,26 @@ def base_parser(description: str, default_preset: str = "quick") -> argparse.Arg
                         help="smoke: seconds (CI); quick: minutes on a CPU; paper: the paper's sizes (GPU)")
     parser.add_argument("--out", type=Path, required=True, help="directory for everything this run writes")
     parser.add_argument("--seed", type=int, default=0, help="base random seed")
+    parser.add_argument("--devices", type=int, default=None,
+                        help="devices to split batches over (data parallel; default: all visible devices)")
     return parser
+
+
+def with_devices(main):
+    """Decorator for a module's ``main(argv=None)``: run it inside
+    ``unisafe_jax.sharding.data_parallel(--devices)`` (every visible device by default; one device
+    runs the single-device programs unchanged)."""
+    @functools.wraps(main)
+    def wrapped(argv=None):
+        from unisafe_jax.sharding import data_parallel
+
+        pre = argparse.ArgumentParser(add_help=False)
+        pre.add_argument("--devices", type=int, default=None)
+        known, _ = pre.parse_known_args(argv)
+        with data_parallel(known.devices):
+            return main(argv)
+
+    return wrapped
 
 
 def select_preset(presets: Mapping[str, T], name: str, what: str = "preset") -> T:

@@ -40,6 +40,7 @@ from flax import struct
 
 from unisafe_jax.envs.blocks.env import BlockPluckEnv, sanitize_action
 from unisafe_jax.filter import FilterConfig, FilterFns, decide, init_filter_state
+from unisafe_jax.sharding import constrain_batch
 
 IMAGE_KEYS = ("front", "wrist")
 
@@ -87,6 +88,7 @@ def make_closed_loop(env: BlockPluckEnv, policy, fns: FilterFns | None, config: 
 
     def run(params, keys, policy_args=None):
         b = keys.shape[0]
+        keys = constrain_batch(keys)  # environments split over devices inside sharding.data_parallel
         k_env, k_pol = jax.vmap(jax.random.split, out_axes=1)(keys)
         states = jax.vmap(env.reset)(k_env)
         carry = _call_init(policy, k_pol, states, policy_args)
@@ -100,7 +102,7 @@ def make_closed_loop(env: BlockPluckEnv, policy, fns: FilterFns | None, config: 
                    halted_any=jnp.zeros((b,), bool))
 
         def body(c, t):
-            states, carry, fstate, acc = c
+            states, carry, fstate, acc = constrain_batch(c)
             carry, a_task = jax.vmap(policy.act)(carry, states)
             a_task, _ = sanitize_action(a_task)
             live = acc["done_at"] < 0

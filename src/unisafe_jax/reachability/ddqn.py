@@ -25,13 +25,22 @@ import optax
 from flax import struct
 
 from unisafe_jax.reachability.bellman import safety_target
-from unisafe_jax.reachability.conservative import (CONSERVATIVE, combo_penalty_discrete, cql_penalty_discrete,
-                                                   split_batch)
-from unisafe_jax.reachability.env import ImaginationEnv, EnvState, Transition, transition_example
+from unisafe_jax.reachability.conservative import (
+    CONSERVATIVE,
+    combo_penalty_discrete,
+    cql_penalty_discrete,
+    split_batch,
+)
+from unisafe_jax.reachability.env import EnvState, ImaginationEnv, Transition, transition_example
 from unisafe_jax.reachability.networks import QNetwork
-from unisafe_jax.reachability.replay import (ReplayState, dataset_sample, make_batch_fn, replay_add, replay_init,
-                                             replay_sample)
+from unisafe_jax.reachability.replay import (
+    ReplayState,
+    make_batch_fn,
+    replay_add,
+    replay_init,
+)
 from unisafe_jax.reachability.training import run_training
+from unisafe_jax.sharding import constrain_batch
 
 
 @dataclasses.dataclass(frozen=True)
@@ -204,11 +213,13 @@ def make_iteration(config: DDQNConfig, env: ImaginationEnv, dataset: Transition 
         env_state, replay = state.env_state, state.replay
         if collect:
             env_state, tr = _collect(config, env, state.params, env_state, k_col, epsilon(config, state.updates))
+            env_state = constrain_batch(env_state)  # rollouts split over devices (sharding.data_parallel)
             replay = replay_add(replay, tr)
 
         def one_update(carry, k):
             params, target_params, opt_state = carry
             batch, n_real = batch_fn(replay, k)
+            batch = constrain_batch(batch)
             params, target_params, opt_state, m = _update(config, env, params, target_params, opt_state,
                                                           batch, n_real)
             return (params, target_params, opt_state), m

@@ -33,12 +33,17 @@ import optax
 from flax import struct
 
 from unisafe_jax.reachability.bellman import safety_target
-from unisafe_jax.reachability.conservative import (CONSERVATIVE, combo_penalty_continuous, cql_penalty_continuous,
-                                                   split_batch)
+from unisafe_jax.reachability.conservative import (
+    CONSERVATIVE,
+    combo_penalty_continuous,
+    cql_penalty_continuous,
+    split_batch,
+)
 from unisafe_jax.reachability.env import EnvState, ImaginationEnv, Transition, transition_example
 from unisafe_jax.reachability.networks import Actor, Critic, sample_action
-from unisafe_jax.reachability.replay import ReplayState, make_batch_fn, replay_add, replay_init, replay_sample
+from unisafe_jax.reachability.replay import ReplayState, make_batch_fn, replay_add, replay_init
 from unisafe_jax.reachability.training import run_training
+from unisafe_jax.sharding import constrain_batch
 
 
 @dataclasses.dataclass(frozen=True)
@@ -237,8 +242,10 @@ def make_iteration(config: SACConfig, env: ImaginationEnv, dataset: Transition |
             mean, log_std = policy_params(state.actor_params, config, env, state.env_state.obs)
             a, _ = sample_action(mean, log_std, k_act)
             env_state, tr = env.step(state.env_state, a, k_env)
+            env_state = constrain_batch(env_state)  # rollouts split over devices (sharding.data_parallel)
             replay = replay_add(state.replay, tr)
         batch, n_real = batch_fn(replay, k_s)
+        batch = constrain_batch(batch)
         margin_mean = jnp.mean(tr.margin) if collect else jnp.mean(batch.margin)
         gamma = gamma_schedule(config, state.updates)
         alpha = jnp.exp(state.log_alpha)

@@ -12,6 +12,8 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any, Callable
 
+from unisafe_jax.sharding import num_shards, replicate, shard_batch
+
 
 def run_training(init: Callable[[], Any], chunk: Callable[[Any, int], tuple[Any, dict]], total_updates: int,
                  chunk_size: int, workdir: Path | None = None, progress: bool = True, desc: str = "train",
@@ -21,7 +23,10 @@ def run_training(init: Callable[[], Any], chunk: Callable[[Any, int], tuple[Any,
     row also carries ``updates`` and ``resumed_from``."""
     from unisafe_jax.training import run_loop
 
-    state, loop = run_loop(init(), chunk, total_updates, chunk_size, workdir=workdir, progress=progress, desc=desc,
+    state = init()
+    if num_shards() > 1:  # sharding.data_parallel: networks and replay on every device, rollouts split
+        state = replicate(state).replace(env_state=shard_batch(state.env_state))
+    state, loop = run_loop(state, chunk, total_updates, chunk_size, workdir=workdir, progress=progress, desc=desc,
                            progress_fn=progress_fn, checkpoint_every_s=ckpt_interval_s,
                            postfix=("loss", "critic_loss", "q_mean", "alpha"))
     history = [dict(r, updates=r["step"], resumed_from=loop.resumed_from) for r in loop.history

@@ -28,6 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from unisafe_jax.sharding import constrain_batch, replicate
 from unisafe_jax.uncertainty.training import run_chunks
 
 _DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16}
@@ -326,6 +327,7 @@ def _ensemble_loss(config: EnsembleConfig, members, norm, data, key):
         idx = jnp.take_along_axis(boot_idx, pos, axis=1)
     x = _pad_input(config, (inputs[idx] - norm["in_mean"]) / norm["in_std"])  # (K, B, d_in)
     y = (targets[idx] - norm["out_mean"]) / norm["out_std"]
+    x, y = constrain_batch((x, y), axis=1)  # the minibatch split over devices (sharding.data_parallel)
 
     def member_loss(p, xk, yk):
         mean, logvar = module.apply({"params": p}, xk)
@@ -377,7 +379,8 @@ def train_ensemble(config: EnsembleConfig, key, inputs, targets, mask=None,
     boot_idx = (jax.random.randint(k_boot, (config.num_members, inputs.shape[0]), 0, m) if config.bootstrap else None)
     opt_state = _optimizer(config).init(params.members)
     state = EnsembleTrainState(step=jnp.asarray(0, jnp.int32), params=params, opt_state=opt_state, key=k_train)
-    chunk = make_chunk_fn(config, jnp.asarray(inputs), jnp.asarray(targets), boot_idx, m)
+    state = replicate(state)
+    chunk = make_chunk_fn(config, *replicate((jnp.asarray(inputs), jnp.asarray(targets), boot_idx)), m)
     state, metrics = run_chunks(state, chunk, config.num_steps, config.chunk_steps,
                                 out_dir=out_dir, progress=progress, desc="ensemble")
     metrics["num_pairs"] = m

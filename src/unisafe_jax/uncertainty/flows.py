@@ -25,6 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from unisafe_jax.sharding import constrain_batch, replicate
 from unisafe_jax.uncertainty.training import run_chunks
 
 
@@ -130,6 +131,7 @@ def _flow_chunk(config: FlowConfig, state: FlowTrainState, xs_all, m, n: int):
         key, k1, k2 = jax.random.split(state.key, 3)
         idx = jax.random.randint(k1, (config.batch_size,), 0, m)
         xb = xs_all[idx] + config.train_noise * jax.random.normal(k2, (config.batch_size, config.dim))
+        xb = constrain_batch(xb)  # split over devices inside sharding.data_parallel
         loss, grads = jax.value_and_grad(lambda p: -jnp.mean(module.apply({"params": p}, xb)))(state.params.net)
         updates, opt_state = opt.update(grads, state.opt_state, state.params.net)
         net = optax.apply_updates(state.params.net, updates)
@@ -163,6 +165,7 @@ def train_flow(config: FlowConfig, key, data, mask=None, out_dir: str | Path | N
     padded, m = pad_rows(data)
     xs_all = (jnp.asarray(padded) - params.mean) / params.std
     m = jnp.asarray(m, jnp.int32)
+    state, xs_all = replicate((state, xs_all))
     chunk = lambda st, n: _flow_chunk(config, st, xs_all, m, n)
     state, metrics = run_chunks(state, chunk, config.num_steps, config.chunk_steps,
                                 out_dir=out_dir, progress=progress, desc="flow")

@@ -14,6 +14,7 @@ import numpy as np
 
 from unisafe_jax.data.trajectories import Trajectories
 from unisafe_jax.metrics import binary_classification
+from unisafe_jax.sharding import constrain_batch, replicate
 from unisafe_jax.world_model import rssm
 from unisafe_jax.world_model.config import WorldModelConfig
 from unisafe_jax.world_model.model import decode, failure_margin, observe
@@ -33,6 +34,7 @@ def _chunks(traj: Trajectories, config: WorldModelConfig, batch_size: int):
 
 @partial(jax.jit, static_argnums=(1, 6))
 def _encode_chunk(params, config, obs, action, is_first, key, sample):
+    obs, action, is_first = constrain_batch((obs, action, is_first))  # sharding.data_parallel
     post, _ = observe(params, config, obs, action, is_first, key, sample)
     feat = rssm.get_feat(post)
     return {"feat": feat, "deter": post.deter, "stoch": post.stoch,
@@ -45,6 +47,7 @@ def encode_trajectories(params, config: WorldModelConfig, traj: Trajectories, ba
     margin (N, T) float32 numpy arrays (steps past ``length`` hold whatever the padded inputs
     gave; use ``traj.valid_mask()``). ``sample=False`` uses the posterior mean / mode."""
     check_dataset(config, traj)
+    params = replicate(params)
     out = None
     for i, (start, count, obs, action, is_first) in enumerate(_chunks(traj, config, batch_size)):
         res = jax.device_get(_encode_chunk(params, config, obs, action, is_first,
@@ -69,6 +72,7 @@ def _image_err(config, pred: dict, obs: dict):
 
 @partial(jax.jit, static_argnums=(1, 6, 7))
 def _eval_chunk(params, config, obs, action, is_first, key, context, horizon):
+    obs, action, is_first = constrain_batch((obs, action, is_first))  # sharding.data_parallel
     k_obs, k_img = jax.random.split(key)
     post, _ = observe(params, config, obs, action, is_first, k_obs, False)
     feat = rssm.get_feat(post)
@@ -90,6 +94,7 @@ def evaluate_world_model(params, config: WorldModelConfig, traj: Trajectories, k
     posterior at step ``context``, against frames ``context + 1 ..``; trajectories too short for a
     step are left out of it) and ``imagination_count`` per step."""
     check_dataset(config, traj)
+    params = replicate(params)
     t = traj.max_len
     horizon = max(0, min(horizon, t - context - 1))
     valid = traj.valid_mask()

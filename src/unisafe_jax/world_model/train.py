@@ -23,6 +23,7 @@ import numpy as np
 import optax
 
 from unisafe_jax.data.trajectories import Trajectories
+from unisafe_jax.sharding import constrain_batch, num_shards, per_device, replicate, shard_batch
 from unisafe_jax.world_model import checkpoint as ckpt
 from unisafe_jax.world_model import sampler
 from unisafe_jax.world_model.config import TrainConfig, WorldModelConfig
@@ -51,10 +52,14 @@ def _init_train_state(config: WorldModelConfig, train_config: TrainConfig, key) 
 
 
 def train_step(config: WorldModelConfig, train_config: TrainConfig, state: dict, data: dict, starts,
-               class_weights) -> tuple[dict, dict]:
-    """One Adam step on a freshly sampled batch of windows."""
+               class_weights, shard_windows: bool = True) -> tuple[dict, dict]:
+    """One Adam step on a freshly sampled batch of windows. Inside
+    :func:`unisafe_jax.sharding.data_parallel` the windows are split over the devices
+    (``shard_windows``; vmapped seeds placed one per device pass False)."""
     key, k_batch, k_member, k_model = jax.random.split(state["key"], 4)
     batch = sampler.sample_windows(data, starts, k_batch, train_config.batch_size, train_config.seq_len)
+    if shard_windows:
+        batch = constrain_batch(batch)
     member = jax.random.randint(k_member, (), 0, num_heads(config)) if config.ensemble_heads else None
     grad_fn = jax.value_and_grad(world_model_loss, has_aux=True)
     (_, metrics), grads = grad_fn(state["params"], config, batch, k_model, class_weights, member)
@@ -64,18 +69,20 @@ def train_step(config: WorldModelConfig, train_config: TrainConfig, state: dict,
             "step": state["step"] + 1, "key": key}, metrics
 
 
-def make_train_chunk(config: WorldModelConfig, train_config: TrainConfig, num_steps: int, seeds: bool = False):
+def make_train_chunk(config: WorldModelConfig, train_config: TrainConfig, num_steps: int, seeds: bool = False,
+                     shard_windows: bool = True):
     """``(state, data, starts, class_weights) -> (state, mean metrics)`` of ``num_steps`` steps: one
     jitted ``lax.scan`` (GPU / TPU), or on CPU a host loop over one jitted step (see ``scan_chunk``).
 
     ``seeds``: every argument carries a leading seed axis and the step is ``vmap``-ed over it -- S
     world models (own parameters, optimiser state, data stream and key) in one jitted step.
     Cached on the fields that change the computation, so runs differing only in length or
-    bookkeeping (steps, checkpoint_every, ...) share one compilation."""
+    bookkeeping (steps, checkpoint_every, ...) share one compilation. ``shard_windows``: see
+    :func:`train_step`."""
     relevant = dataclasses.replace(train_config, steps=0, chunk=0, checkpoint_every=0, keep_checkpoints=0)
     if not _use_scan(relevant):
         relevant = dataclasses.replace(relevant, scan_chunk="loop")
-    return _make_train_chunk(config, relevant, int(num_steps), bool(seeds))
+    return _make_train_chunk(config, relevant, int(num_steps), bool(seeds), bool(shard_windows))
 
 
 def _use_scan(train_config: TrainConfig) -> bool:
@@ -85,9 +92,10 @@ def _use_scan(train_config: TrainConfig) -> bool:
 
 
 @functools.lru_cache(maxsize=16)
-def _make_train_chunk(config: WorldModelConfig, train_config: TrainConfig, num_steps: int, seeds: bool = False):
+def _make_train_chunk(config: WorldModelConfig, train_config: TrainConfig, num_steps: int, seeds: bool = False,
+                      shard_windows: bool = True):
     if not _use_scan(train_config):
-        step = _jitted_step(config, train_config, seeds)
+        step = _jitted_step(config, train_config, seeds, shard_windows)
 
         def loop(state, data, starts, class_weights):
             rows = []
@@ -98,9 +106,7 @@ def _make_train_chunk(config: WorldModelConfig, train_config: TrainConfig, num_s
 
         return loop
 
-    step = functools.partial(train_step, config, train_config)
-    if seeds:
-        step = jax.vmap(step)
+    step = _step_fn(config, train_config, seeds, shard_windows)
 
     def chunk(state, data, starts, class_weights):
         def body(s, _):
@@ -113,9 +119,18 @@ def _make_train_chunk(config: WorldModelConfig, train_config: TrainConfig, num_s
 
 
 @functools.lru_cache(maxsize=16)
-def _jitted_step(config: WorldModelConfig, train_config: TrainConfig, seeds: bool = False):
-    step = functools.partial(train_step, config, train_config)
-    return jax.jit(jax.vmap(step) if seeds else step, donate_argnums=(0,))
+def _jitted_step(config: WorldModelConfig, train_config: TrainConfig, seeds: bool = False,
+                 shard_windows: bool = True):
+    return jax.jit(_step_fn(config, train_config, seeds, shard_windows), donate_argnums=(0,))
+
+
+def _step_fn(config, train_config, seeds: bool, shard_windows: bool):
+    """The step of one model, of S vmapped models (``seeds``), or of S models split over the devices
+    (``seeds`` and not ``shard_windows``: one group of seeds per device, no communication)."""
+    step = functools.partial(train_step, config, train_config, shard_windows=shard_windows)
+    if not seeds:
+        return step
+    return jax.vmap(step) if shard_windows else per_device(jax.vmap(step))
 
 
 def init_train_states(config: WorldModelConfig, train_config: TrainConfig, keys) -> dict:
@@ -162,10 +177,17 @@ def _train(config, train_config, state, data, starts, weights, seeds: bool, out_
         out_dir.mkdir(parents=True, exist_ok=True)
         ckpt.write_configs(out_dir, config, train_config)
     chunks = {}
+    # Several devices (unisafe_jax.sharding.data_parallel): vmapped seeds go one group per device when
+    # they divide evenly (no communication at all); otherwise every model's windows are split.
+    seed_axis = seeds and num_shards() > 1 and int(starts.shape[0]) % num_shards() == 0
+    if seed_axis:
+        state, data, starts, weights = shard_batch((state, data, starts, weights))
+    else:
+        state, data, starts, weights = replicate((state, data, starts, weights))
 
     def chunk(state, n):
         if n not in chunks:
-            chunks[n] = make_train_chunk(config, train_config, n, seeds=seeds)
+            chunks[n] = make_train_chunk(config, train_config, n, seeds=seeds, shard_windows=not seed_axis)
         return chunks[n](state, data, starts, weights)
 
     return run_loop(state, chunk, train_config.steps, train_config.chunk, workdir=out_dir, progress=progress,

@@ -25,6 +25,7 @@ import numpy as np
 
 from unisafe_jax.data.trajectories import Trajectories
 from unisafe_jax.envs.blocks.env import BlockPluckEnv, sanitize_action
+from unisafe_jax.sharding import constrain_batch
 
 IMAGE_KEYS = ("front", "wrist")
 
@@ -63,7 +64,8 @@ def make_rollout(env: BlockPluckEnv, policy, num_steps: int | None = None, obs_k
         rec.pop("outcome")
         return dict(**rec, length=length.astype(jnp.int32), outcome=outcome.astype(jnp.int32))
 
-    return jax.jit(jax.vmap(one))
+    # environments split over devices inside sharding.data_parallel
+    return jax.jit(lambda keys: jax.vmap(one)(constrain_batch(keys)))
 
 
 def to_trajectories(out: Mapping[str, Any], meta: Mapping[str, Any] | None = None) -> Trajectories:
