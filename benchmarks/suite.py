@@ -28,6 +28,7 @@ BENCHMARKS = {
     "render": ("benchmarks.bench_render", [], "bench_render.json"),
     "blocks_env": ("benchmarks.bench_blocks_env", [], "bench_blocks_env.json"),
     "blocks_filter": ("benchmarks.bench_blocks_filter", [], "bench_blocks_filter.json"),
+    "scaling": ("benchmarks.bench_scaling", [], "bench_scaling.json"),
 }
 TORCH = {"world_model_torch", "ensemble_jrd_torch"}
 
