@@ -11,7 +11,7 @@ XDIST=(-n 2 --dist loadfile)
 # 1. Everything but MuJoCo MJX and the multi-device tests.
 python -m pytest "${XDIST[@]}" --ignore=tests/blocks --ignore=tests/blocks_render --ignore=tests/sharding "$@"
 # 2. Data parallelism on 4 host "devices" (the flag must be set before JAX starts, hence a process).
-XLA_FLAGS="$XLA_FLAGS --xla_force_host_platform_device_count=4" python -m pytest tests/sharding "$@"
+XLA_FLAGS="$XLA_FLAGS --xla_force_host_platform_device_count=4" python -m pytest "${XDIST[@]}" tests/sharding "$@"
 # 3. MJX on jax >= 0.10 CPU: with two XLA CPU threads a batched Cholesky in the constraint solver can
 # deadlock (both pool threads wait on work queued behind themselves); one thread per process is robust.
 PJRT_NPROC=1 python -m pytest "${XDIST[@]}" tests/blocks tests/blocks_render "$@"

@@ -70,9 +70,18 @@ def override(config: T, **changes: Any) -> T:
 
 
 def ensure_out_dir(path: Path) -> Path:
-    """Create ``path`` (and parents); fail clearly if it exists as a file."""
+    """Create ``path`` (and parents) and check that files can be written in it; fail clearly, before
+    any work, if it exists as a file or cannot be written (a read-only file system, no permission)."""
+    import tempfile
+
     path = Path(path)
     if path.exists() and not path.is_dir():
         raise NotADirectoryError(f"--out {path} exists and is not a directory")
-    os.makedirs(path, exist_ok=True)
+    try:
+        os.makedirs(path, exist_ok=True)
+        fd, probe = tempfile.mkstemp(prefix=".write-probe-", dir=path)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as e:
+        raise PermissionError(f"--out {path}: cannot write there ({e.strerror or e})") from None
     return path

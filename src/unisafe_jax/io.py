@@ -37,13 +37,26 @@ def to_jsonable(obj: Any) -> Any:
     return _jsonable(obj)
 
 
+def remove_stale_temporaries(directory: str | os.PathLike, name: str) -> None:
+    """Delete the temporary files (``.<name>.*.tmp*``) that writes of ``name`` killed before their
+    rename left in ``directory``. (One writer per file: a concurrent writer's temporary would go too,
+    and its rename would then fail loudly rather than corrupt anything.)"""
+    for stale in Path(directory).glob(f".{name}.*.tmp*"):
+        try:
+            stale.unlink()
+        except FileNotFoundError:
+            pass
+
+
 def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:
     """Write ``data`` to ``path`` via a temporary file in the same directory, then rename.
 
-    A reader never sees a half-written file: either the old content or the new one.
+    A reader never sees a half-written file: either the old content or the new one. Temporaries of
+    earlier writes killed mid-way are removed first.
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
+    remove_stale_temporaries(path.parent, path.name)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
         with os.fdopen(fd, "wb") as f:
@@ -78,6 +91,7 @@ def atomic_save_npz(path: str | os.PathLike, **arrays: Any) -> Path:
     """``np.savez`` through a temporary file and a rename."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
+    remove_stale_temporaries(path.parent, path.name)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp.npz", dir=path.parent)
     os.close(fd)
     try:
@@ -88,6 +102,24 @@ def atomic_save_npz(path: str | os.PathLike, **arrays: Any) -> Path:
             os.unlink(tmp)
         raise
     return path
+
+
+def read_npz(path: str | os.PathLike) -> dict[str, Any]:
+    """Every array of an ``.npz`` (as ``jnp`` arrays; never unpickled), with errors that name the file
+    when it is missing, truncated or not an npz."""
+    import zipfile
+
+    import jax.numpy as jnp
+
+    path = Path(path)
+    try:
+        with np.load(path, allow_pickle=False) as f:
+            return {k: jnp.asarray(f[k]) for k in f.files}
+    except FileNotFoundError:
+        raise FileNotFoundError(f"{path}: no such file") from None
+    except (zipfile.BadZipFile, EOFError, OSError, ValueError) as e:
+        raise ValueError(f"{path}: not a readable .npz ({type(e).__name__}: {e}); the file is truncated or "
+                         "corrupted") from None
 
 
 def device_info() -> dict[str, Any]:

@@ -45,6 +45,31 @@ def test_obstacle_smoke(obstacle_run):
     assert "UNISafe" in (out / "results.md").read_text()
 
 
+def _stable(tree, path=""):
+    """results.json without what may differ between two runs of one seed: wall-clock times
+    (``*_seconds``) and the device line."""
+    if isinstance(tree, dict):
+        return {k: _stable(v, f"{path}/{k}") for k, v in tree.items() if not (k.endswith("seconds") or k == "device")}
+    if isinstance(tree, list):
+        return [_stable(v, path) for v in tree]
+    return tree
+
+
+def test_same_seed_gives_identical_results(obstacle_run, tmp_path):
+    """Determinism: the whole obstacle pipeline run again with the same seed, from nothing (a fresh
+    directory, no cached stage), writes the same results.json (timings aside), float for float."""
+    from experiments import dubins_obstacle
+
+    _, first = obstacle_run
+    second = dubins_obstacle.experiment(P.SIZES["smoke"], tmp_path / "again", seeds=[0])
+    from unisafe_jax.io import to_jsonable
+
+    a = _stable(json.loads(json.dumps(to_jsonable(first))))
+    b = _stable(json.loads((tmp_path / "again" / "results.json").read_text()))
+    assert a == b
+    assert a["per_seed"]["unisafe"][0]["balanced_accuracy"] == second["per_seed"]["unisafe"][0]["balanced_accuracy"]
+
+
 def test_ablation_smoke_reuses_cached_stages(obstacle_run):
     from experiments import dubins_ablation
 

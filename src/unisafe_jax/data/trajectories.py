@@ -32,7 +32,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from unisafe_jax.io import read_json, write_json
+from unisafe_jax.io import read_json, remove_stale_temporaries, write_json
 
 FORMAT_NAME = "unisafe_jax.trajectories"
 FORMAT_VERSION = 1
@@ -158,7 +158,8 @@ def validate_trajectories(traj: Trajectories, where: str = "trajectories") -> No
             raise ValueError(f"{where}: obs[{k!r}] must start with shape (N={n}, T={t}), got {v.shape}")
         if v.dtype == np.uint8:
             if v.ndim != 5 or v.shape[-1] != 3:
-                raise ValueError(f"{where}: image obs[{k!r}] must be (N, T, H, W, 3) uint8, got {v.shape}")
+                hint = " (channels first? images are channels last)" if v.ndim == 5 and v.shape[2] == 3 else ""
+                raise ValueError(f"{where}: image obs[{k!r}] must be (N, T, H, W, 3) uint8, got {v.shape}{hint}")
         elif v.dtype == np.float32:
             if not np.isfinite(v).all():
                 raise ValueError(f"{where}: obs[{k!r}] contains NaN or inf")
@@ -204,6 +205,7 @@ def save_trajectories(path: str | os.PathLike, traj: Trajectories) -> Path:
     entries = {}
     for name, arr in traj.arrays().items():
         arr = np.ascontiguousarray(arr)
+        remove_stale_temporaries(path, name)   # of a write killed before its rename
         fd, tmp = tempfile.mkstemp(prefix=f".{name}.", suffix=".tmp.npy", dir=path)
         with os.fdopen(fd, "wb") as f:
             np.save(f, arr, allow_pickle=False)

@@ -403,12 +403,15 @@ def save_ensemble(path: str | Path, params: EnsembleParams, config: EnsembleConf
 def load_ensemble(path: str | Path) -> tuple[EnsembleParams, EnsembleConfig]:
     from flax.traverse_util import unflatten_dict
 
-    from unisafe_jax.io import read_json
+    from unisafe_jax.checkpoints import check_shapes
+    from unisafe_jax.io import read_json, read_npz
 
     path = Path(path)
     cfg = read_json(path / "ensemble_config.json")
     cfg["hidden_mults"] = tuple(cfg["hidden_mults"])
     config = EnsembleConfig(**cfg)
-    with np.load(path / "ensemble_params.npz", allow_pickle=False) as f:
-        tree = unflatten_dict({k: jnp.asarray(f[k]) for k in f.files}, sep="/")
-    return EnsembleParams(members=tree["members"], norm=tree["norm"]), config
+    tree = unflatten_dict(read_npz(path / "ensemble_params.npz"), sep="/")
+    params = EnsembleParams(members=tree.get("members", {}), norm=tree.get("norm", {}))
+    expected = jax.eval_shape(lambda k: init_ensemble(config, k), jax.random.PRNGKey(0))
+    check_shapes(params, expected, path / "ensemble_params.npz")
+    return params, config

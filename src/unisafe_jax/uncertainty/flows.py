@@ -188,10 +188,13 @@ def save_flow(path: str | Path, params: FlowParams, config: FlowConfig) -> Path:
 def load_flow(path: str | Path) -> tuple[FlowParams, FlowConfig]:
     from flax.traverse_util import unflatten_dict
 
-    from unisafe_jax.io import read_json
+    from unisafe_jax.checkpoints import check_shapes
+    from unisafe_jax.io import read_json, read_npz
 
     path = Path(path)
     config = FlowConfig(**read_json(path / "flow_config.json"))
-    with np.load(path / "flow_params.npz", allow_pickle=False) as f:
-        tree = unflatten_dict({k: jnp.asarray(f[k]) for k in f.files}, sep="/")
-    return FlowParams(net=tree["net"], mean=tree["mean"], std=tree["std"]), config
+    tree = unflatten_dict(read_npz(path / "flow_params.npz"), sep="/")
+    params = FlowParams(net=tree.get("net", {}), mean=tree.get("mean"), std=tree.get("std"))
+    expected = jax.eval_shape(lambda k: init_flow(config, k), jax.random.PRNGKey(0))
+    check_shapes(params, expected, path / "flow_params.npz")
+    return params, config

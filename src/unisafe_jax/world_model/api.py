@@ -95,13 +95,11 @@ class WorldModel:
         d = Path(directory).absolute()
         metrics = read_json(d / "world_model.json") if (d / "world_model.json").exists() else {}
         if (d / "params").is_dir() and step is None:
-            import orbax.checkpoint as ocp
+            from unisafe_jax.checkpoints import restore_params
 
             config = config_from_dict(read_json(d / "config.json"))
             abstract = jax.eval_shape(lambda k: init_world_model(config, k), jax.random.PRNGKey(0))
-            with ocp.StandardCheckpointer() as ckptr:
-                params = ckptr.restore(d / "params", abstract)
-            return cls(config, params, metrics)
+            return cls(config, restore_params(d / "params", abstract), metrics)
         params, config = load_world_model(d, step)
         return cls(config, params, metrics)
 

@@ -27,8 +27,11 @@ def check_dataset(config: WorldModelConfig, traj: Trajectories, where: str = "da
                              f"(dataset has {sorted(traj.obs)})")
         v = traj.obs[k]
         if tuple(v.shape[2:]) != tuple(shape) or np.dtype(v.dtype).name != dtype:
-            raise ValueError(f"{where}: obs[{k!r}] has per-step shape {tuple(v.shape[2:])} {v.dtype}, "
-                             f"the world model expects {tuple(shape)} {dtype}")
+            got = tuple(v.shape[2:])
+            hint = (" (channels first? images are (H, W, C), channels last)"
+                    if len(shape) == 3 and len(got) == 3 and got == (shape[2], shape[0], shape[1]) else "")
+            raise ValueError(f"{where}: obs[{k!r}] has per-step shape {got} {v.dtype}, "
+                             f"the world model expects {tuple(shape)} {dtype}{hint}")
     if traj.action.shape[-1] != config.action_dim:
         raise ValueError(f"{where}: action dim {traj.action.shape[-1]} != config.action_dim {config.action_dim}")
 
