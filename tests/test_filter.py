@@ -83,6 +83,11 @@ def test_malformed_inputs_raise(discrete_filter):
         discrete_filter({}, state, {"q": obs["q"].astype(jnp.float16), "u": obs["u"]}, jnp.zeros(5, jnp.int32))
     with pytest.raises(ValueError, match="a_task"):
         discrete_filter({}, state, obs, jnp.zeros(5, jnp.float32))
+    with pytest.raises(ValueError, match=r"out of range \[0, …\): \[-1\] at rows \[3\]"):
+        discrete_filter({}, state, obs, jnp.array([0, 1, 2, -1, 0], jnp.int32))
+    counted = make_safety_filter(dataclasses.replace(_fns(True), num_actions=NA), CFG, SPEC)
+    with pytest.raises(ValueError, match=rf"out of range \[0, {NA}\): \[{NA}\] at rows \[1\]"):
+        counted({}, state, obs, jnp.array([0, NA, 0, 0, 0], jnp.int32))
 
 
 # --- HALT freezes and latches ------------------------------------------------------------------

@@ -42,6 +42,7 @@ from typing import Any, Callable, Mapping
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 
 
@@ -58,6 +59,7 @@ class FilterFns:
     discrete: solver actions are integer indices
     halt_action(prev_action (B, A)) -> (B, A)  continuous only: the action executed on HALT, from
                                           the previous executed world-model action (None: zeros)
+    num_actions: discrete only: indices must lie in [0, num_actions) (None: only >= 0 is checked)
     """
     observe: Callable
     feat: Callable
@@ -67,6 +69,7 @@ class FilterFns:
     action_vec: Callable
     discrete: bool
     halt_action: Callable | None = None
+    num_actions: int | None = None       # discrete: the solver's action count (task actions are checked against it)
 
 
 def hold_dims_halt(hold_dims: tuple[int, ...]) -> Callable:
@@ -206,6 +209,11 @@ def make_safety_filter(fns: FilterFns, config: FilterConfig, obs_spec: Mapping[s
         if fns.discrete:
             if a.shape != (b,) or not jnp.issubdtype(a.dtype, jnp.integer):
                 raise ValueError(f"safety_filter: discrete a_task must be int (B={b},), got {a.dtype} {a.shape}")
+            idx, hi = np.asarray(a), fns.num_actions
+            bad = np.flatnonzero((idx < 0) | (idx >= hi if hi is not None else False))
+            if bad.size:
+                raise ValueError(f"safety_filter: discrete a_task out of range [0, {hi if hi is not None else '…'}): "
+                                 f"{idx[bad][:5].tolist()} at rows {bad[:5].tolist()}")
         elif a.ndim != 2 or a.shape[0] != b:
             raise ValueError(f"safety_filter: continuous a_task must be (B={b}, A), got {a.shape}")
         return jitted(params, filter_state, obs, a)
@@ -234,7 +242,8 @@ def world_model_fns(wm_config, u_apply: Callable, solver: str, solver_config, nu
         qf = lambda params, z, a: jnp.take_along_axis(ddqn.q_values(params["q"], solver_config, na, z),
                                                       a[:, None].astype(jnp.int32), -1)[:, 0]
         sa = lambda params, z: ddqn.safe_action(params["q"], solver_config, na, z)
-        return FilterFns(observe, get_feat, qf, sa, u, lambda a: acts[jnp.clip(a, 0, na - 1)], True)
+        return FilterFns(observe, get_feat, qf, sa, u, lambda a: acts[jnp.clip(a, 0, na - 1)], True,
+                         num_actions=na)
     if solver == "sac":
         qf = lambda params, z, a: sac.q_value(params["q"]["critic"], solver_config, z, a)
         sa = lambda params, z: sac.safe_action(params["q"]["actor"], solver_config, env, z)

@@ -2,6 +2,7 @@
 
 import math
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -74,6 +75,10 @@ def test_bad_inputs():
         D.step(jnp.zeros((4, 2)), 0.0)
     with pytest.raises(ValueError, match="integer"):
         D.step_discrete(jnp.zeros(3), jnp.float32(1.0))
+    with pytest.raises(ValueError, match=r"a_idx must lie in \[0, 3\), got \[3, -1\]"):
+        D.step_discrete(jnp.zeros((3, 3)), jnp.array([0, 3, -1]))
+    inside_jit = jax.jit(D.step_discrete)(jnp.zeros((1, 3)), jnp.array([2]))   # traced: no host check
+    assert inside_jit.shape == (1, 3)
     with pytest.raises(ValueError, match="unknown failure"):
         D.render(jnp.zeros((1, 3)), 64, failure="nope")
 

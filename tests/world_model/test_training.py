@@ -131,6 +131,8 @@ def test_bad_datasets_are_rejected(cfg, dot_train):
             dot_train.action.shape[:2] + (3,), np.float32)), progress=False)
     with pytest.raises(ValueError, match="missing"):
         wm.train_world_model(vcfg, _short(10), key, dot_train, progress=False)
+    with pytest.raises(ValueError, match=r"dataset: no trajectories \(an empty split\?\)"):
+        wm.train_world_model(cfg, _short(10), key, dot_train.select(np.array([], int)), progress=False)
     chw = dict(dot_train.obs, image=np.ascontiguousarray(np.moveaxis(dot_train.obs["image"], -1, 2)))
     with pytest.raises(ValueError, match=r"must be \(N, T, H, W, 3\) uint8, got \(64, 16, 3, 16, 16\) \(channels first"):
         wm.train_world_model(cfg, _short(10), key, dataclasses.replace(dot_train, obs=chw), progress=False)

@@ -30,6 +30,7 @@ from typing import Callable
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 TWO_PI = 2.0 * math.pi
 FAILURES = ("obstacle", "bands", "obstacle_rect")
@@ -97,7 +98,13 @@ def step_discrete(state: jax.Array, a_idx: jax.Array, config: DubinsConfig = Dub
     a_idx = jnp.asarray(a_idx)
     if not jnp.issubdtype(a_idx.dtype, jnp.integer):
         raise ValueError(f"step_discrete: a_idx must be an integer index, got dtype {a_idx.dtype}")
-    return step(state, jnp.asarray(actions)[a_idx], config)
+    actions = jnp.asarray(actions)
+    if not isinstance(a_idx, jax.core.Tracer):   # host values are checked; under jit an index is clamped
+        bad = np.asarray((a_idx < 0) | (a_idx >= actions.shape[0]))
+        if bad.any():
+            raise ValueError(f"step_discrete: a_idx must lie in [0, {actions.shape[0]}), got "
+                             f"{np.asarray(a_idx)[bad][:5].tolist()}")
+    return step(state, actions[a_idx], config)
 
 
 def in_box(state: jax.Array, config: DubinsConfig = DubinsConfig()) -> jax.Array:

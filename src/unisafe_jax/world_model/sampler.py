@@ -20,6 +20,8 @@ from unisafe_jax.world_model.config import WorldModelConfig
 def check_dataset(config: WorldModelConfig, traj: Trajectories, where: str = "dataset") -> None:
     """Validate ``traj`` (shapes, dtypes, NaN / inf, labels) and that it matches ``config.obs_spec``
     and ``config.action_dim``; raise ``ValueError`` naming the problem."""
+    if traj.num == 0:
+        raise ValueError(f"{where}: no trajectories (an empty split?)")
     traj.validate(where)
     for k, shape, dtype in config.obs_spec:
         if k not in traj.obs:
