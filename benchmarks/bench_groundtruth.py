@@ -24,7 +24,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from unisafe_jax.cli import base_parser, ensure_out_dir, select_preset
+from unisafe_jax.cli import base_parser, ensure_out_dir, select_preset, with_devices
 from unisafe_jax.groundtruth.grid import auto_refine, make_solver, solve_dubins
 from unisafe_jax.groundtruth.hj_reference import hj_problem, safe_set_iou
 from unisafe_jax.io import device_info, write_json
@@ -117,6 +117,7 @@ def bench_grid(n: int, reps: int, accuracy: str = "very_high") -> dict:
     return rec
 
 
+@with_devices
 def main(argv=None):
     p = base_parser(__doc__.splitlines()[0])
     p.add_argument("--reps", type=int, default=None)

@@ -22,7 +22,7 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
-from unisafe_jax.cli import base_parser, ensure_out_dir, select_preset
+from unisafe_jax.cli import base_parser, ensure_out_dir, select_preset, with_devices
 from unisafe_jax.envs.blocks import render as R
 from unisafe_jax.envs.blocks.render_scenes import arm_like_xml
 from unisafe_jax.io import device_info, write_json
@@ -77,6 +77,7 @@ def bench_one(m, datas, size, shadows, reps, min_seconds, pixel_chunks, geom_loo
                 xla_temp_bytes=temp_bytes, mean_pixel_front=float(img.mean()))
 
 
+@with_devices
 def main(argv=None):
     parser = base_parser(__doc__.splitlines()[0], default_preset="quick")
     parser.add_argument("--batches", type=int, nargs="+", help="override the preset's batch sizes")

@@ -20,7 +20,7 @@ import jax.numpy as jnp
 
 from benchmarks.bench_world_model import ACTIONS, random_dataset
 from benchmarks._xla import xla_flops
-from unisafe_jax.cli import base_parser, ensure_out_dir, select_preset
+from unisafe_jax.cli import base_parser, ensure_out_dir, select_preset, with_devices
 from unisafe_jax.io import device_info, write_json
 from unisafe_jax.world_model import (feat_dim, init_train_state, make_train_chunk, sampler, train_preset,
                                      world_model_preset)
@@ -47,6 +47,7 @@ def _median_time(fn, *args, reps: int) -> tuple[float, float]:
     return statistics.median(ts), first
 
 
+@with_devices
 def main(argv=None):
     p = base_parser(__doc__.splitlines()[0], default_preset="smoke")
     p.add_argument("--dtype", default="float32", choices=("float32", "bfloat16"))

@@ -57,8 +57,9 @@ def main(argv=None) -> dict:
         t = time.perf_counter()
         print(f"[suite] {name} ...", flush=True)
         try:
+            devices = [] if args.devices is None else ["--devices", str(args.devices)]
             importlib.import_module(module).main(["--preset", args.preset, "--out", str(sub), "--seed", str(args.seed)]
-                                                 + extra)
+                                                 + devices + extra)
             suite["results"][name] = {"seconds": time.perf_counter() - t, **read_json(sub / fname)}
         except Exception as e:  # noqa: BLE001 -- one broken benchmark must not lose the others
             suite["errors"][name] = {"error": repr(e), "traceback": traceback.format_exc()[-2000:]}

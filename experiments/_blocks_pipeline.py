@@ -106,6 +106,20 @@ def add_args(parser) -> None:
     g.add_argument("--image-size", type=int, choices=(64, 128), default=None)
     parser.add_argument("--methods", default=None,
                         help=f"comma-separated subset of {','.join(METHODS)} (default: the preset's), or 'all'")
+    parser.add_argument("--dry-run", action="store_true",
+                        help="print the estimated wall-clock of every stage on this device (measured) and stop")
+
+
+def dry_run(args, sizes) -> dict:
+    """``--dry-run``: time a few steps of every stage at the run's sizes, print the estimate, write
+    nothing. Returns the estimate."""
+    from experiments import _budget_blocks
+    from unisafe_jax.envs.blocks.cpu import configure_mjx_cpu
+
+    configure_mjx_cpu()
+    est = _budget_blocks.estimate(sizes, args.setting, args.policy, args.policy_checkpoint)
+    print(_budget_blocks.table(est), flush=True)
+    return est
 
 
 def sizes_from_args(args) -> Sizes:

@@ -128,6 +128,9 @@ def main(argv=None):
     args = p.parse_args(argv)
     sizes = P.sizes_from_args(args)
     methods = P.parse_methods(args.methods) if args.methods else DEFAULT_METHODS
+    if args.dry_run:
+        import dataclasses
+        return P.dry_run(args, dataclasses.replace(sizes, methods=tuple(methods)))
     out = ensure_out_dir(args.out)
     return experiment(args.preset, out, setting=args.setting, policy=args.policy,
                       policy_checkpoint=args.policy_checkpoint, seed=args.seed, sizes=sizes, methods=methods,

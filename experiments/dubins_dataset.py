@@ -16,7 +16,7 @@ import time
 import jax
 from tqdm.auto import tqdm
 
-from unisafe_jax.cli import base_parser, ensure_out_dir, select_preset
+from unisafe_jax.cli import base_parser, ensure_out_dir, select_preset, with_devices
 from unisafe_jax.data.dubins import SETTINGS, dataset_stats, make_dubins_dataset, setting_failure
 from unisafe_jax.data.trajectories import save_trajectories
 from unisafe_jax.groundtruth.grid import load_groundtruth, solve_dubins
@@ -29,6 +29,7 @@ PRESETS = {
 }
 
 
+@with_devices
 def main(argv=None):
     p = base_parser(__doc__.splitlines()[0])
     p.add_argument("--setting", choices=sorted(SETTINGS), default="obstacle")

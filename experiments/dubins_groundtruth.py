@@ -12,7 +12,7 @@ from __future__ import annotations
 import jax
 from tqdm.auto import tqdm
 
-from unisafe_jax.cli import base_parser, ensure_out_dir, select_preset
+from unisafe_jax.cli import base_parser, ensure_out_dir, select_preset, with_devices
 from unisafe_jax.envs.dubins import FAILURES
 from unisafe_jax.groundtruth.grid import solve_dubins
 from unisafe_jax.io import device_info, write_json
@@ -30,6 +30,7 @@ def parse_refine(text: str):
     return a, b
 
 
+@with_devices
 def main(argv=None):
     p = base_parser(__doc__.splitlines()[0])
     p.add_argument("--failure", choices=FAILURES, default="obstacle")

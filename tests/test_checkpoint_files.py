@@ -37,7 +37,7 @@ def test_world_model_of_another_config_or_truncated_is_refused(tmp_path):
 
     files = [p for p in (good / "params").rglob("*") if p.is_file()]
     _truncate(max(files, key=lambda p: p.stat().st_size))
-    with pytest.raises(ValueError, match="params: .*truncated or corrupted"):
+    with pytest.raises(ValueError, match=r"(?s)params: .*truncated or corrupted"):
         wm.WorldModel.load(good)
 
 
@@ -84,5 +84,5 @@ def test_training_directory_of_another_config_is_refused_and_left_intact(tmp_pat
 
     ckpt_files = [p for p in (tmp_path / "run" / "checkpoints" / "10").rglob("*") if p.is_file()]
     _truncate(max(ckpt_files, key=lambda p: p.stat().st_size))
-    with pytest.raises(ValueError, match=r"checkpoints/10: .*truncated or corrupted"):
+    with pytest.raises(ValueError, match=r"(?s)checkpoints/10: .*truncated or corrupted"):
         train_ensemble(base, jax.random.PRNGKey(0), x, y, out_dir=tmp_path / "run", progress=False)

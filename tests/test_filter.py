@@ -2,6 +2,7 @@
 
 import dataclasses
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -88,6 +89,9 @@ def test_malformed_inputs_raise(discrete_filter):
     counted = make_safety_filter(dataclasses.replace(_fns(True), num_actions=NA), CFG, SPEC)
     with pytest.raises(ValueError, match=rf"out of range \[0, {NA}\): \[{NA}\] at rows \[1\]"):
         counted({}, state, obs, jnp.array([0, NA, 0, 0, 0], jnp.int32))
+    # a caller may trace the filter (jit / vmap): the range check is for host values only
+    a_exec, _, _ = jax.jit(lambda a: counted({}, state, obs, a))(jnp.zeros(5, jnp.int32))
+    assert a_exec.shape == (5,)
 
 
 # --- HALT freezes and latches ------------------------------------------------------------------

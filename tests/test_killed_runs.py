@@ -81,8 +81,10 @@ def _leaves(path: Path):
 
 
 def _leftovers(run: Path) -> list:
-    return [q for q in run.rglob("*") if q.name.endswith((".tmp", ".partial")) or "tmp" in q.suffixes
-            or q.name.endswith(".tmp.npy") or q.name.endswith(".tmp.npz")]
+    """Temporary files of our atomic writes (``.<name>.<random>.tmp[.npy|.npz]``) and orbax's
+    ``<step>.orbax-checkpoint-tmp-*`` directories."""
+    return [q for q in run.rglob("*") if ".tmp" in q.suffixes or q.name.endswith(".partial")
+            or "orbax-checkpoint-tmp" in q.name]
 
 
 @pytest.mark.slow

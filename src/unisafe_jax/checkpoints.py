@@ -13,7 +13,8 @@ import orbax.checkpoint as ocp
 
 def checkpoint_manager(ckpt_dir, keep: int = 2) -> ocp.CheckpointManager:
     """Manager of ``ckpt_dir/<step>/`` keeping the newest ``keep`` checkpoints."""
-    opts = ocp.CheckpointManagerOptions(max_to_keep=keep, create=True, enable_async_checkpointing=False)
+    opts = ocp.CheckpointManagerOptions(max_to_keep=keep, create=True, enable_async_checkpointing=False,
+                                        cleanup_tmp_directories=True)   # what a killed save left behind
     # the handler named up front, so a fresh process can read a checkpoint's metadata (shapes) before restoring
     return ocp.CheckpointManager(Path(ckpt_dir).absolute(), options=opts, item_handlers=ocp.StandardCheckpointHandler())
 
@@ -35,9 +36,38 @@ def _path_name(path) -> str:
     return "/".join(parts)
 
 
+def _dtype_name(dtype) -> str:
+    try:
+        return np.dtype(dtype).name
+    except TypeError:          # extended dtypes (typed PRNG keys)
+        return str(dtype)
+
+
 def _signature(tree) -> dict[str, tuple]:
+    """{path: (shape, dtype)} of the array-like leaves (leaves without a shape, e.g. Python scalars, are
+    not compared)."""
     leaves = jax.tree_util.tree_leaves_with_path(tree, is_leaf=lambda x: hasattr(x, "shape") and hasattr(x, "dtype"))
-    return {_path_name(p): (tuple(int(d) for d in x.shape), np.dtype(x.dtype).name) for p, x in leaves}
+    return {_path_name(p): (tuple(int(d) for d in x.shape), _dtype_name(x.dtype)) for p, x in leaves
+            if hasattr(x, "shape") and hasattr(x, "dtype")}
+
+
+def _placed(abstract: Any) -> Any:
+    """``abstract`` with a sharding on every leaf that has none: replicated over the mesh of
+    ``unisafe_jax.sharding.data_parallel`` when one is set, else the default device. (Without one,
+    orbax puts each array back where it was when saved -- another device, or a mesh that this
+    process does not have.)"""
+    from jax.sharding import NamedSharding, PartitionSpec, SingleDeviceSharding
+
+    mesh = jax.sharding.get_mesh() if not jax.sharding.get_abstract_mesh().empty else None
+    default = NamedSharding(mesh, PartitionSpec()) if mesh is not None and not mesh.empty else \
+        SingleDeviceSharding(jax.devices()[0])
+
+    def one(x):
+        if isinstance(x, jax.ShapeDtypeStruct) and x.sharding is None:
+            return jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=default)
+        return x
+
+    return jax.tree_util.tree_map(one, abstract)
 
 
 def shape_mismatches(saved: Any, expected: Any) -> list[str]:
@@ -74,8 +104,8 @@ def restore_state(manager: ocp.CheckpointManager, target: Any, step: int | None 
     step = manager.latest_step() if step is None else step
     if step is None:
         return None
-    abstract = jax.tree_util.tree_map(
-        lambda x: x if isinstance(x, jax.ShapeDtypeStruct) else ocp.utils.to_shape_dtype_struct(x), target)
+    abstract = _placed(jax.tree_util.tree_map(
+        lambda x: x if isinstance(x, jax.ShapeDtypeStruct) else ocp.utils.to_shape_dtype_struct(x), target))
     where = Path(str(manager.directory)) / str(step)
     try:
         saved = manager.item_metadata(step)
@@ -86,8 +116,8 @@ def restore_state(manager: ocp.CheckpointManager, target: Any, step: int | None 
         check_shapes(saved, abstract, where)
     try:
         return manager.restore(step, args=ocp.args.StandardRestore(abstract))
-    except ValueError as e:
-        raise ValueError(f"{where}: the checkpoint cannot be read ({e}); it is truncated or corrupted") from e
+    except Exception as e:  # noqa: BLE001 -- orbax / TensorStore raise several types for an unreadable file
+        raise ValueError(f"{where}: the checkpoint cannot be read ({e}); is it truncated or corrupted?") from e
 
 
 def restore_params(directory, abstract: Any) -> Any:
@@ -103,6 +133,6 @@ def restore_params(directory, abstract: Any) -> Any:
                              "it is truncated or corrupted") from e
         check_shapes(getattr(md, "item_metadata", md), abstract, directory)
         try:
-            return ckptr.restore(directory, abstract)
-        except ValueError as e:
-            raise ValueError(f"{directory}: the checkpoint cannot be read ({e}); it is truncated or corrupted") from e
+            return ckptr.restore(directory, _placed(abstract))
+        except Exception as e:  # noqa: BLE001 -- orbax / TensorStore raise several types for an unreadable file
+            raise ValueError(f"{directory}: the checkpoint cannot be read ({e}); is it truncated or corrupted?") from e

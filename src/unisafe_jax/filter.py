@@ -209,9 +209,9 @@ def make_safety_filter(fns: FilterFns, config: FilterConfig, obs_spec: Mapping[s
         if fns.discrete:
             if a.shape != (b,) or not jnp.issubdtype(a.dtype, jnp.integer):
                 raise ValueError(f"safety_filter: discrete a_task must be int (B={b},), got {a.dtype} {a.shape}")
-            idx, hi = np.asarray(a), fns.num_actions
-            bad = np.flatnonzero((idx < 0) | (idx >= hi if hi is not None else False))
-            if bad.size:
+            idx, hi = (None if isinstance(a, jax.core.Tracer) else np.asarray(a)), fns.num_actions
+            bad = np.zeros(0, int) if idx is None else np.flatnonzero((idx < 0) | (idx >= hi if hi is not None else False))
+            if bad.size:  # host values only: a traced call (jit / vmap by the caller) cannot be checked
                 raise ValueError(f"safety_filter: discrete a_task out of range [0, {hi if hi is not None else '…'}): "
                                  f"{idx[bad][:5].tolist()} at rows {bad[:5].tolist()}")
         elif a.ndim != 2 or a.shape[0] != b:

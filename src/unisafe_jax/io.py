@@ -41,7 +41,11 @@ def remove_stale_temporaries(directory: str | os.PathLike, name: str) -> None:
     """Delete the temporary files (``.<name>.*.tmp*``) that writes of ``name`` killed before their
     rename left in ``directory``. (One writer per file: a concurrent writer's temporary would go too,
     and its rename would then fail loudly rather than corrupt anything.)"""
-    for stale in Path(directory).glob(f".{name}.*.tmp*"):
+    import glob
+
+    for stale in Path(directory).glob(f".{glob.escape(name)}.*.tmp*"):
+        if stale.name.count(".") != name.count(".") + 3 + stale.name.endswith((".npy", ".npz")):
+            continue   # another file's temporary (".obs.image.X.tmp.npy" is not one of "obs")
         try:
             stale.unlink()
         except FileNotFoundError:

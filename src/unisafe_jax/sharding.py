@@ -23,10 +23,13 @@ one device, every helper is the identity and the compiled programs are the singl
 retraced inside it (and vice versa). Arrays whose batch axis does not divide by the device count
 are left to XLA (replicated): pick batch sizes that are multiples of the device count.
 
-Several hosts: start every process with ``jax.distributed.initialize()`` (coordinator address,
-process count and index from the flags or the cluster's environment, see JAX's multi-process
-guide), then ``data_parallel()`` spans ``jax.devices()`` -- every device of every host. Each process
-runs the same program; the datasets are replicated (each host loads its own copy).
+Several hosts (not tested here): start every process with ``jax.distributed.initialize()``
+(coordinator address, process count and index from the flags or the cluster's environment, see JAX's
+multi-process guide), then ``data_parallel()`` spans ``jax.devices()`` -- every device of every host.
+Each process runs the same program and loads its own copy of the datasets. What the library brings
+back to the host (``encode_trajectories`` and ``evaluate_world_model`` call ``jax.device_get`` on
+batch-split results; results files, checkpoints) assumes one process: across hosts those arrays
+span devices a process cannot address, so the training stages are the multi-host part today.
 """
 
 from __future__ import annotations
@@ -145,22 +148,5 @@ def shard_batch(tree: Any, axis: int = 0) -> Any:
     return jax.tree_util.tree_map(one, tree)
 
 
-def to_host_layout(tree: Any) -> Any:
-    """``tree`` gathered onto the default device (what a one-device run would hold): for results
-    returned to callers who compose them with single-device code."""
-    if _concrete_mesh() is None:
-        return tree
-    device = jax.devices()[0]
-    return jax.device_put(tree, device)
-
-
-__all__ = [
-    "AXIS",
-    "constrain_batch",
-    "data_parallel",
-    "make_mesh",
-    "num_shards",
-    "replicate",
-    "shard_batch",
-    "to_host_layout",
-]
+__all__ = ["AXIS", "make_mesh", "data_parallel", "num_shards", "constrain_batch", "per_device", "replicate",
+           "shard_batch"]

@@ -108,6 +108,15 @@ def test_world_model_training_matches_one_device_and_all_reduces(cfg, dots, tmp_
     assert metrics["resumed_from"] == TRAIN.steps and metrics["history"][-1]["step"] == TRAIN.steps
     assert _devices_of(again) == {1}
     _close(again, got, rtol=0, atol=0)
+    # the training directory written on 4 devices, loaded with another device count, is usable there
+    loaded = wm.WorldModel.load(tmp_path / "wm")
+    assert _devices_of(loaded.params) == {1}
+    with data_parallel(2):
+        two = wm.WorldModel.load(tmp_path / "wm")
+        assert _devices_of(two.params) == {2}
+        enc = two.encode(dots, batch_size=8)
+    _close(two.params, got, rtol=0, atol=0)
+    assert np.isfinite(enc["feat"]).all()
 
 
 def test_vmapped_seeds_go_one_per_device_without_communication(cfg, dots):
