@@ -147,9 +147,10 @@ def estimate(sizes, seeds: int, variants: int = 2, methods: int = 1) -> dict:
     return {"device": str(jax.devices()[0]), "rows": rows, "probe_seconds": time.perf_counter() - t0}
 
 
-def table(est: dict) -> str:
-    lines = [f"Estimated wall-clock on {est['device']} (probe took {est['probe_seconds']:.0f} s; data, "
-             "encoding and evaluation not included):"]
+def table(est: dict, left_out: str = "data, encoding and evaluation") -> str:
+    """The estimate as printed before a run; ``left_out`` names the work the probe did not time."""
+    lines = [f"Estimated wall-clock on {est['device']} (probe took {est['probe_seconds']:.0f} s; "
+             f"{left_out} not included):"]
     for name, r in est["rows"].items():
         if "steps" in r:
             lines.append(f"  {name:14s} {r['steps']:>7d} steps x {1e3 * r['step_s']:7.1f} ms + compile "

@@ -19,18 +19,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from experiments._budget import _timed
+
 PROBE_STEPS = 4   # control steps of the probe rollout
-
-
-def _timed(fn, reps: int = 2) -> tuple[float, float]:
-    """(first-call seconds, then seconds per call) of ``fn()``."""
-    t0 = time.perf_counter()
-    jax.block_until_ready(fn())
-    first = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    for _ in range(reps):
-        jax.block_until_ready(fn())
-    return first, (time.perf_counter() - t0) / reps
 
 
 def _row(steps: int, first: float, per: float, per_steps: int, note: str) -> dict:
@@ -194,15 +185,9 @@ def estimate(sizes, setting: str = "normal", policy: str = "scripted", checkpoin
 
 
 def table(est: dict) -> str:
-    lines = [f"Estimated wall-clock on {est['device']} (probe took {est['probe_seconds']:.0f} s; encoding, "
-             "calibration, plots and the filter's own cost in the closed loop not included):"]
-    for name, r in est["rows"].items():
-        if "steps" in r:
-            lines.append(f"  {name:13s} {r['steps']:>7d} steps x {1e3 * r['step_s']:8.1f} ms + compile "
-                         f"{r['compile_s']:5.1f} s = {r['seconds']:7.0f} s  ({r['note']})")
-        else:
-            lines.append(f"  {name:13s} {'':>50s}= {r['seconds']:7.0f} s")
-    return "\n".join(lines)
+    from experiments import _budget
+
+    return _budget.table(est, "encoding, calibration, plots and the filter's own cost in the closed loop")
 
 
 __all__ = ["estimate", "table"]
