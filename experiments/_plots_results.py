@@ -68,6 +68,8 @@ def uncertainty_heatmaps(path: Path, eval_npz: dict, epsilon: float | None, num_
     labels = ["u = -1.25", "u = 0", "u = +1.25"]
     fig, axes = plt.subplots(u.shape[-1], len(idx), figsize=(3 * len(idx), 3 * u.shape[-1]), squeeze=False)
     lo, hi = np.nanpercentile(u, 1), np.nanpercentile(u, 99)
+    if epsilon is not None and np.isfinite(epsilon):
+        hi = max(hi, float(epsilon))           # keep eps_hat on the scale even where no state reaches it
     X, Y = np.meshgrid(xs, xs, indexing="ij")
     for a in range(u.shape[-1]):
         for c, i in enumerate(idx):
@@ -82,8 +84,11 @@ def uncertainty_heatmaps(path: Path, eval_npz: dict, epsilon: float | None, num_
                 ax.set_title(f"θ = {math.degrees(ths[i]):.0f}°")
             if c == 0:
                 ax.set_ylabel(labels[a] if a < 3 else f"a{a}")
-    fig.colorbar(im, ax=axes, shrink=0.6, label="uncertainty")
-    fig.suptitle(title or "epistemic uncertainty of each action (white: ε̂)")
+    cb = fig.colorbar(im, ax=axes, shrink=0.6, label="uncertainty")
+    if epsilon is not None and lo <= epsilon <= hi:
+        cb.ax.axhline(epsilon, color="c", linewidth=2.5)
+        cb.ax.text(-0.6, epsilon, "ε̂", transform=cb.ax.get_yaxis_transform(), va="center", ha="right", color="c")
+    fig.suptitle(title or "epistemic uncertainty of each action (white contour, cyan line on the bar: ε̂)")
     fig.savefig(path, dpi=90)
     plt.close(fig)
     return Path(path)

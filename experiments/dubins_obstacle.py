@@ -1,6 +1,6 @@
 """Dubins car with the disc obstacle: LatentSafe vs UNISafe (paper appendix table).
 
-    python -m experiments.dubins_obstacle --preset quick --out runs/dubins_obstacle
+    python -m experiments.dubins_obstacle --preset quick --seeds 3 --out runs/dubins_obstacle
 
 Pipeline per seed: grid ground truth -> 1000 expert + 50 random trajectories (+500 calibration)
 -> world model -> ensemble (log |JRD|; quick: pairwise C-S, see P.DEFAULT_UQ_METHOD) + conformal

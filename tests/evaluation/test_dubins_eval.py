@@ -131,3 +131,31 @@ def test_encode_states_shapes_and_bad_input(tiny_wm):
     with pytest.raises(ValueError, match=r"\(B, 3\)"):
         ev.encode_states(params, cfg, jnp.zeros((5, 2)), jax.random.PRNGKey(0), failure="obstacle",
                          image_size=32)
+
+
+def test_imagined_car_error_measures_metres_at_the_right_frames(tiny_wm, monkeypatch):
+    """Independent reference: a car driving straight at 1 m/s (0.05 m per step) and a 'world model'
+    whose decoder always draws the car where it truly was one step after the context. The error at
+    imagined step s must then be the distance the true car drove since: 0.05 (s - 1) m; an off-by-one
+    between imagined and true frames would shift every figure by 0.05 m."""
+    import unisafe_jax.world_model as W
+    from unisafe_jax.data.trajectories import Trajectories
+    from unisafe_jax.envs.dubins_render import render
+
+    cfg, params = tiny_wm
+    t_len, context, size = 28, 5, 32
+    states = np.stack([-0.7 + 0.05 * np.arange(t_len), np.full(t_len, 0.45), np.zeros(t_len)], -1).astype(np.float32)
+    imgs = np.asarray(render(jnp.asarray(states), size))
+    fixed = jnp.asarray(imgs[context + 1], jnp.float32) / 255.0        # the true frame at imagined step 1
+    monkeypatch.setattr(W, "decode", lambda p, c, feat: {"image": jnp.broadcast_to(fixed, feat.shape[:-1] + fixed.shape)})
+    action = np.zeros((1, t_len, 3), np.float32)
+    action[..., 1] = 1.0                                                   # u = 0: straight on
+    traj = Trajectories(obs={"image": imgs[None]}, action=action, label=np.ones((1, t_len), np.int8),
+                        state=states[None], is_first=(np.arange(t_len) == 0)[None],
+                        is_last=(np.arange(t_len) == t_len - 1)[None], length=np.array([t_len], np.int32))
+    out = ev.imagined_car_error(params, cfg, traj, jax.random.PRNGKey(0), context=context, horizon=20,
+                                steps=(1, 10, 20), batch_size=4)
+    assert out["steps"] == [1, 10, 20]
+    np.testing.assert_allclose(out["error_m"], [0.0, 0.45, 0.95], atol=0.02)
+    np.testing.assert_allclose(out["recon_error_m"], [0.0, 0.45, 0.95], atol=0.02)
+    assert out["vanished"] == [0.0, 0.0, 0.0] and out["count"] == [1, 1, 1]

@@ -197,8 +197,10 @@ class TrainConfig:
 
 _TRAIN = {
     "smoke": TrainConfig(steps=20, batch_size=4, seq_len=8, lr=1e-3, chunk=10, checkpoint_every=10),
+    # quick: lax.scan chunks on the CPU too -- its kernel-2 convolutions are matmuls (PatchConv), which
+    # XLA:CPU runs as fast inside a while loop; 1.4x the host loop's steps/s (25.8 vs 18.4, 2-core CPU)
     "quick": TrainConfig(steps=2000, batch_size=16, seq_len=16, lr=1e-3, chunk=100,
-                         checkpoint_every=500),
+                         checkpoint_every=500, scan_chunk="scan"),
     "paper": TrainConfig(),
     "blocks": TrainConfig(steps=200_000, batch_size=16, seq_len=64),
 }
