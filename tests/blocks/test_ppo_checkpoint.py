@@ -64,3 +64,29 @@ def test_resume_with_another_config_is_refused(tmp_path):
 
     with pytest.raises(ValueError, match=r"differs in \['hidden'\]"):
         ppo.train_ppo(dataclasses.replace(CFG, hidden=(16,)), out=tmp_path, env=Point())
+
+
+def _tree_bytes(d):
+    return {p.relative_to(d): p.read_bytes() for p in sorted(d.rglob("*")) if p.is_file()}
+
+
+def test_truncated_checkpoint_or_config_is_named_and_left_alone(tmp_path):
+    """A half-written PPO checkpoint (its tensorstore chunks cut in half) or config.json gets an error
+    that names the file, from the loader, from a resume and from load_policy; nothing on disk changes."""
+    import pytest
+
+    ppo.train_ppo(dataclasses.replace(CFG, num_timesteps=512), out=tmp_path, env=Point())
+    ck, _ = ppo.latest_checkpoint(tmp_path)
+    assert len(ppo.load_checkpoint(ck)) >= 2                       # intact: [normalizer, policy, ...]
+    for f in (ck / "d").iterdir():                                   # the OCDBT data files
+        f.write_bytes(f.read_bytes()[: f.stat().st_size // 2])
+    before = _tree_bytes(tmp_path)
+    with pytest.raises(ValueError, match=r"000000000512: this PPO checkpoint cannot be read .*truncated or corrupted"):
+        ppo.load_checkpoint(ck)
+    with pytest.raises(ValueError, match=r"this PPO checkpoint cannot be read"):
+        ppo.train_ppo(CFG, out=tmp_path, env=Point())                # resuming from it
+    assert _tree_bytes(tmp_path) == before
+    cfg_file = tmp_path / "config.json"
+    cfg_file.write_text(cfg_file.read_text()[:20])
+    with pytest.raises(ValueError, match=r"config.json: not valid JSON .*truncated"):
+        ppo.load_policy(tmp_path, env=None)

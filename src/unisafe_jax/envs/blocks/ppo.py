@@ -25,7 +25,7 @@ import jax.numpy as jnp
 
 from unisafe_jax.envs.blocks import task
 from unisafe_jax.envs.blocks.env import BlockPluckEnv, BlocksConfig
-from unisafe_jax.io import write_json
+from unisafe_jax.io import read_json, write_json
 
 
 @dataclasses.dataclass(frozen=True)
@@ -86,12 +86,26 @@ def latest_checkpoint(out: Path) -> tuple[Path | None, int]:
     return best, best_step
 
 
+def load_checkpoint(ck: Path):
+    """brax's PPO checkpoint loader (``[normalizer, policy, value]`` parameters) with an error that names
+    a checkpoint it cannot read (truncated or corrupted files raise from tensorstore / JSON deep inside
+    orbax); nothing on disk is changed."""
+    from brax.training.agents.ppo import checkpoint as brax_ckpt
+
+    try:
+        return brax_ckpt.load(str(Path(ck).resolve()))
+    except Exception as e:  # orbax / tensorstore / json raise many types; name the file instead
+        msg = " ".join(str(e).split())[:240]
+        raise ValueError(f"{ck}: this PPO checkpoint cannot be read ({type(e).__name__}: {msg}); it may be "
+                         "truncated or corrupted. Delete that directory to resume from the checkpoint before it, "
+                         "or use a fresh output directory") from e
+
+
 def train_ppo(cfg: PPOConfig = PPOConfig(), seed: int = 0, log: Callable = lambda *a: None,
               out: Optional[Path] = None, env=None) -> dict:
     """Train (resuming from ``out``'s latest checkpoint, if any) and checkpoint into ``out``; returns
     params, eval metrics, wall-clock and ``resumed_from`` (environment steps already done).
     ``env``: any vector-observation brax Env (default: the block task of ``cfg``)."""
-    from brax.training.agents.ppo import checkpoint as brax_ckpt
     from brax.training.agents.ppo import train as ppo_train
     _brax_jax_compat()
     env = make_env(cfg) if env is None else env
@@ -101,18 +115,18 @@ def train_ppo(cfg: PPOConfig = PPOConfig(), seed: int = 0, log: Callable = lambd
         out.mkdir(parents=True, exist_ok=True)
         restore, done = latest_checkpoint(out)
         if restore is not None and (out / "config.json").exists():
-            old = json.loads((out / "config.json").read_text())
+            old = read_json(out / "config.json")
             new = json.loads(json.dumps(dataclasses.asdict(cfg)))
             diff = sorted(k for k in new if k != "num_timesteps" and old.get(k) != new[k])
             if diff:
                 raise ValueError(f"{out}: its checkpoints were trained with another PPO config (differs in {diff}); "
                                  f"use a new output directory")
+        restored = None if restore is None else load_checkpoint(restore)   # a clear error, before any write
         write_json(out / "config.json", cfg)
         if restore is not None:
             log(f"[ppo] resuming from {restore} ({done} of {cfg.num_timesteps} environment steps done)")
-        if done >= cfg.num_timesteps:
-            return dict(params=brax_ckpt.load(str(restore)), metrics=[], final_reward=None, wall_s=0.0,
-                        resumed_from=done)
+            if done >= cfg.num_timesteps:
+                return dict(params=restored, metrics=[], final_reward=None, wall_s=0.0, resumed_from=done)
     history = []
     t0 = time.perf_counter()
 
@@ -154,15 +168,14 @@ def load_policy(path: Path, env: BlockPluckEnv):
     """Rollout policy from a saved PPO run (reads ``obs["state"]`` of a dict-obs env)."""
     from brax.training.agents.ppo import networks as ppo_networks
     path = Path(path)
-    raw = json.loads((path / "config.json").read_text())
+    raw = read_json(path / "config.json")
     raw["hidden"] = tuple(raw["hidden"])
     cfg = PPOConfig(**raw)
     nets = _networks(cfg)
-    from brax.training.agents.ppo import checkpoint as brax_ckpt
     ck, _ = latest_checkpoint(path)
     if ck is None:
         raise FileNotFoundError(f"{path}: no PPO checkpoint under {path / 'checkpoints'}")
-    params = brax_ckpt.load(str(ck.resolve()))
+    params = load_checkpoint(ck)
     inference = ppo_networks.make_inference_fn(nets)(params[:2], deterministic=True)
     return _BrainPolicy(inference)
 
