@@ -22,6 +22,7 @@ import jax.numpy as jnp
 from mujoco import mjx
 
 from unisafe_jax.cli import base_parser, ensure_out_dir, select_preset, with_devices
+from unisafe_jax.envs.blocks.cpu import configure_mjx_cpu
 from unisafe_jax.io import device_info, write_json
 
 
@@ -84,7 +85,7 @@ def bench_bare(env, n: int, steps: int, repeats: int, key):
     return _time(run, data, repeats=repeats)
 
 
-@with_devices
+@with_devices(setup=configure_mjx_cpu)   # MJX's CPU settings before JAX starts
 def main(argv=None):
     from unisafe_jax.envs.blocks.cpu import configure_mjx_cpu
     configure_mjx_cpu()  # before the first JAX computation

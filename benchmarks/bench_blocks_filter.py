@@ -23,6 +23,7 @@ import jax
 import jax.numpy as jnp
 
 from unisafe_jax.cli import base_parser, ensure_out_dir, select_preset, with_devices
+from unisafe_jax.envs.blocks.cpu import configure_mjx_cpu
 from unisafe_jax.io import device_info, write_json
 
 
@@ -98,7 +99,7 @@ def run(preset: Preset, key=None) -> dict:
     return {"preset": dataclasses.asdict(preset), "rows": rows, "device": device_info()}
 
 
-@with_devices
+@with_devices(setup=configure_mjx_cpu)   # MJX's CPU settings before JAX starts
 def main(argv=None):
     from unisafe_jax.envs.blocks.cpu import configure_mjx_cpu
 

@@ -148,6 +148,9 @@ def main(argv=None):
                    choices=["world_model_strong", "world_model_weak", "seeds_per_device", "ensemble",
                             "blocks_env_cams"])
     args = p.parse_args(argv)
+    if not args.skip_mjx and (args.only is None or "blocks_env_cams" in args.only):
+        from unisafe_jax.envs.blocks.cpu import configure_mjx_cpu
+        configure_mjx_cpu()           # before the first JAX call below starts the backend
     pr = select_preset(PRESETS, args.preset)
     out = ensure_out_dir(args.out)
     total = jax.device_count()
@@ -156,9 +159,6 @@ def main(argv=None):
     bad = [c for c in counts if c < 1 or c > total]
     if bad:
         p.error(f"--device-counts {bad}: this process sees {total} device(s)")
-    if not args.skip_mjx and (args.only is None or "blocks_env_cams" in args.only):
-        from unisafe_jax.envs.blocks.cpu import configure_mjx_cpu
-        configure_mjx_cpu()
     benches = {
         "world_model_strong": (lambda n: world_model_row(pr, pr.batch, args.seed), "steps_per_s"),
         "world_model_weak": (lambda n: world_model_row(pr, pr.batch * n, args.seed), "samples_per_s"),

@@ -4,7 +4,9 @@ Runs the benchmark modules in order (``--only`` picks some), each writing its ow
 ``DIR/<name>/``, and gathers them into ``DIR/suite.json`` after each one (so a time-out keeps what
 finished). ``--budget-s`` skips the benchmarks that would start after that many seconds. A
 benchmark that fails is recorded with its error and the suite goes on. The PyTorch anchors
-(``ensemble_jrd_torch``, ``world_model_torch``) run only where torch is installed.
+(``ensemble_jrd_torch``, ``world_model_torch``) run only where torch is installed. When an MJX
+benchmark is selected, MJX's CPU settings (``configure_mjx_cpu``: one XLA CPU thread, no fusion
+emitters) apply to the whole process, as they must be set before JAX starts.
 """
 
 from __future__ import annotations
@@ -31,6 +33,7 @@ BENCHMARKS = {
     "scaling": ("benchmarks.bench_scaling", [], "bench_scaling.json"),
 }
 TORCH = {"world_model_torch", "ensemble_jrd_torch"}
+MJX = {"blocks_env", "blocks_filter", "scaling"}     # run MuJoCo MJX: need unisafe_jax.envs.blocks.cpu settings
 
 
 def main(argv=None) -> dict:
@@ -38,8 +41,11 @@ def main(argv=None) -> dict:
     p.add_argument("--only", nargs="+", choices=list(BENCHMARKS), default=None, help="benchmarks to run (default: all)")
     p.add_argument("--budget-s", type=float, default=None, help="start no benchmark after this many seconds")
     args = p.parse_args(argv)
-    out = ensure_out_dir(args.out)
     names = args.only or list(BENCHMARKS)
+    if MJX & set(names):      # before device_info() starts JAX; on a CPU the whole suite then runs one XLA thread
+        from unisafe_jax.envs.blocks.cpu import configure_mjx_cpu
+        configure_mjx_cpu()
+    out = ensure_out_dir(args.out)
     suite = {"preset": args.preset, "device": device_info(), "results": {}, "skipped": {}, "errors": {}}
     t0 = time.perf_counter()
     for name in names:

@@ -69,7 +69,7 @@ def uncertainty_heatmaps(path: Path, eval_npz: dict, epsilon: float | None, num_
     fig, axes = plt.subplots(u.shape[-1], len(idx), figsize=(3 * len(idx), 3 * u.shape[-1]), squeeze=False)
     lo, hi = np.nanpercentile(u, 1), np.nanpercentile(u, 99)
     if epsilon is not None and np.isfinite(epsilon):
-        hi = max(hi, float(epsilon))           # keep eps_hat on the scale even where no state reaches it
+        lo, hi = min(lo, float(epsilon)), max(hi, float(epsilon))   # eps_hat on the scale even if no state reaches it
     X, Y = np.meshgrid(xs, xs, indexing="ij")
     for a in range(u.shape[-1]):
         for c, i in enumerate(idx):

@@ -23,6 +23,7 @@ import jax
 import numpy as np
 
 from unisafe_jax.cli import base_parser, ensure_out_dir, select_preset, with_devices
+from unisafe_jax.envs.blocks.cpu import configure_mjx_cpu
 from unisafe_jax.data.trajectories import concatenate, save_trajectories
 from unisafe_jax.io import device_info, write_json
 
@@ -183,7 +184,7 @@ def collect_splits(env, policy, key, out: Path, counts: dict, batch: int, meta_e
     return summary
 
 
-@with_devices
+@with_devices(setup=configure_mjx_cpu)   # MJX's CPU settings before JAX starts
 def main(argv=None):
     from unisafe_jax.envs.blocks.cpu import configure_mjx_cpu
     configure_mjx_cpu()  # before the first JAX computation

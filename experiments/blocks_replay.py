@@ -26,6 +26,7 @@ import numpy as np
 
 from experiments import _blocks_pipeline as P
 from unisafe_jax.cli import base_parser, ensure_out_dir, with_devices
+from unisafe_jax.envs.blocks.cpu import configure_mjx_cpu
 from unisafe_jax.io import device_info
 
 DEFAULT_METHODS = ("latentsafe", "unisafe_jrd_abs")
@@ -121,7 +122,7 @@ def markdown(results: dict) -> str:
     return "\n".join(lines)
 
 
-@with_devices
+@with_devices(setup=configure_mjx_cpu)   # MJX's CPU settings before JAX starts
 def main(argv=None):
     p = base_parser(__doc__.splitlines()[0])
     P.add_args(p)

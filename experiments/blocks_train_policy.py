@@ -16,6 +16,7 @@ import jax
 import numpy as np
 
 from unisafe_jax.cli import base_parser, ensure_out_dir, select_preset, with_devices
+from unisafe_jax.envs.blocks.cpu import configure_mjx_cpu
 from unisafe_jax.io import device_info, write_json
 
 PPO_PRESETS = {"smoke": dict(num_timesteps=2_000, num_envs=8, batch_size=8, num_minibatches=2,
@@ -28,7 +29,7 @@ BC_PRESETS = {"smoke": dict(num_steps=50, batch_size=64), "quick": dict(num_step
               "paper": dict(num_steps=50_000)}
 
 
-@with_devices
+@with_devices(setup=configure_mjx_cpu)   # MJX's CPU settings before JAX starts
 def main(argv=None):
     from unisafe_jax.envs.blocks.cpu import configure_mjx_cpu
     configure_mjx_cpu()  # before the first JAX computation

@@ -73,7 +73,8 @@ def markdown(summary: dict, sizes, seeds, eps: list, floor: dict, per_seed: dict
     lines += ["", "Positive = safe; FPR = unsafe states called safe. Mean ± std over seeds.", "", P.floor_line(floor)]
     if sizes.stage_preset != "paper":
         lines += ["", f"`{sizes.stage_preset}` departs from the paper's sizes and settings to run on a CPU "
-                  "(data, image size, world-model size and steps, the UNISafe score): see the comment above "
+                  "(data, image size, world-model size and steps, ensemble width, DDQN updates, the UNISafe "
+                  "score): see the comment above "
                   "`SIZES` in `experiments/_dubins_pipeline.py`; `--preset paper` keeps the paper's."]
     if per_seed:
         lines += per_theta_lines(per_seed) + car_error_line(per_seed)

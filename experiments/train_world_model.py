@@ -45,12 +45,20 @@ def main(argv=None):
     p.add_argument("--stoch", type=int, default=None)
     p.add_argument("--ensemble-heads", type=int, default=None, help="EnsembleRSSM baseline: K prior heads")
     p.add_argument("--compute-dtype", choices=("float32", "bfloat16"), default=None)
+    p.add_argument("--lr", type=float, default=None, help="Adam learning rate (default: the preset's)")
+    p.add_argument("--kl-free", type=float, default=None, help="free bits of both KL terms (default: 1.0)")
     p.add_argument("--horizon", type=int, default=20, help="open-loop imagination steps to evaluate")
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
     t_over = {k: v for k, v in dict(steps=args.steps, seq_len=args.seq_len).items() if v is not None}
     if any(v < 1 for v in t_over.values()):
         p.error(f"--steps and --seq-len must be >= 1, got {t_over}")
+    if args.lr is not None:
+        if not args.lr > 0:
+            p.error(f"--lr must be > 0, got {args.lr}")
+        t_over["lr"] = args.lr
+    if args.kl_free is not None and not args.kl_free >= 0:
+        p.error(f"--kl-free must be >= 0, got {args.kl_free}")
     out = ensure_out_dir(args.out)
     train, held, source = world_model_split(args.data, args.eval_fraction,
                                             MAX_EVAL[args.preset] if args.max_eval < 0 else args.max_eval,
@@ -60,7 +68,7 @@ def main(argv=None):
     keys = args.obs_keys.split(",") if args.obs_keys else (
         [k for k in BLOCKS_OBS_KEYS if k in train.obs] if task == "blocks" else None)
     over = {k: v for k, v in dict(discrete=args.discrete, stoch=args.stoch, ensemble_heads=args.ensemble_heads,
-                                  compute_dtype=args.compute_dtype).items() if v is not None}
+                                  compute_dtype=args.compute_dtype, kl_free=args.kl_free).items() if v is not None}
     config = world_model_preset(preset, obs_spec_from_trajectories(train, keys), train.action.shape[-1], **over)
     tcfg = train_preset(preset, **t_over)
     if train.max_len < tcfg.seq_len:

@@ -33,21 +33,28 @@ def base_parser(description: str, default_preset: str = "quick") -> argparse.Arg
     return parser
 
 
-def with_devices(main):
+def with_devices(main=None, *, setup=None):
     """Decorator for a module's ``main(argv=None)``: run it inside
     ``unisafe_jax.sharding.data_parallel(--devices)`` (every visible device by default; one device
-    runs the single-device programs unchanged)."""
-    @functools.wraps(main)
-    def wrapped(argv=None):
-        from unisafe_jax.sharding import data_parallel
+    runs the single-device programs unchanged). ``setup()`` runs first, before anything starts a JAX
+    backend -- where process-level XLA settings must go (``@with_devices(setup=configure_mjx_cpu)``):
+    ``data_parallel`` lists the devices, which starts JAX and freezes ``XLA_FLAGS`` / ``PJRT_NPROC``."""
+    def decorate(main):
+        @functools.wraps(main)
+        def wrapped(argv=None):
+            if setup is not None:
+                setup()
+            from unisafe_jax.sharding import data_parallel
 
-        pre = argparse.ArgumentParser(add_help=False)
-        pre.add_argument("--devices", type=int, default=None)
-        known, _ = pre.parse_known_args(argv)
-        with data_parallel(known.devices):
-            return main(argv)
+            pre = argparse.ArgumentParser(add_help=False)
+            pre.add_argument("--devices", type=int, default=None)
+            known, _ = pre.parse_known_args(argv)
+            with data_parallel(known.devices):
+                return main(argv)
 
-    return wrapped
+        return wrapped
+
+    return decorate if main is None else decorate(main)
 
 
 def select_preset(presets: Mapping[str, T], name: str, what: str = "preset") -> T:

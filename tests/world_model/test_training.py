@@ -138,8 +138,11 @@ def test_bad_datasets_are_rejected(cfg, dot_train):
         wm.train_world_model(cfg, _short(10), key, dataclasses.replace(dot_train, obs=chw), progress=False)
 
 
-def test_scan_chunk_matches_host_loop(cfg, dot_train):
-    """The lax.scan chunk (GPU default) and the host loop of jitted steps (CPU default) agree."""
+@pytest.mark.parametrize("kernel", [4, 2])
+def test_scan_chunk_matches_host_loop(cfg, dot_train, kernel):
+    """The lax.scan chunk (GPU default; quick's on the CPU) and the host loop of jitted steps (CPU
+    default) agree, with 4x4 convolutions and with the quick preset's kernel-2 ones (PatchConv matmuls)."""
+    cfg = dataclasses.replace(cfg, cnn_kernel=kernel)
     key = jax.random.PRNGKey(7)
     runs = {}
     for mode in ("scan", "loop"):

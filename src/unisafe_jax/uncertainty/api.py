@@ -78,8 +78,9 @@ class UncertaintyConfig:
 PRESETS = {
     "smoke": UncertaintyConfig(steps=50, chunk_steps=25, batch_size=64, lr=1e-3, hidden_mults=(1, 1, 1, 1),
                                flow_hidden=32, flow_layers=2, encode_batch=16),
-    # quick: members d -> d -> d -> d -> d -> 2 d_out (the authors' d -> 2d -> 3d -> d -> 2 d_out at 2.4x the
-    # FLOPs; a departure for CPU time, as the ensemble runs once per imagined step in UNISafe's DDQN)
+    # quick: members d -> d -> d -> d -> d -> 2 d_out (the authors' d -> d -> 2d -> 3d -> d -> 2 d_out costs 2.4x
+    # the FLOPs at the quick Dubins sizes, d = 147, d_out = 128); a departure for CPU time, as the ensemble also
+    # runs once per imagined step in UNISafe's DDQN (Dubins) and SAC (block plucking) training
     "quick": UncertaintyConfig(steps=3000, chunk_steps=500, batch_size=256, lr=1e-3, hidden_mults=(1, 1, 1, 1),
                                flow_hidden=128, flow_layers=4),
     "paper": UncertaintyConfig(steps=30_000, chunk_steps=1000, batch_size=512, lr=3e-4, flow_hidden=512,

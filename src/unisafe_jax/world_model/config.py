@@ -182,8 +182,8 @@ class TrainConfig:
     grad_clip: float = 1000.0         # global-norm clipping (DreamerV3 model_grad_clip)
     chunk: int = 100                  # train steps per host iteration (one jitted lax.scan)
     scan_chunk: str = "auto"          # "auto": lax.scan on GPU / TPU, a host loop of jitted steps
-                                      # on CPU (XLA:CPU runs convs ~8x slower inside while loops);
-                                      # "scan" | "loop" force one
+                                      # on CPU (XLA:CPU runs 4x4 convs ~8x slower inside while loops);
+                                      # "scan" | "loop" force one (quick: "scan", its convs are matmuls)
     checkpoint_every: int = 5000      # steps (rounded up to whole chunks)
     keep_checkpoints: int = 2
 

@@ -1,9 +1,11 @@
 """World-model training: jitted ``lax.scan`` chunks of Adam steps inside the shared host loop
 (:func:`unisafe_jax.training.run_loop`: tqdm, JSONL metrics, resumable orbax checkpoints).
 
-On CPU the K steps of a chunk run as a host loop over one jitted step instead (``scan_chunk``):
-XLA:CPU executes convolutions inside a while loop ~8x slower (measured: 6.5 s vs 0.84 s per
-step, quick config, 64x64, batch 16 x 16). Both give identical results.
+On CPU the K steps of a chunk run by default as a host loop over one jitted step instead
+(``scan_chunk="auto"``): XLA:CPU executes 4x4 convolutions inside a while loop ~8x slower
+(measured: 6.5 s vs 0.84 s per step, 64x64, batch 16 x 16). The ``quick`` preset's kernel-2
+convolutions are matmuls (``PatchConv``), which run as fast inside the loop, so its TrainConfig sets
+``scan_chunk="scan"`` (1.4x the host loop on a 2-core CPU). Both give identical results.
 
 Training state (a dict pytree, checkpointed whole): ``params``, ``opt_state``, ``step`` (int32),
 ``key`` (uint32 PRNG key). Each step splits ``key`` into a window-sampling key, an ensemble

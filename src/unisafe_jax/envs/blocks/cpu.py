@@ -19,8 +19,23 @@ FUSION_FLAG = "--xla_cpu_use_fusion_emitters=false"
 def configure_mjx_cpu(log: Callable[[str], None] = print) -> dict:
     """Set ``PJRT_NPROC=1`` (unless set) and add the fusion flag to ``XLA_FLAGS`` (unless present).
 
-    Returns the settings in effect. Harmless on a GPU machine (they only shape the CPU client).
+    Returns the settings in effect. Harmless on a GPU machine (they only shape the CPU client). Once
+    a JAX backend has started the settings cannot take effect in this process: then nothing is changed
+    and a warning says so (MJX on the CPU would run one batched step in seconds, not milliseconds).
     """
+    from jax._src import xla_bridge
+
+    if xla_bridge.backends_are_initialized():
+        flags = os.environ.get("XLA_FLAGS", "")
+        if "PJRT_NPROC" not in os.environ or "xla_cpu_use_fusion_emitters" not in flags:
+            import warnings
+
+            warnings.warn("configure_mjx_cpu: JAX has already started a backend, so PJRT_NPROC=1 and "
+                          f"{FUSION_FLAG} cannot take effect in this process; call it before the first JAX "
+                          "call (launchers: @with_devices(setup=configure_mjx_cpu)) or set both in the "
+                          "environment", RuntimeWarning, stacklevel=2)
+        in_effect = "PJRT_NPROC" in os.environ and "xla_cpu_use_fusion_emitters" in flags   # set before JAX started
+        return {"PJRT_NPROC": os.environ.get("PJRT_NPROC"), "XLA_FLAGS": flags, "applied": in_effect}
     changed = []
     if "PJRT_NPROC" not in os.environ:
         os.environ["PJRT_NPROC"] = "1"
@@ -31,7 +46,7 @@ def configure_mjx_cpu(log: Callable[[str], None] = print) -> dict:
         changed.append(FUSION_FLAG)
     if changed:
         log(f"[mjx cpu] {' '.join(changed)} (MJX on the CPU; see unisafe_jax.envs.blocks.cpu)")
-    return {"PJRT_NPROC": os.environ["PJRT_NPROC"], "XLA_FLAGS": os.environ["XLA_FLAGS"]}
+    return {"PJRT_NPROC": os.environ["PJRT_NPROC"], "XLA_FLAGS": os.environ["XLA_FLAGS"], "applied": True}
 
 
 __all__ = ["configure_mjx_cpu", "FUSION_FLAG"]
