@@ -70,9 +70,10 @@ class Sizes:
 # quick departs from the paper to run the whole path on a 2-core CPU in under 20 minutes (a run of the
 # pipeline, not a reproduction): 48 + 24 calibration trajectories of the scripted controller (paper 3000 + 100,
 # DreamerV3), 64^2 cameras (128^2), 100-step episodes (300; the scripted pulls end by ~80 steps), the
-# CPU-sized world model for 600 steps of batch 8 x 16 (paper: blocks preset, 200k of 16 x 64; 1.8 steps/s
-# here), ensemble 600 steps, SAC 3000 updates (200k), 32 closed-loop initial conditions (1000), and three
-# methods (paper: all of METHODS).
+# CPU-sized world model (the Dubins quick one: kernel-2 convs, lax.scan chunks) for 600 steps of batch 8 x 16
+# (paper: blocks preset, 200k of 16 x 64), ensemble members of constant width for 600 steps (the quick
+# uncertainty preset), SAC 3000 updates (200k), 32 closed-loop initial conditions (1000), and three methods
+# (paper: all of METHODS).
 SIZES = {
     "smoke": Sizes("smoke", "smoke", num_train=8, num_calibration=8, num_safe=0, collect_batch=8, max_steps=80,
                    image_size=64, wm_steps=20, uq_steps=20, reach_updates=100, eval_envs=4, eval_batch=4, trace=2,

@@ -1,21 +1,44 @@
-"""configure_mjx_cpu sets the two CPU settings MJX needs and keeps what the user set."""
+"""configure_mjx_cpu sets the two CPU settings MJX needs and keeps what the user set; once JAX has
+started it changes nothing and warns (the order through with_devices: tests/test_cli.py)."""
+
+import pytest
+from jax._src import xla_bridge
 
 from unisafe_jax.envs.blocks.cpu import FUSION_FLAG, configure_mjx_cpu
 
 
-def test_sets_missing_settings(monkeypatch):
+@pytest.fixture
+def fresh(monkeypatch):
+    """As in a process where no JAX backend has started yet (this test process has one)."""
+    monkeypatch.setattr(xla_bridge, "backends_are_initialized", lambda: False)
+
+
+def test_sets_missing_settings(monkeypatch, fresh):
     monkeypatch.delenv("PJRT_NPROC", raising=False)
     monkeypatch.setenv("XLA_FLAGS", "--xla_dump_to=/tmp/x")
     msgs = []
     got = configure_mjx_cpu(log=msgs.append)
-    assert got["PJRT_NPROC"] == "1"
+    assert got["PJRT_NPROC"] == "1" and got["applied"]
     assert got["XLA_FLAGS"] == f"--xla_dump_to=/tmp/x {FUSION_FLAG}"
     assert msgs and "PJRT_NPROC=1" in msgs[0]
 
 
-def test_keeps_user_settings(monkeypatch):
+def test_keeps_user_settings(monkeypatch, fresh):
     monkeypatch.setenv("PJRT_NPROC", "2")
     monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_use_fusion_emitters=true")
     msgs = []
     got = configure_mjx_cpu(log=msgs.append)
-    assert got == {"PJRT_NPROC": "2", "XLA_FLAGS": "--xla_cpu_use_fusion_emitters=true"} and not msgs
+    assert got == {"PJRT_NPROC": "2", "XLA_FLAGS": "--xla_cpu_use_fusion_emitters=true", "applied": True} and not msgs
+
+
+def test_after_jax_started_changes_nothing_and_warns(monkeypatch):
+    import jax
+
+    jax.devices()                                   # a backend runs from here on
+    monkeypatch.delenv("PJRT_NPROC", raising=False)
+    monkeypatch.setenv("XLA_FLAGS", "")
+    with pytest.warns(RuntimeWarning, match="already started a backend"):
+        got = configure_mjx_cpu(log=lambda m: None)
+    assert not got["applied"] and got["PJRT_NPROC"] is None
+    import os
+    assert "PJRT_NPROC" not in os.environ and os.environ["XLA_FLAGS"] == ""
