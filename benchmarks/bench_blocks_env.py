@@ -87,8 +87,6 @@ def bench_bare(env, n: int, steps: int, repeats: int, key):
 
 @with_devices(setup=configure_mjx_cpu)   # MJX's CPU settings before JAX starts
 def main(argv=None):
-    from unisafe_jax.envs.blocks.cpu import configure_mjx_cpu
-    configure_mjx_cpu()  # before the first JAX computation
     p = base_parser(__doc__.splitlines()[1])
     p.add_argument("--ppo", action="store_true", help="also time a short PPO training run")
     p.add_argument("--no-cams", action="store_true", help="skip the camera variant")

@@ -101,9 +101,6 @@ def run(preset: Preset, key=None) -> dict:
 
 @with_devices(setup=configure_mjx_cpu)   # MJX's CPU settings before JAX starts
 def main(argv=None):
-    from unisafe_jax.envs.blocks.cpu import configure_mjx_cpu
-
-    configure_mjx_cpu()
     p = base_parser(__doc__.splitlines()[0])
     args = p.parse_args(argv)
     preset = select_preset(PRESETS, args.preset)

@@ -115,9 +115,7 @@ def dry_run(args, sizes) -> dict:
     """``--dry-run``: time a few steps of every stage at the run's sizes, print the estimate, write
     nothing. Returns the estimate."""
     from experiments import _budget_blocks
-    from unisafe_jax.envs.blocks.cpu import configure_mjx_cpu
 
-    configure_mjx_cpu()
     est = _budget_blocks.estimate(sizes, args.setting, args.policy, args.policy_checkpoint)
     print(_budget_blocks.table(est), flush=True)
     return est

@@ -186,8 +186,6 @@ def collect_splits(env, policy, key, out: Path, counts: dict, batch: int, meta_e
 
 @with_devices(setup=configure_mjx_cpu)   # MJX's CPU settings before JAX starts
 def main(argv=None):
-    from unisafe_jax.envs.blocks.cpu import configure_mjx_cpu
-    configure_mjx_cpu()  # before the first JAX computation
     p = base_parser(__doc__.splitlines()[1])
     p.add_argument("--setting", choices=("normal", "hard"), default="normal")
     p.add_argument("--policy", choices=("scripted", "ppo", "bc"), default="scripted")

@@ -31,8 +31,6 @@ BC_PRESETS = {"smoke": dict(num_steps=50, batch_size=64), "quick": dict(num_step
 
 @with_devices(setup=configure_mjx_cpu)   # MJX's CPU settings before JAX starts
 def main(argv=None):
-    from unisafe_jax.envs.blocks.cpu import configure_mjx_cpu
-    configure_mjx_cpu()  # before the first JAX computation
     p = base_parser(__doc__.splitlines()[1])
     p.add_argument("--policy", choices=("ppo", "bc"), required=True)
     p.add_argument("--setting", choices=("normal", "hard"), default="normal")

@@ -27,14 +27,14 @@ def configure_mjx_cpu(log: Callable[[str], None] = print) -> dict:
 
     if xla_bridge.backends_are_initialized():
         flags = os.environ.get("XLA_FLAGS", "")
-        if "PJRT_NPROC" not in os.environ or "xla_cpu_use_fusion_emitters" not in flags:
+        in_effect = "PJRT_NPROC" in os.environ and "xla_cpu_use_fusion_emitters" in flags   # set before JAX started
+        if not in_effect:
             import warnings
 
             warnings.warn("configure_mjx_cpu: JAX has already started a backend, so PJRT_NPROC=1 and "
                           f"{FUSION_FLAG} cannot take effect in this process; call it before the first JAX "
                           "call (launchers: @with_devices(setup=configure_mjx_cpu)) or set both in the "
                           "environment", RuntimeWarning, stacklevel=2)
-        in_effect = "PJRT_NPROC" in os.environ and "xla_cpu_use_fusion_emitters" in flags   # set before JAX started
         return {"PJRT_NPROC": os.environ.get("PJRT_NPROC"), "XLA_FLAGS": flags, "applied": in_effect}
     changed = []
     if "PJRT_NPROC" not in os.environ:
