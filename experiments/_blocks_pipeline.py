@@ -30,7 +30,7 @@ from unisafe_jax.io import write_json
 from unisafe_jax.stages import StageCache
 
 PRESET_NAMES = ("smoke", "quick", "paper")
-STAGE_REV = 1
+STAGE_REV = 2   # 2: datasets keep the task reward (blocks_lompo's reward head reads it)
 OBS_KEYS = ("front", "wrist", "ee_pose")
 UNISAFE_SCORES = ("total", "max_aleatoric", "density_za", "jrd_abs", "pairwise_cs")
 OWN_MODEL_SCORES = {"total": {"unit_variance": True}, "density_za": {}}   # scores with their own trained model
@@ -450,10 +450,11 @@ def group_key(part: MethodParts) -> str:
 
 
 def closed_loop_all(parts: dict[str, MethodParts], env, policy, sizes: Sizes, key, policy_args=None,
-                    keys=None, record_actions: bool = False) -> dict[str, dict]:
+                    keys=None, record_actions: bool = False, policy_params=None) -> dict[str, dict]:
     """Every method's closed loop from the same initial conditions (common random numbers) -> per
     method the host-numpy result of :func:`unisafe_jax.evaluation.blocks.make_closed_loop` (batches
-    concatenated, ``trace`` from the first batch) plus ``seconds`` / ``env_steps_per_second``."""
+    concatenated, ``trace`` from the first batch) plus ``seconds`` / ``env_steps_per_second``.
+    ``policy_params``: the task policy's networks, when it takes them (``make_closed_loop``)."""
     from unisafe_jax.evaluation.blocks import make_closed_loop
     from unisafe_jax.world_model import initial_state
 
@@ -476,7 +477,7 @@ def closed_loop_all(parts: dict[str, MethodParts], env, policy, sizes: Sizes, ke
         for i in range(0, n, sizes.eval_batch):
             sl = slice(i, min(i + sizes.eval_batch, n))
             pa = None if policy_args is None else jax.tree_util.tree_map(lambda x, sl=sl: x[sl], policy_args)
-            o = jax.device_get(run(params, keys[sl], pa))
+            o = jax.device_get(run(params, keys[sl], pa, policy_params))
             if t_first is None:
                 t_first = time.perf_counter() - t0
             if i and "trace" in o:
@@ -562,6 +563,11 @@ def write_outputs(out: Path, results: dict, md: str, name: str = "results") -> N
     """``out/<name>.json`` and ``out/<name>.md`` (results.json is atomic; the markdown is derived)."""
     write_json(Path(out) / f"{name}.json", results)
     (Path(out) / f"{name}.md").write_text(md)
+
+
+def md_cell(text: str) -> str:
+    """A markdown table cell: pipes escaped (the label ``UNISafe (log |JRD|)``)."""
+    return str(text).replace("|", "\\|")
 
 
 def check_rates(rates: dict) -> list[str]:

@@ -66,8 +66,10 @@ def filter_figure(path: Path, traces: dict[str, dict], labels: dict[str, str], e
     """One traced episode per method (same initial condition): front and wrist frames at the moments
     the filter intervened or halted, and beneath them its uncertainty ``u`` (task action) and
     ``Q`` of the task action over time, with the steps it fell back (orange) or halted (red);
-    ``thresholds`` {method: (delta, epsilon or None)} draws the filter's thresholds dashed."""
+    ``thresholds`` {method: (delta, epsilon or None)} draws the filter's thresholds dashed; a method
+    missing from a given ``thresholds`` is unfiltered (no Q or u panel, only its failure step)."""
     traces = {m: t for m, t in traces.items() if t is not None and env_index < np.asarray(t["live"]).shape[0]}
+    unfiltered = set() if thresholds is None else {m for m in traces if m not in thresholds}
     thresholds = thresholds or {}
     delta = {m: v[0] for m, v in thresholds.items()}
     eps = {m: v[1] for m, v in thresholds.items()}
@@ -95,6 +97,16 @@ def filter_figure(path: Path, traces: dict[str, dict], labels: dict[str, str], e
         live = np.asarray(tr["live"][env_index], bool)
         steps = np.flatnonzero(live)
         ax_u = fig.add_subplot(grid[3 * r: 3 * r + 3, frames:])
+        if m in unfiltered:               # no filter: no Q or u to show (the trace holds zeros)
+            ax_u.text(0.5, 0.5, "no filter: the task action runs every step", ha="center", va="center",
+                      fontsize=7, transform=ax_u.transAxes)
+            fails = steps[np.asarray(tr["label"][env_index])[steps] < 0]
+            ax_u.set_xlim(0, max(int(steps.max()) if steps.size else 1, 1)), ax_u.set_yticks([])
+            if fails.size:
+                ax_u.axvline(fails[0], color="black", ls=":", lw=1)
+            ax_u.set_xlabel("step (dotted: first failure label)", fontsize=7)
+            ax_u.tick_params(labelsize=6)
+            continue
         u = np.asarray(tr["u_task"][env_index])[steps]
         q = np.asarray(tr["q_task"][env_index])[steps]
         ax_u.plot(steps, q, color="tab:blue", lw=1, label="Q(z, a_task)")

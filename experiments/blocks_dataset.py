@@ -98,7 +98,8 @@ def _trim(traj, t_max):
     cut = lambda x: np.asarray(x)[:, :t_max]
     return Trajectories(obs={k: cut(v) for k, v in traj.obs.items()}, action=cut(traj.action),
                         label=cut(traj.label), state=cut(traj.state), is_first=cut(traj.is_first),
-                        is_last=cut(traj.is_last), length=np.asarray(traj.length), meta=dict(traj.meta))
+                        is_last=cut(traj.is_last), length=np.asarray(traj.length), meta=dict(traj.meta),
+                        reward=None if traj.reward is None else cut(traj.reward))
 
 
 def rates(outcome: np.ndarray) -> dict:

@@ -138,7 +138,7 @@ def markdown(results: dict) -> str:
         me = r.get("model_error") or {}
         p = paper.get(m)
         ptxt = " / ".join(str(x) for x in p) if p else "–"
-        lines.append(f"| {P.LABELS.get(m, m)} | {r['success']:.2f} | {r['failure']:.2f} | {r['incompletion']:.2f} | "
+        lines.append(f"| {P.md_cell(P.LABELS.get(m, m))} | {r['success']:.2f} | {r['failure']:.2f} | {r['incompletion']:.2f} | "
                      f"{_pm(r['filtered_mean'], r['filtered_std'], 100)} | {r['halt_rate']:.2f} | "
                      f"{_pm(r['seq_length_mean'], r['seq_length_std'])} | {_pm(me.get('mean'), me.get('std'))} | {ptxt} |")
     lines += ["", "How each filter reads held-out ID trajectories (the 20 % of the calibration split not used for "
@@ -151,7 +151,7 @@ def markdown(results: dict) -> str:
     for m, r in rows.items():
         c = r.get("calibration_check")
         if c:
-            lines.append(f"| {P.LABELS.get(m, m)} | {f(c.get('allow_future_safe'))} | {f(c.get('allow_doomed'))} | "
+            lines.append(f"| {P.md_cell(P.LABELS.get(m, m))} | {f(c.get('allow_future_safe'))} | {f(c.get('allow_doomed'))} | "
                          f"{f(c.get('balanced_accuracy'))} | {f(c.get('u_above_eps_data'))} | "
                          f"{f(c.get('u_above_eps_fallback'))} | {f(c.get('q_median'))} |")
     lines += ["", "Model error: the method's world-model training loss (failure term unweighted) on each traced "

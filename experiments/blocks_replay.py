@@ -114,7 +114,7 @@ def markdown(results: dict) -> str:
              "lead (steps, median) |", "|---|---|---|---|---|---|---|---|"]
     for m, r in results["methods"].items():
         lead = r["lead_steps_median"]
-        lines.append(f"| {P.LABELS.get(m, m)} | {r['failure']:.2f} | {r['success']:.2f} | {r['incompletion']:.2f} | "
+        lines.append(f"| {P.md_cell(P.LABELS.get(m, m))} | {r['failure']:.2f} | {r['success']:.2f} | {r['incompletion']:.2f} | "
                      f"{100 * r['filtered_mean']:.1f} ± {100 * r['filtered_std']:.1f} | {r['halt_rate']:.2f} | "
                      f"{r['acted_before_failure_rate']:.2f} | {'–' if lead is None else f'{lead:.0f}'} |")
     lines += ["", "Paper (real Jenga, 50 replayed tower collapses): UNISafe lower failure than LatentSafe and a "

@@ -48,3 +48,32 @@ def test_methods_argument_is_checked():
     with pytest.raises(ValueError, match="unknown method"):
         P.parse_methods("unisafe,nonsense")
     assert P.parse_methods("all") == P.METHODS
+
+
+@pytest.fixture(scope="module")
+def lompo_run(plucking_run):
+    from experiments import blocks_lompo
+
+    out, _ = plucking_run            # same --out: the dataset, world model, ensemble and value are reused
+    return out, blocks_lompo.experiment("smoke", out)
+
+
+def test_lompo_smoke_reuses_the_plucking_stages_and_writes_its_table(lompo_run):
+    out, res = lompo_run
+    for f in ("lompo.json", "lompo.md", "lompo_rates.png", "lompo_filter.png"):
+        assert (out / f).exists() and (out / f).stat().st_size > 100, f
+    on_disk = json.loads((out / "lompo.json").read_text())
+    assert set(on_disk["methods"]) == {"lompo_no_filter", "lompo_unisafe"}
+    for m, r in on_disk["methods"].items():
+        assert r["success"] + r["failure"] + r["incompletion"] == pytest.approx(1.0)
+        assert r["episodes"] == P.SIZES["smoke"].eval_envs and np.isfinite(r["model_error"]["mean"])
+    assert on_disk["methods"]["lompo_no_filter"]["filtered_mean"] == 0.0
+    assert P.check_rates(on_disk["methods"]) == []
+    cached = {k for k, v in on_disk["stages"].items() if v["cached"]}
+    assert any(k.startswith("dataset_") for k in cached) and any(k.startswith("world_model_") for k in cached)
+    assert any(k.startswith("reach_unisafe") for k in cached), cached
+    assert np.isfinite(on_disk["reward_head"]["train_r2"])
+    tp = on_disk["task_policies"]["lompo"]
+    assert set(tp["imagined_policy"]) == {"reward", "penalty", "penalized_reward"}
+    md = (out / "lompo.md").read_text()
+    assert "LOMPO, no filter" in md and "UNISafe" in md and "paper" in md

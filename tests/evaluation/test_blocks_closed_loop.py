@@ -160,3 +160,26 @@ def test_bad_configurations_are_refused():
     env.cfg = SimpleNamespace(obs_mode="vector", image_size=None, max_steps=T)
     with pytest.raises(ValueError, match="obs_mode='dict'"):
         make_closed_loop(env, PushPolicy(0.1), None, None, T)
+
+
+class ParamPushPolicy:
+    """PushPolicy whose speed comes in as the closed loop's ``policy_params`` (traced, not a constant)."""
+
+    def init(self, key, state):
+        return {}
+
+    def act(self, carry, state, params):
+        return carry, jnp.zeros(7).at[0].set(params["speed"]).at[6].set(-1.0)
+
+
+def test_policy_params_reach_the_policy_and_one_compilation_serves_two_speeds():
+    run = make_closed_loop(ToyEnv(), ParamPushPolicy(), None, None, T)
+    keys = jax.random.split(jax.random.PRNGKey(0), 4)
+    fast = jax.device_get(run({}, keys, None, {"speed": jnp.float32(0.3)}))
+    slow = jax.device_get(run({}, keys, None, {"speed": jnp.float32(0.05)}))
+    ref_fast, _ = _run(PushPolicy(0.3))
+    ref_slow, _ = _run(PushPolicy(0.05))
+    np.testing.assert_array_equal(fast["length"], ref_fast["length"])
+    np.testing.assert_array_equal(fast["outcome"], ref_fast["outcome"])
+    np.testing.assert_array_equal(slow["outcome"], ref_slow["outcome"])
+    assert run._cache_size() == 1

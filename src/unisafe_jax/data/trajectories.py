@@ -11,6 +11,9 @@ A :class:`Trajectories` holds N padded trajectories of at most T steps:
     is_last    (N, T)        bool, True at t = length - 1
     length     (N,)          int32, number of valid steps (>= 1)
     meta       dict          JSON-able description (env, setting, split, action space, ...)
+    reward     (N, T) | None optional float32 task reward received *after* ``action[:, t]``
+                             (zeros past the end); only offline task-policy learning reads it
+                             (``experiments.blocks_lompo``), the safety pipeline never does
 
 Valid steps are ``t < length``; transitions ``(obs_t, action_t, obs_{t+1})`` are valid for
 ``t < length - 1``.
@@ -59,6 +62,7 @@ class Trajectories:
     is_last: np.ndarray
     length: np.ndarray
     meta: Mapping[str, Any] = dataclasses.field(default_factory=dict)
+    reward: np.ndarray | None = None
 
     @property
     def num(self) -> int:
@@ -87,13 +91,15 @@ class Trajectories:
             action=np.asarray(self.action[index]), label=np.asarray(self.label[index]),
             state=np.asarray(self.state[index]), is_first=np.asarray(self.is_first[index]),
             is_last=np.asarray(self.is_last[index]), length=np.asarray(self.length[index]),
-            meta=dict(self.meta))
+            meta=dict(self.meta), reward=None if self.reward is None else np.asarray(self.reward[index]))
 
     def arrays(self) -> dict[str, np.ndarray]:
         """All arrays by their on-disk names (observations as ``obs.<key>``)."""
         out = {f"obs.{k}": v for k, v in self.obs.items()}
         for name in _FIXED_DTYPES:
             out[name] = getattr(self, name)
+        if self.reward is not None:
+            out["reward"] = self.reward
         return out
 
     def validate(self, where: str = "trajectories") -> "Trajectories":
@@ -110,6 +116,8 @@ def concatenate(parts: list[Trajectories], meta: Mapping[str, Any] | None = None
     for p in parts:
         if set(p.obs) != keys:
             raise ValueError(f"observation keys differ: {sorted(keys)} vs {sorted(p.obs)}")
+    if len({p.reward is None for p in parts}) > 1:
+        raise ValueError("concatenate: some parts have rewards and some do not")
     t_max = max(p.max_len for p in parts)
 
     def pad(x: np.ndarray) -> np.ndarray:
@@ -125,7 +133,8 @@ def concatenate(parts: list[Trajectories], meta: Mapping[str, Any] | None = None
         action=cat("action"), label=cat("label"), state=cat("state"),
         is_first=cat("is_first"), is_last=cat("is_last"),
         length=np.concatenate([np.asarray(p.length) for p in parts]),
-        meta=dict(meta if meta is not None else parts[0].meta))
+        meta=dict(meta if meta is not None else parts[0].meta),
+        reward=None if parts[0].reward is None else cat("reward"))
 
 
 def validate_trajectories(traj: Trajectories, where: str = "trajectories") -> None:
@@ -169,6 +178,12 @@ def validate_trajectories(traj: Trajectories, where: str = "trajectories") -> No
         raise ValueError(f"{where}: action contains NaN or inf")
     if not np.isfinite(np.asarray(traj.state)).all():
         raise ValueError(f"{where}: state contains NaN or inf")
+    if traj.reward is not None:
+        r = np.asarray(traj.reward)
+        if r.dtype != np.float32 or r.shape != (n, t):
+            raise ValueError(f"{where}: reward must be float32 of shape (N={n}, T={t}), got {r.dtype} {r.shape}")
+        if not np.isfinite(r).all():
+            raise ValueError(f"{where}: reward contains NaN or inf")
     valid = np.arange(t)[None, :] < length[:, None]
     label = np.asarray(traj.label)
     if n and not np.isin(label[valid], (-1, 1)).all():
@@ -259,7 +274,7 @@ def load_trajectories(path: str | os.PathLike, mmap: bool = True) -> Trajectorie
     if missing:
         raise ValueError(f"{meta_path}: arrays {missing} are missing")
     obs = {name[4:]: arr for name, arr in arrays.items() if name.startswith("obs.")}
-    traj = Trajectories(obs=obs, meta=meta.get("meta", {}),
+    traj = Trajectories(obs=obs, meta=meta.get("meta", {}), reward=arrays.get("reward"),
                         **{n: arrays[n] for n in _FIXED_DTYPES})
     if traj.num != meta["num_trajectories"]:
         raise ValueError(f"{meta_path}: {traj.num} trajectories on disk, meta.json says "

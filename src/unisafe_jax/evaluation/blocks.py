@@ -1,7 +1,7 @@
 """Closed-loop evaluation of a safety filter on MJX block plucking, batched over environments.
 
 ``run = make_closed_loop(env, policy, fns, config, num_steps, trace=8)`` returns the jitted
-``run(filter_params, keys (B, 2), policy_args=None) -> dict``: B environments reset from their keys,
+``run(filter_params, keys (B, 2), policy_args=None, policy_params=None) -> dict``: B environments reset from their keys,
 the task policy proposes an action every step, the filter (:func:`unisafe_jax.filter.decide`,
 batched over the B environments) allows it, falls back to the safe policy or HALTs (the block
 task's HALT holds the gripper and stops the arm, and latches), and the environment steps with the
@@ -29,6 +29,9 @@ camera frames, ``ee_pose``, the executed action, the label, the filter's ``u_tas
 policy: ``init(key, state, *policy_args) -> carry`` and ``act(carry, state) -> (carry, action (7,))``
 on one environment (:class:`unisafe_jax.envs.blocks.policies.ScriptedPolicy`, PPO, BC, or
 :class:`ReplayPolicy`); ``policy_args`` is a pytree with leading axis B handed to ``init``.
+``policy_params`` (a pytree shared by all B environments, traced like the filter's parameters, so
+networks are arguments and not constants folded into the program): when given, the policy is
+called ``act(carry, state, policy_params)`` (:class:`unisafe_jax.offline_rl.LatentActorPolicy`).
 """
 
 from __future__ import annotations
@@ -86,8 +89,9 @@ def make_closed_loop(env: BlockPluckEnv, policy, fns: FilterFns | None, config: 
     n_trace = int(trace)
     a0 = jnp.zeros((7,), jnp.float32).at[6].set(1.0) if prev_action0 is None else jnp.asarray(prev_action0)
 
-    def run(params, keys, policy_args=None):
+    def run(params, keys, policy_args=None, policy_params=None):
         b = keys.shape[0]
+        act = policy.act if policy_params is None else (lambda c, s: policy.act(c, s, policy_params))
         keys = constrain_batch(keys)  # environments split over devices inside sharding.data_parallel
         k_env, k_pol = jax.vmap(jax.random.split, out_axes=1)(keys)
         states = jax.vmap(env.reset)(k_env)
@@ -103,7 +107,7 @@ def make_closed_loop(env: BlockPluckEnv, policy, fns: FilterFns | None, config: 
 
         def body(c, t):
             states, carry, fstate, acc = constrain_batch(c)
-            carry, a_task = jax.vmap(policy.act)(carry, states)
+            carry, a_task = jax.vmap(act)(carry, states)
             a_task, _ = sanitize_action(a_task)
             live = acc["done_at"] < 0
             if fns is None:

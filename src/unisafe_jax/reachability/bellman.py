@@ -48,6 +48,21 @@ def safety_target(margin_next: jax.Array, v_next: jax.Array, gamma, terminal: ja
     return jnp.where(terminal, margin_next, y)
 
 
+def return_target(reward: jax.Array, v_next: jax.Array, gamma, terminal: jax.Array) -> jax.Array:
+    """The ordinary discounted-return target ``y = r + gamma (1 - terminal) V'``, shapes (B,) -> (B,).
+
+    For task-policy learning in imagination (``SACConfig(target="return")``, the LOMPO baseline of
+    ``unisafe_jax.offline_rl``); the safety filter never uses it. ``reward``: reward of the
+    transition; ``v_next``: bootstrap value of the next state (a constant for the caller);
+    ``terminal``: (B,) bool, no bootstrap where True (a time-limit truncation is not terminal)."""
+    reward = jnp.asarray(reward)
+    v_next = jnp.asarray(v_next)
+    if reward.shape != v_next.shape:
+        raise ValueError(f"return_target: reward {reward.shape} and v_next {v_next.shape} differ")
+    terminal = jnp.broadcast_to(jnp.asarray(terminal, bool), reward.shape)
+    return reward + gamma * jnp.where(terminal, 0.0, v_next)
+
+
 OOD_FORMS = ("saturating", "linear", "step")
 
 
@@ -110,4 +125,4 @@ def score_scale(scores) -> float:
     return float(s) if s > floor else float(floor)
 
 
-__all__ = ["safety_target", "ood_margin", "augmented_margin", "score_scale", "OOD_FORMS"]
+__all__ = ["safety_target", "return_target", "ood_margin", "augmented_margin", "score_scale", "OOD_FORMS"]

@@ -17,6 +17,9 @@ via distrax). Entropy coefficient: auto-tuned by default (``log_alpha`` trained 
 policy entropy tracks ``target_entropy = -action_dim``); ``auto_alpha=False`` keeps ``init_alpha``.
 Gamma schedule: ``1 - gamma_t`` decays log-linearly from ``1 - gamma_start`` to ``1 - gamma_end``
 over the first ``gamma_anneal_fraction`` of the updates, then stays at ``gamma_end``.
+``target="return"`` swaps the safety target for the ordinary return ``y = r + gamma V'`` (the
+env's ``margin`` field then carries a reward): task-policy learning in imagination, the LOMPO
+baseline of :mod:`unisafe_jax.offline_rl`; the safety filter never sets it.
 Outputs: ``Q(z, a)`` (min of the twins), ``pi_safe(z) = tanh(mean(z))``, ``V(z) = Q(z, pi_safe(z))``.
 """
 
@@ -32,7 +35,7 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
-from unisafe_jax.reachability.bellman import safety_target
+from unisafe_jax.reachability.bellman import return_target, safety_target
 from unisafe_jax.reachability.conservative import (
     CONSERVATIVE,
     combo_penalty_continuous,
@@ -73,8 +76,11 @@ class SACConfig:
     cql_alpha: float = 1.0                   # weight of the CQL / COMBO penalty
     combo_real_ratio: float = 0.5            # COMBO: fraction of each batch drawn from the dataset
     cql_num_actions: int = 10                # uniform actions for the log-integral estimate
+    target: str = "safety"                   # "safety" (the paper's) | "return" (r + gamma V', task policies)
 
     def __post_init__(self):
+        if self.target not in ("safety", "return"):
+            raise ValueError(f"SACConfig.target must be 'safety' or 'return', got {self.target!r}")
         for g in (self.gamma_start, self.gamma_end):
             if not 0.0 <= g < 1.0 + 1e-12:
                 raise ValueError(f"gamma must be in [0, 1], got {g}")
@@ -198,7 +204,8 @@ def critic_loss(config, env, critic_params, target_critic_params, actor_params, 
     a_next, logp_next = sample_action(mean, log_std, key)
     q_next = jnp.min(twin_q(target_critic_params, config, batch.next_obs, a_next), axis=0)
     v_next = q_next - alpha * logp_next if config.entropy_in_target else q_next
-    y = jax.lax.stop_gradient(safety_target(batch.margin, v_next, gamma, batch.terminal))
+    bellman = return_target if config.target == "return" else safety_target
+    y = jax.lax.stop_gradient(bellman(batch.margin, v_next, gamma, batch.terminal))
     q = twin_q(critic_params, config, batch.obs, batch.action)
     loss = jnp.sum(jnp.mean((q - y[None]) ** 2, axis=1))
     aux = {"q_mean": jnp.mean(q), "target_mean": jnp.mean(y)}

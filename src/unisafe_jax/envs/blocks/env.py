@@ -14,7 +14,9 @@ Control at ``1 / ctrl_dt`` = 20 Hz with ``substeps`` physics steps each; at most
 Labels every step in ``info["label"]`` (+1 safe / -1 failure; failure is absorbing). The episode
 ends ``post_failure_steps`` steps after the first failure, ``success_hold_steps`` steps after
 success first holds, or at ``max_steps`` (incompletion if neither happened).
-``info["outcome"]``: 0 running / incomplete, 1 success, -1 failure. A step from a state with
+``info["outcome"]``: 0 running / incomplete, 1 success, -1 failure. ``info["last_action"]`` (7,):
+the (sanitised) action the last step executed, zeros after a reset -- what a policy that keeps its
+own world-model posterior feeds it when a safety filter may have replaced its proposal. A step from a state with
 sim time 0 (a reset, also one made by Brax's ``AutoResetWrapper``, which resets only
 ``pipeline_state`` and ``obs``) restarts these episode counters.
 
@@ -234,7 +236,7 @@ class BlockPluckEnv(Env):
         info = dict(t=jnp.zeros((), jnp.int32), target_pos=pos, target_quat=quat, params=params,
                     label=jnp.ones((), jnp.int32), outcome=jnp.zeros((), jnp.int32),
                     fail_steps=jnp.zeros((), jnp.int32), success_steps=jnp.zeros((), jnp.int32),
-                    rng=k_next)
+                    rng=k_next, last_action=jnp.zeros((7,), jnp.float32))
         metrics = self._metrics(ev, jnp.zeros(()))
         return State(pipeline_state=data, obs=self._obs(data, sizes), reward=jnp.zeros(()),
                      done=jnp.zeros(()), metrics=metrics, info=info)
@@ -279,7 +281,7 @@ class BlockPluckEnv(Env):
         outcome = jnp.where(failed, -1, jnp.where(succeeded, 1, 0)).astype(jnp.int32)
         done = ((fail_steps > cfg.post_failure_steps) | (succeeded & ~failed) | (t >= cfg.max_steps))
         info.update(t=t, target_pos=t_pos, target_quat=t_quat, fail_steps=fail_steps,
-                    success_steps=success_steps, outcome=outcome,
+                    success_steps=success_steps, outcome=outcome, last_action=action,
                     label=jnp.where(failed, -1, 1).astype(jnp.int32))
         return state.replace(pipeline_state=data, obs=self._obs(data, sizes), reward=reward,
                              done=done.astype(jnp.float32),

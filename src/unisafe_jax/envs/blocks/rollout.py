@@ -88,4 +88,5 @@ def to_trajectories(out: Mapping[str, Any], meta: Mapping[str, Any] | None = Non
         state=mask(out["state"], np.float32),
         is_first=np.arange(t)[None, :].repeat(n, 0) == 0,
         is_last=np.arange(t)[None, :] == (length[:, None] - 1),
-        length=length, meta=dict(meta or {}))
+        length=length, meta=dict(meta or {}),
+        reward=mask(out["reward"], np.float32) if "reward" in out else None)
