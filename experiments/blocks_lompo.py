@@ -50,6 +50,7 @@ class LompoPipeline(P.Pipeline):
     """The block stages plus the reward head and the task policy trained in imagination."""
 
     def reward_head(self, wm: dict, data: dict, seed: int) -> dict:
+        """The reward head on the world model's latents of the train split (stage record)."""
         from unisafe_jax.data.trajectories import load_trajectories
         from unisafe_jax.offline_rl.reward import PRESETS, RewardModel, fit_reward, reward_dataset
 
@@ -66,6 +67,8 @@ class LompoPipeline(P.Pipeline):
         return self._stage(f"reward_{wm['name']}", key_cfg, fn, load=lambda d: RewardModel.load(d / "head"))
 
     def lompo_policy(self, wm: dict, data: dict, uq: dict | None, reward: dict, seed: int, penalty: float) -> dict:
+        """The task policy trained in imagination on ``r_hat - penalty u / s`` (``uq`` None: no
+        penalty), from the train split's posteriors (stage record)."""
         from unisafe_jax.data.trajectories import load_trajectories
         from unisafe_jax.offline_rl import lompo
         from unisafe_jax.reachability.imagination import pool_from_encoded
@@ -85,9 +88,27 @@ class LompoPipeline(P.Pipeline):
                                progress=self.progress)
             policy.save(d / "policy")
             return policy.metrics, policy
-        tag = f"{penalty:g}".replace(".", "p")
+        tag = f"{penalty:g}".replace(".", "p") + ("" if uq is not None else "_nou")   # distinct names, distinct stages
         return self._stage(f"lompo_l{tag}_{wm['name']}", key_cfg, fn,
                            load=lambda d: lompo.TaskPolicy.load(d / "policy"))
+
+
+def action_check(model, score, task_policy, traj, key, max_rows: int = 4096) -> dict:
+    """How the penalty's score reads the dataset's states under three actions -- the data's own, the
+    task policy's and uniform random ones: mean ``u / s`` and the share with ``u > epsilon_hat``
+    (host floats). Up to ``max_rows`` valid steps of ``traj``, drawn with ``key``."""
+    enc = model.encode(traj)
+    m = traj.valid_mask()
+    feat, act = np.asarray(enc["feat"])[m], np.asarray(traj.action)[m]
+    idx = np.asarray(jax.random.permutation(key, len(feat)))[:max_rows]
+    feat, act = jax.numpy.asarray(feat[idx]), jax.numpy.asarray(act[idx])
+    rand = jax.random.uniform(jax.random.fold_in(key, 1), act.shape, minval=-1.0, maxval=1.0)
+    out = {"rows": int(len(idx))}
+    for name, a in (("data", act), ("policy", jax.jit(task_policy.act)(feat)), ("random", rand)):
+        u = np.asarray(score.score(feat, a))
+        out[name] = {"u_over_s": float(np.mean(u) / score.score_scale),
+                     "above_eps": float(np.mean(u > score.epsilon_hat))}
+    return out
 
 
 def experiment(preset: str = "quick", out="runs/blocks_plucking", *, setting: str = "normal",
@@ -131,6 +152,10 @@ def experiment(preset: str = "quick", out="runs/blocks_plucking", *, setting: st
         parts = {"lompo_no_filter": plain, "lompo_unisafe": unisafe} if name == "lompo" else {name: plain}
         got = P.closed_loop_all(parts, pipe.env, task, sizes, key, policy_params=pp)
         loops.update({name if name != "lompo" else m: r for m, r in got.items()})
+    from unisafe_jax.data.trajectories import load_trajectories
+    held = P.calibration_parts(load_trajectories(Path(data["dir"]) / "calibration"))[1]   # ID, not trained on
+    checks = {k: action_check(model, pipe.obj(pen_u), pipe.obj(v), held, jax.random.PRNGKey(seed))
+              for k, v in tasks.items()}
     rows = {}
     for m, res in loops.items():
         r = outcome_rates(res)
@@ -156,6 +181,7 @@ def experiment(preset: str = "quick", out="runs/blocks_plucking", *, setting: st
                "sizes": sizes, "methods": rows, "device": device_info(),
                "reward_head": pipe.records[reward["name"]]["summary"],
                "task_policies": {k: pipe.records[v["name"]]["summary"] for k, v in tasks.items()},
+               "action_check": checks,
                "seconds": {"total": time.perf_counter() - t0, "training": t_train, "stages": pipe.stage_seconds(),
                            "closed_loop": {m: r["seconds"] for m, r in loops.items()}},
                "stages": {k: {"hash": v["hash"], "summary": v["summary"], "cached": v.get("cached", False)}
@@ -200,6 +226,12 @@ def markdown(results: dict) -> str:
         a, b = tp.get("imagined_policy", {}), tp.get("imagined_random_actions", {})
         lines.append(f"| {k} | {f(a.get('reward'))} | {f(a.get('penalty'))} | {f(b.get('reward'))} | "
                      f"{f(b.get('penalty'))} |")
+    lines += ["", f"The penalty's score ({results['penalty_score']}) on held-out ID states under the data's actions, the "
+              "policy's and random ones: mean u / s, and the share above ε̂:", "",
+              "| policy | data: u / s | > ε̂ | policy: u / s | > ε̂ | random: u / s | > ε̂ |", "|---|---|---|---|---|---|---|"]
+    for k, c in results.get("action_check", {}).items():
+        cell = lambda n: f"{c[n]['u_over_s']:.1f} | {100 * c[n]['above_eps']:.0f} %"
+        lines.append(f"| {k} | {cell('data')} | {cell('policy')} | {cell('random')} |")
     lines += ["", "The paper's LOMPO uses an ensemble of RSSMs and the raw JRD (λ = 0.5); ours: SAC on the world "
               "model's prior with the UNISafe ensemble's pairwise C–S divergence in units of its ID spread. Model "
               "error: the world model's training loss on each traced executed trajectory.", ""]

@@ -245,6 +245,9 @@ def world_model_fns(wm_config, u_apply: Callable, solver: str, solver_config, nu
         return FilterFns(observe, get_feat, qf, sa, u, lambda a: acts[jnp.clip(a, 0, na - 1)], True,
                          num_actions=na)
     if solver == "sac":
+        if getattr(solver_config, "target", "safety") != "safety":
+            raise ValueError(f"a safety filter needs a safety value; this SAC was trained on the "
+                             f"{solver_config.target!r} target (a task policy's critic)")
         qf = lambda params, z, a: sac.q_value(params["q"]["critic"], solver_config, z, a)
         sa = lambda params, z: sac.safe_action(params["q"]["actor"], solver_config, env, z)
         return FilterFns(observe, get_feat, qf, sa, u, lambda a: a.astype(jnp.float32), False,

@@ -75,5 +75,7 @@ def test_lompo_smoke_reuses_the_plucking_stages_and_writes_its_table(lompo_run):
     assert np.isfinite(on_disk["reward_head"]["train_r2"])
     tp = on_disk["task_policies"]["lompo"]
     assert set(tp["imagined_policy"]) == {"reward", "penalty", "penalized_reward"}
+    chk = on_disk["action_check"]["lompo"]
+    assert chk["rows"] > 0 and all(0.0 <= chk[k]["above_eps"] <= 1.0 for k in ("data", "policy", "random"))
     md = (out / "lompo.md").read_text()
     assert "LOMPO, no filter" in md and "UNISafe" in md and "paper" in md

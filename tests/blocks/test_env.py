@@ -194,6 +194,11 @@ def test_actions_clipped_and_nan_zeroed(sim):
     # env 1's y-command of 50 acts as a full +1 step (clipped), not 50 steps' worth
     lead = np.asarray(s2.info["target_pos"])[1] - np.asarray(s.info["target_pos"])[1]
     assert lead[1] == pytest.approx(env.cfg.ik.pos_scale, abs=1e-4)
+    # info["last_action"]: zeros after reset, then the action as executed (NaN -> 0, clipped)
+    np.testing.assert_array_equal(np.asarray(s.info["last_action"]), np.zeros((B, 7)))
+    want = np.asarray(_open()).copy()
+    want[1, 1] = 1.0
+    np.testing.assert_array_equal(np.asarray(s2.info["last_action"]), want)
 
 
 def test_ik_math_helpers():

@@ -64,6 +64,30 @@ def test_sac_return_target_bootstraps_through_time_limits():
     np.testing.assert_allclose(np.asarray(q), 2.0, atol=0.1)
 
 
+def test_sac_soft_return_target_adds_the_entropy_bonus():
+    # reward 1, gamma 0.5, fixed alpha 0.5, entropy in the target: the actor maximises entropy (Q does
+    # not depend on the action), so V' = Q - alpha E[log pi] and Q = (1 - gamma alpha E[log pi]) / (1 - gamma)
+    # with -E[log pi] the entropy of a near-uniform tanh-Gaussian on [-1, 1] (at most log 2): Q in (2, 2.35]
+    env = _const_env(lambda a: jnp.ones(a.shape[:1]), terminal=False, horizon=3)
+    cfg = dataclasses.replace(SMALL, auto_alpha=False, init_alpha=0.5, entropy_in_target=True, num_updates=3000)
+    state, hist, _ = sac.sac_train(cfg, env, jax.random.PRNGKey(2), progress=False)
+    ent = hist[-1]["entropy"]
+    q = np.asarray(sac.q_value(state.critic_params, cfg, jnp.zeros((4, 1)), jnp.linspace(-0.9, 0.9, 4)[:, None]))
+    assert 0.4 < ent <= np.log(2.0) + 0.02, ent
+    np.testing.assert_allclose(q, (1.0 + 0.5 * 0.5 * ent) / 0.5, atol=0.1)
+    assert q.min() > 2.1
+
+
+def test_a_return_critic_is_refused_as_a_safety_value():
+    from unisafe_jax.filter import world_model_fns
+    from unisafe_jax.reachability.api import ReachabilityConfig, _ActionSpace, resolve_solver
+
+    with pytest.raises(ValueError, match="safety value"):
+        world_model_fns(None, lambda p, z, a: z[:, 0], "sac", SMALL, env=_ActionSpace(1))
+    with pytest.raises(ValueError, match="safety target"):
+        resolve_solver(ReachabilityConfig(solver="sac", solver_config=SMALL), False, 1)
+
+
 def _smoke_world_model(action_dim=3):
     from unisafe_jax.world_model import init_world_model, world_model_preset
 
@@ -114,9 +138,11 @@ def test_lompo_config_checks_and_sac_settings():
             LompoConfig(**bad)
 
 
-def test_latent_policy_follows_the_executed_actions_like_observe(tmp_path):
-    """Stepping the policy through a sequence gives actor(feat) of ``observe``'s posterior, with the
-    previous action read from the env (what was executed), not from the policy's own proposals."""
+def test_latent_policy_follows_the_executed_actions_like_observe():
+    """Stepping the policy through two episodes back to back gives actor(feat) of ``observe``'s
+    posterior, with the previous action read from the env (what was executed), not from the policy's
+    own proposals, and the posterior restarted where the second episode begins (t = 0 there, although
+    the carry and ``last_action`` still hold the first episode's)."""
     from unisafe_jax.world_model import get_feat, observe
 
     wm = _smoke_world_model()
@@ -130,18 +156,26 @@ def test_latent_policy_follows_the_executed_actions_like_observe(tmp_path):
     params = {"wm": wm.params, "actor": {"w": jnp.float32(0.7)}}
     carry = pol.init(None, None)
     got = []
+    start2 = 3                                   # the second episode begins at index 3
     for i in range(t):
-        last = executed[0, i - 1] if i else np.zeros(3, np.float32)
+        last = executed[0, i - 1] if i else np.zeros(3, np.float32)      # stale at i = start2, on purpose
+        ti = i if i < start2 else i - start2
         state = SimpleNamespace(obs={k: jnp.asarray(v[0, i]) for k, v in obs.items()},
-                                info={"t": jnp.int32(i), "last_action": jnp.asarray(last)})
+                                info={"t": jnp.int32(ti), "last_action": jnp.asarray(last)})
         carry, a = pol.act(carry, state, params)
         got.append(np.asarray(a))
     is_first = np.zeros((1, t), bool)
-    is_first[0, 0] = True
+    is_first[0, [0, start2]] = True
     post, _ = observe(wm.params, wm.config, {k: jnp.asarray(v) for k, v in obs.items()}, jnp.asarray(executed),
                       jnp.asarray(is_first), jax.random.PRNGKey(0), sample=False)
     want = np.asarray(actor(params["actor"], get_feat(post)[0]))
     np.testing.assert_allclose(np.stack(got), want, rtol=1e-4, atol=1e-5)
+    # and the restart matters: a run that never restarts differs at the second episode
+    no_restart, _ = observe(wm.params, wm.config, {k: jnp.asarray(v) for k, v in obs.items()},
+                            jnp.asarray(executed), jnp.asarray(is_first & (np.arange(t) == 0)),
+                            jax.random.PRNGKey(0), sample=False)
+    other = np.asarray(actor(params["actor"], get_feat(no_restart)[0]))
+    assert np.abs(other[start2:] - want[start2:]).max() > 1e-3
 
 
 def test_task_policy_save_load(tmp_path):

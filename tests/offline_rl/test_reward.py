@@ -80,6 +80,23 @@ def test_trajectories_keep_rewards_on_disk_and_through_select(tmp_path):
         save_trajectories(tmp_path / "f", dataclasses.replace(traj, reward=traj.reward[:, :2]))
 
 
+def test_concatenate_pads_rewards_and_refuses_a_mix():
+    from unisafe_jax.data.trajectories import concatenate
+
+    a, b = _traj(), _traj(n=2, t=5)
+    b = b.select(np.arange(2))
+    short = dataclasses.replace(b, **{k: np.asarray(getattr(b, k))[:, :4] for k in
+                                     ("action", "label", "state", "is_first", "is_last", "reward")},
+                                obs={"v": np.asarray(b.obs["v"])[:, :4]}, length=np.array([4, 3], np.int32))
+    short = dataclasses.replace(short, is_last=np.arange(4)[None] == (short.length[:, None] - 1))
+    cat = concatenate([a, short])
+    assert cat.reward.shape == (5, 5)
+    np.testing.assert_array_equal(cat.reward[3:, :4], short.reward)
+    np.testing.assert_array_equal(cat.reward[3:, 4], 0.0)
+    with pytest.raises(ValueError, match="some parts have rewards"):
+        concatenate([a, _traj(reward=False)])
+
+
 def test_reward_dataset_rows_and_a_dataset_without_rewards():
     traj = _traj()
 
@@ -87,8 +104,11 @@ def test_reward_dataset_rows_and_a_dataset_without_rewards():
         def encode(self, tr, key=None):
             return {"feat": np.asarray(tr.obs["v"])}
     rows = reward_dataset(FakeWM(), traj)
-    assert rows["feat"].shape == (12, 2) and rows["reward"].shape == (12,)
-    np.testing.assert_array_equal(rows["group"], np.repeat([0, 1, 2], [5, 3, 4]))
-    np.testing.assert_array_equal(rows["reward"][5:8], traj.reward[1, :3])
+    # transitions t < length - 1 of lengths 5, 3, 4 (the last step's action came after the episode)
+    assert rows["feat"].shape == (9, 2) and rows["reward"].shape == (9,)
+    np.testing.assert_array_equal(rows["group"], np.repeat([0, 1, 2], [4, 2, 3]))
+    np.testing.assert_array_equal(rows["reward"][4:6], traj.reward[1, :2])
+    np.testing.assert_array_equal(rows["action"][6:9], traj.action[2, :3])
+    np.testing.assert_array_equal(rows["feat"][:4], traj.obs["v"][0, :4])
     with pytest.raises(ValueError, match="carry no reward"):
         reward_dataset(FakeWM(), _traj(reward=False))

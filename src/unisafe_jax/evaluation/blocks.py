@@ -73,7 +73,7 @@ def _call_init(policy, keys, states, policy_args):
 def make_closed_loop(env: BlockPluckEnv, policy, fns: FilterFns | None, config: FilterConfig | None,
                      num_steps: int | None = None, trace: int = 0, obs_keys=("front", "wrist", "ee_pose"),
                      latent0=None, prev_action0=None, record_actions: bool = False):
-    """Jitted ``run(filter_params, keys, policy_args=None) -> dict`` (module docstring).
+    """Jitted ``run(filter_params, keys, policy_args=None, policy_params=None) -> dict`` (module docstring).
 
     latent0: a batch-1 initial latent of the filter's world model (``initial_state(config, (1,))``),
     broadcast to B; needed with ``fns``. prev_action0: (7,) command a HALT at t = 0 holds (default:

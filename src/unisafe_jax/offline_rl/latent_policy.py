@@ -4,7 +4,9 @@
 observation, the previous *executed* action and ``is_first``) and returns ``actor(feat)``. The
 previous action is read from the environment (``state.info["last_action"]``, what the block env
 executed): under a safety filter the executed action may be the fallback, not the policy's own
-proposal, and the posterior must follow what happened. Networks come in as the closed loop's
+proposal, and the posterior must follow what happened. A first step (sim time 0, or ``t == 0`` for
+states without a simulator) restarts the posterior (``is_first``: previous state and action
+zeroed), also after an auto-reset that left the old episode's ``last_action`` behind. Networks come in as the closed loop's
 ``policy_params = {"wm": world-model params, "actor": actor params}`` (traced, not folded into the
 program). The filter keeps a posterior of its own (the same computation twice when both use the
 same world model; kept separate so the policy is any policy to the filter).
@@ -21,6 +23,16 @@ from typing import Any, Callable
 
 import jax
 import jax.numpy as jnp
+
+
+def _is_first(state) -> jax.Array:
+    """Whether ``state`` starts an episode: sim time 0 when the state has an MJX ``pipeline_state``
+    (Brax's ``AutoResetWrapper`` swaps in a fresh one but leaves ``info`` alone -- the block env's own
+    test), else ``info["t"] == 0``."""
+    ps = getattr(state, "pipeline_state", None)
+    if ps is not None and hasattr(ps, "time"):
+        return jnp.asarray(ps.time) <= 0.0
+    return jnp.asarray(state.info["t"]) == 0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -44,7 +56,7 @@ class LatentActorPolicy:
 
         obs = {k: state.obs[k][None] for k in self.obs_keys}
         prev = jnp.asarray(state.info["last_action"], jnp.float32)[None]
-        first = (jnp.asarray(state.info["t"]) == 0)[None]
+        first = _is_first(state)[None]
         post, _ = obs_step(params["wm"], self.wm_config, carry["latent"], prev, obs, first, jax.random.PRNGKey(0),
                            sample=False)
         action = self.actor(params["actor"], get_feat(post))[0]

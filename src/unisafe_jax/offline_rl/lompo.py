@@ -68,6 +68,7 @@ def sac_config(config: LompoConfig) -> sac.SACConfig:
 
 @struct.dataclass
 class PenalizedEnvParams:
+    """The traced parameters of :func:`penalized_env`: networks, start pool, lambda and s."""
     wm_params: Any
     u_params: Any
     reward_params: Any
@@ -141,6 +142,7 @@ class TaskPolicy:
         return lambda actor_params, feat: sac.safe_action(actor_params, cfg, space, feat)
 
     def save(self, directory) -> Path:
+        """Write ``params.msgpack`` and ``task_policy.json`` (SAC config, lambda, metrics) -> the directory."""
         from flax import serialization
 
         from unisafe_jax.io import atomic_write_bytes, write_json
@@ -155,6 +157,7 @@ class TaskPolicy:
 
     @classmethod
     def load(cls, directory) -> "TaskPolicy":
+        """Rebuild a policy written by :meth:`save`."""
         from flax import serialization
 
         from unisafe_jax.io import read_json
@@ -167,21 +170,25 @@ class TaskPolicy:
                    metrics=dict(info.get("metrics", {})))
 
 
-def imagined_returns(env: ImaginationEnv, act_fn, key, batch: int = 512) -> dict:
+def imagined_returns(env: ImaginationEnv, act_fn, act_params, key, batch: int = 512) -> dict:
     """Mean per-step reward, penalty and penalised reward of ``horizon``-step imagined rollouts under
-    ``act_fn(key, obs (B, F)) -> (B, A)`` from ``batch`` starts (host floats)."""
-    k0, key = jax.random.split(key)
-    state = env.reset(k0, batch)
+    ``act_fn(act_params, key, obs (B, F)) -> (B, A)`` from ``batch`` starts (host floats). The env and
+    ``act_params`` are arguments of the jitted rollout (not constants folded into it)."""
+    def rollout(env, act_params, key):
+        k0, key = jax.random.split(key)
+        inner = env.reset_fn(env.params, k0, batch)
 
-    def body(s, k):
-        k_a, k_s = jax.random.split(k)
-        a = act_fn(k_a, s.obs)
-        _, r_pen, _, info = env.step_fn(env.params, s.inner, a, k_s)
-        s2, _ = env.step(s, a, k_s)
-        return s2, (info["reward"], info["penalty"], r_pen)
+        def body(inner, k):
+            k_a, k_s = jax.random.split(k)
+            a = act_fn(act_params, k_a, env.obs_fn(env.params, inner))
+            inner, r_pen, _, info = env.step_fn(env.params, inner, a, k_s)
+            return inner, (info["reward"], info["penalty"], r_pen)
 
-    _, (r, pen, rp) = jax.jit(lambda s, ks: jax.lax.scan(body, s, ks))(state, jax.random.split(key, env.horizon))
-    return {"reward": float(jnp.mean(r)), "penalty": float(jnp.mean(pen)), "penalized_reward": float(jnp.mean(rp))}
+        _, out = jax.lax.scan(body, inner, jax.random.split(key, env.horizon))
+        return jax.tree_util.tree_map(jnp.mean, out)
+
+    r, pen, rp = jax.jit(rollout)(env, act_params, key)
+    return {"reward": float(r), "penalty": float(pen), "penalized_reward": float(rp)}
 
 
 def fit(config: LompoConfig, key, world_model, uncertainty, reward: RewardModel, starts: StartPool, *,
@@ -197,10 +204,10 @@ def fit(config: LompoConfig, key, world_model, uncertainty, reward: RewardModel,
                                                   "critic": jax.device_get(state.critic_params)},
                         action_dim=int(world_model.config.action_dim), penalty=float(config.penalty))
     actor = policy.actor_fn()
-    learnt = imagined_returns(env, lambda k, obs: actor(state.actor_params, obs), k_eval)
+    learnt = imagined_returns(env, lambda p, k, obs: actor(p, obs), state.actor_params, k_eval)
     a_dim = policy.action_dim
-    rand = imagined_returns(env, lambda k, obs: jax.random.uniform(k, (obs.shape[0], a_dim), minval=-1.0,
-                                                                    maxval=1.0), k_eval)
+    rand = imagined_returns(env, lambda p, k, obs: jax.random.uniform(k, (obs.shape[0], a_dim), minval=-1.0,
+                                                                       maxval=1.0), None, k_eval)
     last = hist[-1] if hist else {}
     metrics = {"updates": int(sc.num_updates), "seconds": float(seconds),
                "final": {k: float(v) for k, v in last.items() if isinstance(v, (int, float))},

@@ -30,6 +30,8 @@ from flax import struct
 
 @dataclasses.dataclass(frozen=True)
 class RewardConfig:
+    """The head's MLP widths, AdamW settings, training steps (in jitted chunks) and the share of
+    trajectories held out for the R²."""
     hidden: tuple[int, ...] = (256, 256)
     lr: float = 1e-3
     weight_decay: float = 1e-4
@@ -84,7 +86,7 @@ class RewardModel:
         return reward_apply(self.params, self.config, self.mean, self.std, feat, action)
 
     def save(self, directory) -> Path:
-        """``params.msgpack`` and ``reward.json`` (config, standardisation, metrics)."""
+        """Write ``params.msgpack`` and ``reward.json`` (config, standardisation, metrics) -> the directory."""
         from flax import serialization
 
         from unisafe_jax.io import atomic_write_bytes, write_json
@@ -98,6 +100,7 @@ class RewardModel:
 
     @classmethod
     def load(cls, directory) -> "RewardModel":
+        """Rebuild a head written by :meth:`save`."""
         from flax import serialization
 
         from unisafe_jax.io import read_json
@@ -111,14 +114,18 @@ class RewardModel:
 
 
 def reward_dataset(world_model, traj, key=None) -> dict:
-    """Rows of every valid step of ``traj``: ``feat`` (M, F) posterior means, ``action`` (M, A),
-    ``reward`` (M,) received after the action, ``group`` (M,) trajectory index. Needs
-    ``traj.reward`` (datasets collected by ``experiments.blocks_dataset`` keep it)."""
+    """Rows of every transition ``t < length - 1`` of ``traj``: ``feat`` (M, F) posterior means,
+    ``action`` (M, A), ``reward`` (M,) received after the action, ``group`` (M,) trajectory index.
+    The last valid step is left out: in an episode that ended, its action was taken from the
+    terminal state, after the episode was over (the rollout keeps stepping). Needs ``traj.reward``
+    (datasets collected by ``experiments.blocks_dataset`` keep it)."""
     if traj.reward is None:
         raise ValueError("these trajectories carry no reward (collected before rewards were kept?): "
                          "re-collect the dataset, e.g. into a fresh --out directory")
     enc = world_model.encode(traj, key)
-    m = traj.valid_mask()
+    m = np.arange(traj.max_len)[None, :] < (np.asarray(traj.length)[:, None] - 1)
+    if not m.any():
+        raise ValueError("reward_dataset: no transitions (every trajectory has a single step)")
     group = np.broadcast_to(np.arange(traj.num)[:, None], m.shape)[m]
     return {"feat": np.asarray(enc["feat"])[m].astype(np.float32),
             "action": np.asarray(traj.action)[m].astype(np.float32),
@@ -157,7 +164,7 @@ def fit_reward(config: RewardConfig, key, feat, action, reward, group=None, *, w
     group = np.arange(len(reward)) if group is None else np.asarray(group)
     k_split, k_init, k_train = jax.random.split(key, 3)
     ids = np.unique(group)
-    n_held = int(round(config.holdout_fraction * len(ids)))
+    n_held = min(int(round(config.holdout_fraction * len(ids))), len(ids) - 1)   # keep >= 1 group to train on
     held_ids = np.asarray(jax.random.permutation(k_split, ids))[:n_held] if len(ids) > 1 else ids[:0]
     held = np.isin(group, held_ids)
     tr = ~held
@@ -170,19 +177,22 @@ def fit_reward(config: RewardConfig, key, feat, action, reward, group=None, *, w
     tx = optax.adamw(config.lr, weight_decay=config.weight_decay)
     n = int(y.shape[0])
 
-    def loss_fn(p, i):
-        return jnp.mean((model.apply({"params": p}, x_f[i], x_a[i]) - y[i]) ** 2)
+    def loss_fn(p, data, i):
+        f, a, t = data
+        return jnp.mean((model.apply({"params": p}, f[i], a[i]) - t[i]) ** 2)
 
-    @partial(jax.jit, static_argnums=1)
-    def chunk(state, length):
+    @partial(jax.jit, static_argnums=2)
+    def chunk_jit(state, data, length):     # the rows are an argument, not constants in the program
         def step(s, _):
             k, k_b = jax.random.split(s.key)
             i = jax.random.randint(k_b, (config.batch_size,), 0, n)
-            loss, g = jax.value_and_grad(loss_fn)(s.params, i)
+            loss, g = jax.value_and_grad(loss_fn)(s.params, data, i)
             upd, opt = tx.update(g, s.opt_state, s.params)
             return _State(optax.apply_updates(s.params, upd), opt, k, s.step + 1), loss
         state, losses = jax.lax.scan(step, state, None, length=length)
         return state, {"loss": jnp.mean(losses)}
+
+    chunk = lambda state, length: chunk_jit(state, (x_f, x_a, y), length)
 
     state = _State(params, tx.init(params), k_train, jnp.zeros((), jnp.int32))
     state, loop = run_loop(state, chunk, config.steps, config.chunk_steps, workdir=workdir, progress=progress,

@@ -217,6 +217,9 @@ def resolve_solver(config: ReachabilityConfig, discrete: bool, action_dim: int):
 
     presets = ddqn.PRESETS if solver == "ddqn" else sac.PRESETS
     sc = config.solver_config if config.solver_config is not None else select_preset(presets, config.preset)
+    if getattr(sc, "target", "safety") != "safety":
+        raise ValueError(f"reachability needs the safety target; solver_config has target={sc.target!r} "
+                         "(task-policy learning: unisafe_jax.offline_rl)")
     variant = get_variant(config.variant)
     changes = {"conservative": variant.conservative_mode}
     if config.updates is not None:

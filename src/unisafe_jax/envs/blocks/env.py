@@ -15,8 +15,10 @@ Labels every step in ``info["label"]`` (+1 safe / -1 failure; failure is absorbi
 ends ``post_failure_steps`` steps after the first failure, ``success_hold_steps`` steps after
 success first holds, or at ``max_steps`` (incompletion if neither happened).
 ``info["outcome"]``: 0 running / incomplete, 1 success, -1 failure. ``info["last_action"]`` (7,):
-the (sanitised) action the last step executed, zeros after a reset -- what a policy that keeps its
-own world-model posterior feeds it when a safety filter may have replaced its proposal. A step from a state with
+the (sanitised) action the last step executed, zeros after ``reset`` (Brax's ``AutoResetWrapper``
+leaves ``info`` alone, so there it still holds the last episode's final action: detect a first step
+by the sim time, as ``step`` does) -- what a policy that keeps its own world-model posterior feeds it
+when a safety filter may have replaced its proposal. A step from a state with
 sim time 0 (a reset, also one made by Brax's ``AutoResetWrapper``, which resets only
 ``pipeline_state`` and ``obs``) restarts these episode counters.
 
