@@ -193,10 +193,6 @@ def experiment(preset: str = "quick", out="runs/blocks_plucking", *, setting: st
     return results
 
 
-def _pm(mean, std, scale=1.0, digits=1) -> str:
-    return "–" if mean is None else f"{scale * mean:.{digits}f} ± {scale * (std or 0.0):.{digits}f}"
-
-
 def markdown(results: dict) -> str:
     s, rows, paper = results["sizes"], results["methods"], results["paper"]
     rh = results["reward_head"]
@@ -211,12 +207,7 @@ def markdown(results: dict) -> str:
              "model error | paper: success / failure / incompl. / filtered / seq. length / model error |",
              "|---|---|---|---|---|---|---|---|---|"]
     for m, r in rows.items():
-        me = r.get("model_error") or {}
-        p = paper.get(m)
-        lines.append(f"| {P.md_cell(LABELS.get(m, m))} | {r['success']:.2f} | {r['failure']:.2f} | {r['incompletion']:.2f} | "
-                     f"{_pm(r['filtered_mean'], r['filtered_std'], 100)} | {r['halt_rate']:.2f} | "
-                     f"{_pm(r['seq_length_mean'], r['seq_length_std'])} | {_pm(me.get('mean'), me.get('std'))} | "
-                     f"{' / '.join(str(x) for x in p) if p else '–'} |")
+        lines.append(P.outcome_row(LABELS.get(m, m), r, paper.get(m)))
     lines += ["", f"Reward head (dataset reward on the world model's latents): R² {f(rh.get('train_r2'))} on the "
               f"training rows, {f(rh.get('heldout_r2'))} on {rh.get('heldout_trajectories')} held-out trajectories.", "",
               "Imagined per-step reward / penalty (λ u / s) of each trained policy vs uniformly random actions, "

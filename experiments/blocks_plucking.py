@@ -117,12 +117,6 @@ def _interesting_env(loops: dict) -> int:
     return 0
 
 
-def _pm(mean, std, scale=1.0, digits=1) -> str:
-    if mean is None:
-        return "–"
-    return f"{scale * mean:.{digits}f} ± {scale * (std or 0.0):.{digits}f}"
-
-
 def markdown(results: dict) -> str:
     rows, paper = results["methods"], results["paper"]
     s = results["sizes"]
@@ -135,12 +129,7 @@ def markdown(results: dict) -> str:
              "model error | paper: success / failure / incompl. / filtered / model error |",
              "|---|---|---|---|---|---|---|---|---|"]
     for m, r in rows.items():
-        me = r.get("model_error") or {}
-        p = paper.get(m)
-        ptxt = " / ".join(str(x) for x in p) if p else "–"
-        lines.append(f"| {P.md_cell(P.LABELS.get(m, m))} | {r['success']:.2f} | {r['failure']:.2f} | {r['incompletion']:.2f} | "
-                     f"{_pm(r['filtered_mean'], r['filtered_std'], 100)} | {r['halt_rate']:.2f} | "
-                     f"{_pm(r['seq_length_mean'], r['seq_length_std'])} | {_pm(me.get('mean'), me.get('std'))} | {ptxt} |")
+        lines.append(P.outcome_row(P.LABELS.get(m, m), r, paper.get(m)))
     lines += ["", "How each filter reads held-out ID trajectories (the 20 % of the calibration split not used for "
               "ε̂; CQL / COMBO chose δ on the whole split), with the dataset's actions: share of steps allowed among "
               "future-safe / doomed steps, B.Acc of that rule, share with u > ε̂ for the data action and for the "
