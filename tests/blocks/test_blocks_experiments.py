@@ -79,3 +79,13 @@ def test_lompo_smoke_reuses_the_plucking_stages_and_writes_its_table(lompo_run):
     assert chk["rows"] > 0 and all(0.0 <= chk[k]["above_eps"] <= 1.0 for k in ("data", "policy", "random"))
     md = (out / "lompo.md").read_text()
     assert "LOMPO, no filter" in md and "UNISafe" in md and "paper" in md
+
+
+def test_paper_rows_are_keyed_by_our_method_names():
+    """A paper figure under a key no method has would silently drop out of results.md."""
+    from experiments import blocks_lompo, blocks_plucking
+
+    assert set(blocks_plucking.PAPER_NORMAL) <= set(P.METHODS)
+    assert set(blocks_plucking.PAPER_HARD_DREAMER) <= set(P.METHODS)
+    for rows in blocks_lompo.PAPER.values():
+        assert set(rows) <= set(blocks_lompo.LABELS)
