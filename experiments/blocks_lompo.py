@@ -93,17 +93,22 @@ class LompoPipeline(P.Pipeline):
                            load=lambda d: lompo.TaskPolicy.load(d / "policy"))
 
 
-def action_check(model, score, task_policy, traj, key, max_rows: int = 4096) -> dict:
-    """How the penalty's score reads the dataset's states under three actions -- the data's own, the
-    task policy's and uniform random ones: mean ``u / s`` and the share with ``u > epsilon_hat``
-    (host floats). Up to ``max_rows`` valid steps of ``traj``, drawn with ``key``."""
+def check_rows(model, traj, key, max_rows: int = 4096) -> tuple:
+    """(feat (M, F), action (M, A)) of up to ``max_rows`` valid steps of ``traj`` drawn with ``key``
+    (posterior means): the states :func:`action_check` reads, encoded once for every policy."""
     enc = model.encode(traj)
     m = traj.valid_mask()
     feat, act = np.asarray(enc["feat"])[m], np.asarray(traj.action)[m]
     idx = np.asarray(jax.random.permutation(key, len(feat)))[:max_rows]
-    feat, act = jax.numpy.asarray(feat[idx]), jax.numpy.asarray(act[idx])
+    return jax.numpy.asarray(feat[idx]), jax.numpy.asarray(act[idx])
+
+
+def action_check(score, task_policy, feat, act, key) -> dict:
+    """How the penalty's score reads states ``feat`` (M, F) under three actions -- the data's own
+    ``act`` (M, A), the task policy's and uniform random ones (drawn with ``key``): mean ``u / s``
+    and the share with ``u > epsilon_hat`` (host floats)."""
     rand = jax.random.uniform(jax.random.fold_in(key, 1), act.shape, minval=-1.0, maxval=1.0)
-    out = {"rows": int(len(idx))}
+    out = {"rows": int(feat.shape[0])}
     for name, a in (("data", act), ("policy", jax.jit(task_policy.act)(feat)), ("random", rand)):
         u = np.asarray(score.score(feat, a))
         out[name] = {"u_over_s": float(np.mean(u) / score.score_scale),
@@ -154,7 +159,8 @@ def experiment(preset: str = "quick", out="runs/blocks_plucking", *, setting: st
         loops.update({name if name != "lompo" else m: r for m, r in got.items()})
     from unisafe_jax.data.trajectories import load_trajectories
     held = P.calibration_parts(load_trajectories(Path(data["dir"]) / "calibration"))[1]   # ID, not trained on
-    checks = {k: action_check(model, pipe.obj(pen_u), pipe.obj(v), held, jax.random.PRNGKey(seed))
+    feat, act = check_rows(model, held, jax.random.PRNGKey(seed))
+    checks = {k: action_check(pipe.obj(pen_u), pipe.obj(v), feat, act, jax.random.PRNGKey(seed))
               for k, v in tasks.items()}
     rows = {}
     for m, res in loops.items():

@@ -37,7 +37,7 @@ from flax import struct
 from unisafe_jax.offline_rl.reward import RewardModel, reward_apply
 from unisafe_jax.reachability import sac
 from unisafe_jax.reachability.env import ImaginationEnv
-from unisafe_jax.reachability.imagination import StartPool
+from unisafe_jax.reachability.imagination import StartPool, latent_feat, sample_starts
 
 
 @dataclasses.dataclass(frozen=True)
@@ -98,11 +98,10 @@ def penalized_env(world_model, uncertainty, reward: RewardModel, starts: StartPo
                                 pool=starts, penalty=jnp.float32(penalty), scale=jnp.float32(scale))
 
     def reset_fn(p, key, batch):
-        idx = jax.random.randint(key, (batch,), 0, p.pool.deter.shape[0])
-        return {"stoch": p.pool.stoch[idx], "deter": p.pool.deter[idx]}
+        return sample_starts(p.pool, key, batch)
 
     def obs_fn(p, inner):
-        return jnp.concatenate([inner["stoch"], inner["deter"]], -1)
+        return latent_feat(inner)
 
     def step_fn(p, inner, action, key):
         z = initial_state(wm_config, inner["stoch"].shape[:1]).replace(stoch=inner["stoch"], deter=inner["deter"])

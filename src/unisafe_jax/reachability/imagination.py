@@ -71,6 +71,22 @@ class MarginSpec:
             raise ValueError(f"MarginSpec.ood_form must be one of {OOD_FORMS}, got {self.ood_form!r}")
 
 
+def sample_starts(pool: StartPool, key, batch: int) -> dict:
+    """``batch`` start latents drawn uniformly from ``pool``: {"stoch", "deter"[, "priv"]} (B, ...).
+    Only (stoch, deter) are carried: img_step needs nothing else (and orbax rejects the zero-size
+    statistics fields of a Gaussian RSSMState)."""
+    idx = jax.random.randint(key, (batch,), 0, pool.deter.shape[0])
+    inner = {"stoch": pool.stoch[idx], "deter": pool.deter[idx]}
+    if pool.priv is not None:
+        inner["priv"] = pool.priv[idx]
+    return inner
+
+
+def latent_feat(inner: dict) -> jax.Array:
+    """The value-network input of a latent env state: ``feat = [stoch, deter]`` (B, F)."""
+    return jnp.concatenate([inner["stoch"], inner["deter"]], -1)
+
+
 def uncertainty_apply(method: str, config: Any) -> Callable:
     """Pure ``(u_params, z, a) -> (B,)`` for an ``unisafe_jax.uncertainty`` method (params traced)."""
     from unisafe_jax.uncertainty import uncertainty_pure
@@ -140,16 +156,10 @@ def latent_env(wm_params, wm_config, u_apply: Callable, u_params, pool: StartPoo
         return initial_state(wm_config, stoch.shape[:1]).replace(stoch=stoch, deter=deter)
 
     def reset_fn(p: LatentEnvParams, key, batch):
-        idx = jax.random.randint(key, (batch,), 0, p.pool.deter.shape[0])
-        # only (stoch, deter) are carried: img_step needs nothing else (and orbax rejects the
-        # zero-size statistics fields of a Gaussian RSSMState)
-        inner = {"stoch": p.pool.stoch[idx], "deter": p.pool.deter[idx]}
-        if p.pool.priv is not None:
-            inner["priv"] = p.pool.priv[idx]
-        return inner
+        return sample_starts(p.pool, key, batch)
 
     def obs_fn(p, inner):
-        return jnp.concatenate([inner["stoch"], inner["deter"]], -1)
+        return latent_feat(inner)
 
     def step_fn(p: LatentEnvParams, inner, action, key):
         z = to_state(inner["stoch"], inner["deter"])
@@ -180,5 +190,6 @@ def latent_env(wm_params, wm_config, u_apply: Callable, u_params, pool: StartPoo
                           action_dim=a_dim if acts is None else None)
 
 
-__all__ = ["StartPool", "LatentEnvParams", "MarginSpec", "uncertainty_apply", "pool_from_encoded",
+__all__ = ["StartPool", "LatentEnvParams", "MarginSpec", "sample_starts", "latent_feat", "uncertainty_apply",
+           "pool_from_encoded",
            "pool_from_sequences", "latent_env"]
