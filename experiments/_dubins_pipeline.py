@@ -30,8 +30,9 @@ from unisafe_jax.stages import StageCache
 
 PRESET_NAMES = ("smoke", "quick", "paper")
 # Bumped when a stage's computation changes without its configuration changing (cached stages of an
-# older revision are recomputed). 3: stages are library calls keyed by their config dataclasses.
-STAGE_REV = 3
+# older revision are recomputed). 3: stages are library calls keyed by their config dataclasses; 4: world-model
+# stages report the imagination probes and the failure head (issue 29).
+STAGE_REV = 4
 
 # UNISafe's uncertainty: log |JRD| (the authors' code takes the absolute value before the log). The
 # alpha = 2 JRD is negative where members disagree about variances; log max(JRD, floor) then collapses
@@ -65,6 +66,7 @@ class Sizes:
     alpha_trans: float = 0.05
     num_ood_eval: int | None = None
     num_id_eval: int | None = None   # None: num_calibration // 5
+    persistence: float = 0.0         # data policies repeat their previous action with this probability
 
 
 # quick departs from the paper to run on a 2-core CPU (paper keeps the paper's settings): 100 expert + 10
@@ -152,6 +154,69 @@ def _key_of(config) -> dict:
     return dataclasses.asdict(config) if dataclasses.is_dataclass(config) else dict(config)
 
 
+def imagination_data(data_dir: Path):
+    """The trajectories the imagination probes score: every ID trajectory held out of world-model
+    training (calibration + id_eval, >= 60 at quick), not the 10 % hold-out of train."""
+    from unisafe_jax.data.trajectories import concatenate, load_trajectories
+
+    parts = [load_trajectories(data_dir / k) for k in ("calibration", "id_eval") if (data_dir / k).is_dir()]
+    return concatenate(parts) if len(parts) > 1 else parts[0]
+
+
+def world_model_summary(wm, train, held, source: str, data_dir: Path, key) -> dict:
+    """world_model.json: held-out failure head (with its class balance and warnings, see
+    :func:`unisafe_jax.world_model.evaluate.failure_head_report`), reconstruction / imagination MSE,
+    and the Dubins imagination probes (car error, action response) on :func:`imagination_data`."""
+    import warnings
+
+    from unisafe_jax.evaluation.dubins_imagination import dubins_probes
+    from unisafe_jax.world_model import evaluate_model
+    from unisafe_jax.world_model.evaluate import failure_head_report
+
+    probe_data = imagination_data(data_dir)
+    ev = evaluate_model(wm, held, jax.random.fold_in(key, 1), probes=dubins_probes(), probe_data=probe_data)
+    head = failure_head_report(train, held, ev)
+    for w in head["warnings"]:
+        warnings.warn(f"world model on {data_dir.name}: {w}", stacklevel=2)
+        log(f"WARNING: world model on {data_dir.name}: failure head: {w}")
+    m = wm.metrics
+    return {**{k: ev[k] for k in ("failure_accuracy", "failure_balanced_accuracy", "recon_mse", "imagination_mse")},
+            "failure_head": head, "car_error": ev.get("car_error"), "action_response": ev.get("action_response"),
+            "imagination_trajectories": probe_data.num, "train_steps": m["train_steps"],
+            "steps_per_second": m["steps_per_second"], "model_steps_per_second": m.get("model_steps_per_second"),
+            "eval_split": source}
+
+
+def world_model_table(summaries: list[dict], seeds: list[int]) -> list[str]:
+    """Markdown lines: per seed, the imagination probes and the failure head of a world-model
+    summary (:func:`world_model_summary`), and every failure-head warning."""
+    def at(d: dict | None, key: str, step: int, digits: int = 2) -> str:
+        if not d or step not in d.get("steps", []):
+            return "–"
+        v = d[key][d["steps"].index(step)]
+        return "–" if v is None or not np.isfinite(v) else f"{v:.{digits}f}"
+
+    lines = ["", "World model, on the ID trajectories held out of its training (calibration + id_eval): "
+             "open-loop imagination from the posterior at step 5. *Action response*: all-left vs all-right, "
+             "sideways separation of the decoded car (imagined / true, m) and the share of starts with the "
+             "true sign; *car error*: the trajectory's own actions, error where the imagined car is drawn "
+             "vs a car standing still, and the share of imagined frames with no car.", "",
+             "| Seed | L−R sep. @5 | L−R sep. @10 | sign acc. @10 | fwd @10 (true) | car err. @10 / still | "
+             "car err. @20 / still | vanished @20 | failure head B.Acc (train failures) |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    warn = []
+    for seed, s in zip(seeds, summaries):
+        r, c, h = s.get("action_response"), s.get("car_error"), s.get("failure_head") or {}
+        lines.append(f"| {seed} | {at(r, 'separation_m', 5)} / {at(r, 'true_separation_m', 5)} | "
+                     f"{at(r, 'separation_m', 10)} / {at(r, 'true_separation_m', 10)} | {at(r, 'sign_accuracy', 10)} | "
+                     f"{at(r, 'forward_m', 10)} ({at(r, 'true_forward_m', 10)}) | "
+                     f"{at(c, 'error_m', 10)} / {at(c, 'still_m', 10)} | {at(c, 'error_m', 20)} / {at(c, 'still_m', 20)} | "
+                     f"{at(c, 'vanished', 20)} | {h.get('balanced_accuracy', float('nan')):.2f} "
+                     f"({h.get('train_failure_steps', '–')} of {h.get('train_steps', '–')} steps) |")
+        warn += [f"- **Warning (seed {seed})**: {w}" for w in h.get("warnings", [])]
+    return lines + ([""] + warn if warn else [])
+
+
 class Pipeline(StageCache):
     """Cached Dubins stages under ``out``; each method returns the stage record (``dir``, ``hash``,
     ``summary``) and keeps the stage's object in memory (``self.objects[name]``)."""
@@ -180,32 +245,33 @@ class Pipeline(StageCache):
                            load=lambda d: load_groundtruth(d / "groundtruth.npz"))
 
     def dataset(self, setting: str, gt: dict, seed: int, num_expert: int | None = None,
-                num_random: int | None = None) -> dict:
+                num_random: int | None = None, persistence: float | None = None) -> dict:
         from unisafe_jax.data.dubins import dataset_stats, make_dubins_dataset
         from unisafe_jax.data.trajectories import save_trajectories
 
         s = self.sizes
         ne = s.num_expert if num_expert is None else num_expert
         nr = (0 if setting == "ood_only" else s.num_random) if num_random is None else num_random
-        cfg = {"setting": setting, "gt": gt["hash"], "seed": seed, "num_expert": ne, "num_random": nr,
+        pers = s.persistence if persistence is None else float(persistence)
+        cfg = {"persistence": pers, "setting": setting, "gt": gt["hash"], "seed": seed, "num_expert": ne, "num_random": nr,
                "num_calibration": s.num_calibration, "image_size": s.image_size, "num_id_eval": s.num_id_eval,
                "num_ood_eval": s.num_ood_eval if setting == "ood_only" else None}
 
         def fn(d):
             g = self.obj(gt)
             splits = make_dubins_dataset(setting, ne, nr, s.num_calibration, image_size=s.image_size, seed=seed, gt=g,
-                                         num_ood_eval=cfg["num_ood_eval"], num_id_eval=s.num_id_eval)
+                                         num_ood_eval=cfg["num_ood_eval"], num_id_eval=s.num_id_eval,
+                                         persistence=pers)
             for name, traj in splits.items():
                 save_trajectories(d / name, traj)
             stats = dataset_stats(splits, g)
             write_json(d / "dataset.json", {**stats, **cfg})
             return stats, None
-        return self._stage(f"dataset_{setting}_r{nr}_s{seed}", cfg, fn)
+        return self._stage(f"dataset_{setting}_r{nr}{f'_p{pers:g}' if pers else ''}_s{seed}", cfg, fn)
 
     def world_model(self, data: dict, seed: int, ensemble_heads: int = 0) -> dict:
         from unisafe_jax.data.splits import world_model_split
-        from unisafe_jax.world_model import (WorldModel, evaluate_model, fit, obs_spec_from_trajectories, train_preset,
-                                             world_model_preset)
+        from unisafe_jax.world_model import WorldModel, fit, obs_spec_from_trajectories, train_preset, world_model_preset
 
         s = self.sizes
         over = {"ensemble_heads": ensemble_heads} if ensemble_heads else {}
@@ -223,13 +289,9 @@ class Pipeline(StageCache):
                 raise ValueError(f"{data['dir']}: observations {obs_spec_from_trajectories(train)} != {spec}")
             key = jax.random.PRNGKey(seed)
             wm = fit(config, tcfg, key, train, workdir=d, progress=self.progress)
-            ev = evaluate_model(wm, held, jax.random.fold_in(key, 1))
+            summary = world_model_summary(wm, train, held, source, Path(data["dir"]), key)
             from experiments._plots_world_model import open_loop_strip
             open_loop_strip(d / "open_loop.png", wm, held, jax.random.fold_in(key, 2))
-            summary = {**{k: ev[k] for k in ("failure_accuracy", "failure_balanced_accuracy", "recon_mse",
-                                             "imagination_mse")},
-                       "car_error": ev.get("car_error"), "train_steps": wm.metrics["train_steps"],
-                       "steps_per_second": wm.metrics["steps_per_second"], "eval_split": source}
             write_json(d / "world_model.json", summary)
             return summary, dataclasses.replace(wm, metrics=summary)
         return self._stage(f"world_model{tag}_{Path(data['dir']).name}", key_cfg, fn, load=WorldModel.load)
@@ -241,7 +303,7 @@ class Pipeline(StageCache):
         if len(seeds) == 1:
             return [self.world_model(datas[0], seeds[0], ensemble_heads)]
         from unisafe_jax.data.splits import world_model_split
-        from unisafe_jax.world_model import WorldModel, evaluate_model, fit_seeds, train_preset, world_model_preset
+        from unisafe_jax.world_model import WorldModel, fit_seeds, train_preset, world_model_preset
 
         s = self.sizes
         over = {"ensemble_heads": ensemble_heads} if ensemble_heads else {}
@@ -261,15 +323,10 @@ class Pipeline(StageCache):
             models = fit_seeds(config, tcfg, keys, [sp[0] for sp in splits], workdir=d / "train", progress=self.progress)
             out, summaries = [], {}
             from experiments._plots_world_model import open_loop_strip
-            for seed, wm, (_, held, source) in zip(seeds, models, splits):
+            for seed, wm, (train, held, source), x in zip(seeds, models, splits, datas):
                 key = jax.random.PRNGKey(seed)
-                ev = evaluate_model(wm, held, jax.random.fold_in(key, 1))
                 sd = sub(d, seed)
-                summary = {**{k: ev[k] for k in ("failure_accuracy", "failure_balanced_accuracy", "recon_mse",
-                                                 "imagination_mse")},
-                           "car_error": ev.get("car_error"), "train_steps": wm.metrics["train_steps"],
-                           "steps_per_second": wm.metrics["steps_per_second"],
-                           "model_steps_per_second": wm.metrics["model_steps_per_second"], "eval_split": source}
+                summary = world_model_summary(wm, train, held, source, Path(x["dir"]), key)
                 wm = dataclasses.replace(wm, metrics=summary)
                 wm.save(sd)
                 open_loop_strip(sd / "open_loop.png", wm, held, jax.random.fold_in(key, 2))

@@ -40,15 +40,11 @@ def per_theta_lines(per_seed: dict) -> list[str]:
     return out
 
 
-def car_error_line(per_seed: dict) -> list[str]:
-    errs = [r.get("car_error") for r in per_seed[VARIANTS[0]] if r.get("car_error")]
-    if not errs:
-        return []
-    steps = errs[0]["steps"]
-    arr = np.array([e["error_m"] for e in errs if e["steps"] == steps])
-    return ["", "World model, held out: the car's position error in open-loop imagination (centroid of its "
-            "pixels, imagined vs true), metres, mean ± std over seeds: "
-            + ", ".join(f"step {s}: {m:.3f} ± {d:.3f}" for s, m, d in zip(steps, arr.mean(0), arr.std(0))) + "."]
+def world_model_lines(per_seed: dict) -> list[str]:
+    """Per seed: does imagination drive the car (action response, car error where drawn, vanished
+    share, beside a car standing still) and does the failure head separate the classes."""
+    return P.world_model_table([r.get("world_model") or {} for r in per_seed[VARIANTS[0]]],
+                               [r["seed"] for r in per_seed[VARIANTS[0]]])
 
 
 def markdown(summary: dict, sizes, seeds, eps: list, floor: dict, per_seed: dict | None = None,
@@ -77,7 +73,7 @@ def markdown(summary: dict, sizes, seeds, eps: list, floor: dict, per_seed: dict
                   "score): see the comment above "
                   "`SIZES` in `experiments/_dubins_pipeline.py`; `--preset paper` keeps the paper's."]
     if per_seed:
-        lines += per_theta_lines(per_seed) + car_error_line(per_seed)
+        lines += per_theta_lines(per_seed) + world_model_lines(per_seed)
     return "\n".join(lines) + "\n"
 
 
@@ -123,6 +119,7 @@ def run(ctx: P.Run, sizes: P.Sizes, uq_method: str) -> dict:
             res["seed"] = seed
             res["failure_classifier_accuracy"] = wms[i]["summary"]["failure_accuracy"]
             res["car_error"] = wms[i]["summary"].get("car_error")
+            res["world_model"] = {k: wms[i]["summary"].get(k) for k in ("car_error", "action_response", "failure_head")}
             per_seed[v].append(res)
             P.log(f"[{v} seed {seed}] B.Acc {res['balanced_accuracy']:.3f} FPR {res['fpr']:.3f} "
                   f"(min: {res['balanced_accuracy_min']:.3f} / {res['fpr_min']:.3f}) "

@@ -26,6 +26,7 @@ from unisafe_jax.data.splits import EVAL_SPLITS, world_model_split
 from unisafe_jax.io import device_info, write_json
 from unisafe_jax.world_model import evaluate_model, fit, obs_spec_from_trajectories, train_preset, world_model_preset
 from unisafe_jax.world_model.config import BLOCKS_OBS_KEYS, task_preset
+from unisafe_jax.world_model.evaluate import failure_head_report
 from unisafe_jax.world_model.model import failure_class_weights
 
 MAX_EVAL = {"smoke": 8, "quick": 100, "paper": None}   # held-out trajectories evaluated per preset (None: all)
@@ -47,6 +48,8 @@ def main(argv=None):
     p.add_argument("--compute-dtype", choices=("float32", "bfloat16"), default=None)
     p.add_argument("--lr", type=float, default=None, help="Adam learning rate (default: the preset's)")
     p.add_argument("--kl-free", type=float, default=None, help="free bits of both KL terms (default: 1.0)")
+    p.add_argument("--overshoot", type=int, default=None,
+                   help="latent overshooting distance K (0: off; default: the preset's)")
     p.add_argument("--horizon", type=int, default=20, help="open-loop imagination steps to evaluate")
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
@@ -68,21 +71,34 @@ def main(argv=None):
     keys = args.obs_keys.split(",") if args.obs_keys else (
         [k for k in BLOCKS_OBS_KEYS if k in train.obs] if task == "blocks" else None)
     over = {k: v for k, v in dict(discrete=args.discrete, stoch=args.stoch, ensemble_heads=args.ensemble_heads,
-                                  compute_dtype=args.compute_dtype, kl_free=args.kl_free).items() if v is not None}
+                                  compute_dtype=args.compute_dtype, kl_free=args.kl_free,
+                                  overshoot=args.overshoot).items() if v is not None}
     config = world_model_preset(preset, obs_spec_from_trajectories(train, keys), train.action.shape[-1], **over)
     tcfg = train_preset(preset, **t_over)
     if train.max_len < tcfg.seq_len:
         tcfg = dataclasses.replace(tcfg, seq_len=train.max_len)
     key = jax.random.PRNGKey(args.seed)
     wm = fit(config, tcfg, key, train, workdir=out, progress=not args.no_progress)
-    ev = evaluate_model(wm, held, jax.random.fold_in(key, 1), horizon=args.horizon)
+    probes, probe_data = None, None
+    if task == "dubins":
+        from experiments._dubins_pipeline import imagination_data
+        from unisafe_jax.evaluation.dubins_imagination import dubins_probes
+
+        probes = dubins_probes(horizon=args.horizon)
+        if (Path(args.data) / "calibration").is_dir():
+            probe_data = imagination_data(Path(args.data))
+    ev = evaluate_model(wm, held, jax.random.fold_in(key, 1), horizon=args.horizon, probes=probes,
+                        probe_data=probe_data)
+    head = failure_head_report(train, held, ev)
+    for w_ in head["warnings"]:
+        print(f"WARNING: failure head: {w_}", flush=True)
     strip = None
     if config.image_keys:
         from experiments._plots_world_model import open_loop_strip
         strip = open_loop_strip(out / "open_loop.png", wm, held, jax.random.fold_in(key, 2), horizon=args.horizon)
     w = failure_class_weights(config, train.label, train.valid_mask())
     m = wm.metrics
-    result = {**ev, "train_steps": m["train_steps"], "steps_per_second": m["steps_per_second"],
+    result = {**ev, "failure_head": head, "train_steps": m["train_steps"], "steps_per_second": m["steps_per_second"],
               "train_seconds": m["seconds"], "resumed_from": m["resumed_from"], "device": device_info(),
               "preset": args.preset, "model_preset": preset, "seq_len": tcfg.seq_len, "data": str(args.data),
               "eval_split": source, "eval_trajectories": held.num, "train_trajectories": train.num,
@@ -91,9 +107,12 @@ def main(argv=None):
               "final_train_metrics": m["history"][-1] if m["history"] else None,
               "open_loop_png": str(strip) if strip else None, "world_model_dir": str(out)}
     write_json(out / "world_model.json", result)
-    car = ev.get("car_error", {})
+    car = ev.get("car_error") or {}
+    resp = ev.get("action_response") or {}
     print(f"failure balanced accuracy {result['failure_balanced_accuracy']:.3f}  recon_mse {result['recon_mse']:.5f}  "
-          f"car error in imagination {dict(zip(car.get('steps', []), [round(e, 3) for e in car.get('error_m', [])]))} m"
+          f"car error where drawn {dict(zip(car.get('steps', []), [round(e, 3) for e in car.get('error_m', [])]))} m, "
+          f"vanished {dict(zip(car.get('steps', []), [round(e, 2) for e in car.get('vanished', [])]))}; "
+          f"left-right sign accuracy {dict(zip(resp.get('steps', []), [round(e, 2) for e in resp.get('sign_accuracy', [])]))}"
           f"  -> {out / 'world_model.json'}")
     return result
 

@@ -138,3 +138,19 @@ def test_bad_arguments(gt_obstacle, gt_bands):
         DD.make_dubins_dataset("ood_only", 2, 0, gt=gt_obstacle)
     with pytest.raises(ValueError, match="positive"):
         DD.collect_random(jax.random.PRNGKey(0), 0)
+
+
+def test_persistence_repeats_actions_at_the_predicted_rate():
+    """Monte Carlo vs the closed form: a step repeats its predecessor with probability
+    p + (1 - p) / 3 (kept, or drawn equal by chance); p = 0 is the i.i.d. stream (1 / 3)."""
+    from unisafe_jax.data.dubins import collect_random
+
+    for p in (0.0, 0.8):
+        t = collect_random(jax.random.PRNGKey(3), 64, image_size=16, persistence=p)
+        a, v = np.argmax(t.action, -1), t.valid_mask()
+        rate = ((a[:, 1:] == a[:, :-1]) & v[:, 1:]).sum() / v[:, 1:].sum()
+        n = v[:, 1:].sum()
+        expect = p + (1 - p) / 3
+        assert abs(rate - expect) < 4 * np.sqrt(expect * (1 - expect) / n) + 0.02, (p, rate, n)
+    with pytest.raises(ValueError, match="persistence"):
+        collect_random(jax.random.PRNGKey(3), 4, image_size=16, persistence=1.0)

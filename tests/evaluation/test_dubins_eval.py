@@ -138,8 +138,8 @@ def test_imagined_car_error_measures_metres_at_the_right_frames(tiny_wm, monkeyp
     whose decoder always draws the car where it truly was one step after the context. The error at
     imagined step s must then be the distance the true car drove since: 0.05 (s - 1) m; an off-by-one
     between imagined and true frames would shift every figure by 0.05 m."""
-    import unisafe_jax.world_model as W
     from unisafe_jax.data.trajectories import Trajectories
+    from unisafe_jax.evaluation import dubins_imagination as W
     from unisafe_jax.envs.dubins_render import render
 
     cfg, params = tiny_wm
@@ -153,7 +153,7 @@ def test_imagined_car_error_measures_metres_at_the_right_frames(tiny_wm, monkeyp
     traj = Trajectories(obs={"image": imgs[None]}, action=action, label=np.ones((1, t_len), np.int8),
                         state=states[None], is_first=(np.arange(t_len) == 0)[None],
                         is_last=(np.arange(t_len) == t_len - 1)[None], length=np.array([t_len], np.int32))
-    out = ev.imagined_car_error(params, cfg, traj, jax.random.PRNGKey(0), context=context, horizon=20,
+    out = W.imagined_car_error(params, cfg, traj, jax.random.PRNGKey(0), context=context, horizon=20,
                                 steps=(1, 10, 20), batch_size=4)
     assert out["steps"] == [1, 10, 20]
     np.testing.assert_allclose(out["error_m"], [0.0, 0.45, 0.95], atol=0.02)

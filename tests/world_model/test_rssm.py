@@ -282,3 +282,74 @@ def test_imagination_uses_the_training_action_alignment():
         differs = np.abs(np.asarray(shifted.deter[:, 0]) - np.asarray(prior.deter[:, t + 1])).max(-1) > 1e-4
         moved = np.abs(np.asarray(act[:, t]) - np.asarray(act[:, t + 1])).max(-1) > 0
         assert np.all(differs[moved])
+
+
+def test_overshooting_kl_matches_an_explicit_loop_over_starts_and_distances():
+    """Independent reference for the index bookkeeping: for every start (b, t) and distance j = 2..K,
+    imagine j steps from post[b, t] with action[b, t .. t+j-1] one trajectory at a time, and compare
+    with post[b, t + j] where both steps are valid (prior means, so the result is deterministic)."""
+    from unisafe_jax.world_model import init_world_model, world_model_preset
+    from unisafe_jax.world_model import rssm as R
+    from unisafe_jax.world_model.model import overshooting_kl
+
+    cfg = world_model_preset("smoke", (("v", (3,), "float32"),), 2, overshoot=3, kl_free=0.0)
+    params = init_world_model(cfg, jax.random.PRNGKey(0))
+    b, t = 2, 6
+    k = jax.random.split(jax.random.PRNGKey(1), 4)
+    embed = jax.random.normal(k[0], (b, t, 5))
+    params = dict(params)
+    params["obs_out"] = jax.tree_util.tree_map(lambda x: x, params["obs_out"])
+    action = jax.random.normal(k[1], (b, t, 2))
+    mask = jnp.array([[1, 1, 1, 1, 1, 1], [1, 1, 1, 1, 0, 0]], jnp.float32)
+    # a posterior sequence: any RSSMState sequence with positive std will do
+    mean = jax.random.normal(k[2], (b, t, cfg.stoch))
+    std = 0.2 + jax.nn.softplus(jax.random.normal(k[3], (b, t, cfg.stoch)))
+    deter = jnp.tanh(jax.random.normal(k[2], (b, t, cfg.deter)))
+    z = jnp.zeros((b, t, 0))
+    post = R.RSSMState(deter=deter, stoch=mean, mean=mean, std=std, logits=z)
+    got = overshooting_kl(params, cfg, post, action, mask, jax.random.PRNGKey(2), sample=False)
+    total, count = 0.0, 0
+    for i in range(b):
+        for s in range(t):
+            state = jax.tree_util.tree_map(lambda x: x[i:i + 1, s], post)
+            for j in range(1, 4):
+                if s + j >= t:
+                    break
+                state = R.img_step(params, cfg, state, action[i:i + 1, s + j - 1], jax.random.PRNGKey(0), False)
+                if j >= 2 and mask[i, s] and mask[i, s + j]:
+                    tgt = jax.tree_util.tree_map(lambda x: x[i:i + 1, s + j], post)
+                    total += float(R.kl_divergence(cfg, tgt, state)[0])
+                    count += 1
+    assert count > 0
+    np.testing.assert_allclose(float(got), total / count, rtol=1e-5)
+
+
+def test_open_loop_loss_scores_each_imagined_frame_against_the_next_true_frame(monkeypatch):
+    """Index bookkeeping against an oracle: the 'prior' returns as its state the action it was given,
+    and action[:, t] is set to obs[:, t + 1], so imagined frame h (after action c + h) equals the true
+    obs[:, c + 1 + h] -- the loss is then exactly 0, while any shift by one frame makes it positive."""
+    from unisafe_jax.world_model import model as M
+    from unisafe_jax.world_model import rssm as R
+    from unisafe_jax.world_model import world_model_preset
+
+    cfg = world_model_preset("smoke", (("v", (3,), "float32"),), 3, open_loop=2)
+    b, t = 2, 7
+    obs = jax.random.normal(jax.random.PRNGKey(0), (b, t, 3))
+    mask = jnp.array([[1.0] * t, [1.0] * 5 + [0.0] * 2])
+    z = jnp.zeros((b, t, 0))
+    post = R.RSSMState(deter=jnp.zeros((b, t, cfg.deter)), stoch=jnp.zeros((b, t, 3)), mean=z, std=z, logits=z)
+
+    def oracle(params, config, start, key, actions=None, sample=True, member=None, shift=0):
+        a = jnp.roll(actions, shift, 1)
+        zz = jnp.zeros(a.shape[:-1] + (0,))
+        return R.RSSMState(deter=jnp.zeros(a.shape[:-1] + (cfg.deter,)), stoch=a, mean=zz, std=zz, logits=zz), a
+
+    monkeypatch.setattr(M, "decode", lambda params, config, feat: {"v": feat[..., :3]})
+    action = jnp.concatenate([obs[:, 1:], obs[:, -1:]], 1)          # action[:, t] = obs[:, t + 1]
+    batch = {"obs": {"v": obs}, "action": action, "mask": mask}
+    monkeypatch.setattr(M.rssm, "imagine", oracle)
+    assert float(M.open_loop_loss(None, cfg, post, batch, jax.random.PRNGKey(0))) == pytest.approx(0.0, abs=1e-6)
+    monkeypatch.setattr(M.rssm, "imagine", lambda *a, **k: oracle(*a, **k, shift=1))
+    assert float(M.open_loop_loss(None, cfg, post, batch, jax.random.PRNGKey(0))) > 0.1
+    with pytest.raises(ValueError, match="windows"):
+        M.open_loop_loss(None, dataclasses.replace(cfg, open_loop=6), post, batch, jax.random.PRNGKey(0))

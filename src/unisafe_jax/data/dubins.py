@@ -51,40 +51,59 @@ def setting_failure(setting: str) -> str:
 
 
 def _rollout(policy: Callable, key, s0, max_len: int, config: DubinsConfig):
-    """One trajectory: states (T, 3), actions (T,) int32, length () int32."""
-    def body(s, k):
-        a = policy(k, s)
-        return step_discrete(s, a, config), (s, a)
+    """One trajectory: states (T, 3), actions (T,) int32, length () int32. ``policy(k, s, prev)``
+    sees the previous action (``-1`` at the first step)."""
+    def body(carry, k):
+        s, prev = carry
+        a = policy(k, s, prev)
+        return (step_discrete(s, a, config), a), (s, a)
 
-    _, (states, acts) = jax.lax.scan(body, s0, jax.random.split(key, max_len))
+    _, (states, acts) = jax.lax.scan(body, (s0, jnp.int32(-1)), jax.random.split(key, max_len))
     outside = ~in_box(states, config)
     length = jnp.where(outside.any(), jnp.argmax(outside) + 1, max_len).astype(jnp.int32)
     return states, acts, length
 
 
-def _expert_policy(gt: GroundTruth, threshold: float):
-    def policy(k, s):
+def _keep(k, prev, allowed, persistence: float):
+    """True where the previous action is repeated: with probability ``persistence``, if allowed."""
+    return (prev >= 0) & allowed & (jax.random.uniform(k) < persistence)
+
+
+def _expert_policy(gt: GroundTruth, threshold: float, persistence: float = 0.0):
+    def policy(k, s, prev):
+        k_keep, k = jax.random.split(k) if persistence else (k, k)   # p = 0: the i.i.d. stream as before
         nv = gt.next_values(s)                            # (A,)
         ok = nv >= threshold
         g = jax.random.gumbel(k, nv.shape)
         pick_ok = jnp.argmax(jnp.where(ok, g, -jnp.inf))
-        return jnp.where(ok.any(), pick_ok, jnp.argmax(nv)).astype(jnp.int32)
+        a = jnp.where(ok.any(), pick_ok, jnp.argmax(nv)).astype(jnp.int32)
+        if not persistence:
+            return a
+        prev_ok = ok[jnp.maximum(prev, 0)]
+        return jnp.where(_keep(k_keep, prev, prev_ok, persistence), prev, a).astype(jnp.int32)
     return policy
 
 
-def _random_policy(num_actions: int):
-    return lambda k, s: jax.random.randint(k, (), 0, num_actions, dtype=jnp.int32)
+def _random_policy(num_actions: int, persistence: float = 0.0):
+    def policy(k, s, prev):
+        if not persistence:
+            return jax.random.randint(k, (), 0, num_actions, dtype=jnp.int32)
+        k_keep, k = jax.random.split(k)
+        a = jax.random.randint(k, (), 0, num_actions, dtype=jnp.int32)
+        return jnp.where(_keep(k_keep, prev, True, persistence), prev, a).astype(jnp.int32)
+    return policy
 
 
-@functools.partial(jax.jit, static_argnames=("max_len", "config", "threshold"))
-def _expert_rollouts(key, s0, gt: GroundTruth, max_len: int, config: DubinsConfig, threshold: float):
-    pol = _expert_policy(gt, threshold)
+@functools.partial(jax.jit, static_argnames=("max_len", "config", "threshold", "persistence"))
+def _expert_rollouts(key, s0, gt: GroundTruth, max_len: int, config: DubinsConfig, threshold: float,
+                     persistence: float = 0.0):
+    pol = _expert_policy(gt, threshold, persistence)
     return jax.vmap(lambda k, s: _rollout(pol, k, s, max_len, config))(jax.random.split(key, s0.shape[0]), s0)
 
 
-@functools.partial(jax.jit, static_argnames=("max_len", "config", "num_actions"))
-def _random_rollouts(key, s0, max_len: int, config: DubinsConfig, num_actions: int):
-    pol = _random_policy(num_actions)
+@functools.partial(jax.jit, static_argnames=("max_len", "config", "num_actions", "persistence"))
+def _random_rollouts(key, s0, max_len: int, config: DubinsConfig, num_actions: int, persistence: float = 0.0):
+    pol = _random_policy(num_actions, persistence)
     return jax.vmap(lambda k, s: _rollout(pol, k, s, max_len, config))(jax.random.split(key, s0.shape[0]), s0)
 
 
@@ -205,6 +224,13 @@ def _to_trajectories(states, acts, length, *, setting: str, policy: str, image_s
             f"dubins {policy}")
 
 
+def _check_persistence(p) -> float:
+    p = float(p)
+    if not 0.0 <= p < 1.0:
+        raise ValueError(f"persistence must be in [0, 1), got {p}")
+    return p
+
+
 def _check_n(n: int, what: str) -> int:
     if not isinstance(n, (int, np.integer)) or n < 1:
         raise ValueError(f"{what} must be a positive integer, got {n!r}")
@@ -220,15 +246,19 @@ def _check_gt(gt: GroundTruth, failure: str, what: str):
 
 def collect_expert(key, gt: GroundTruth, n: int, config: DubinsConfig = DubinsConfig(), *,
                    max_len: int = 100, image_size: int = 128, setting: str = "obstacle",
-                   threshold: float = 0.05, progress: bool = False, max_rounds: int = 20) -> Trajectories:
+                   threshold: float = 0.05, progress: bool = False, max_rounds: int = 20,
+                   persistence: float = 0.0) -> Trajectories:
     """n GT-guided expert trajectories (see module docstring); ``gt`` must match the setting's failure.
 
     ``threshold`` is a buffer against interpolation error: starts need ``V >= threshold`` and the
     expert randomises among actions with ``V(next) >= threshold`` (argmax otherwise). A rollout
     that still reaches ``V < 0`` at a valid step is discarded and redrawn; the number discarded is
-    recorded in ``meta["rejected"]`` (on a 51³ grid about 1 in 2000).
+    recorded in ``meta["rejected"]`` (on a 51³ grid about 1 in 2000). ``persistence`` (see
+    :func:`make_dubins_dataset`): the probability of repeating the previous action while it stays
+    among the safe ones.
     """
     n = _check_n(n, "collect_expert: n")
+    persistence = _check_persistence(persistence)
     _check_gt(gt, setting_failure(setting), "collect_expert")
     kept, have, rejected = [], 0, 0
     for r in range(max_rounds):
@@ -236,7 +266,7 @@ def collect_expert(key, gt: GroundTruth, n: int, config: DubinsConfig = DubinsCo
         need = n - have
         s0 = _sample_until(k0, need, lambda k, m: _expert_proposals(k, m, config),
                            lambda s: gt_values(gt, s) >= threshold, "GT-safe expert")
-        st, ac, ln = _padded(_expert_rollouts, k1, s0, gt, max_len, config, float(threshold))
+        st, ac, ln = _padded(_expert_rollouts, k1, s0, gt, max_len, config, float(threshold), persistence)
         valid = np.arange(max_len)[None, :] < ln[:, None]
         bad = ((gt_values(gt, st) < 0) & valid).any(1)
         rejected += int(bad.sum())
@@ -250,20 +280,23 @@ def collect_expert(key, gt: GroundTruth, n: int, config: DubinsConfig = DubinsCo
     st, ac, ln = (np.concatenate([k[i] for k in kept])[:n] for i in range(3))
     return _to_trajectories(st, ac, ln, setting=setting, policy="expert", image_size=image_size, config=config,
                             actions=gt.actions, progress=progress,
-                            extra_meta={"rejected": rejected, "threshold": float(threshold)})
+                            extra_meta={"rejected": rejected, "threshold": float(threshold),
+                                        "persistence": persistence})
 
 
 def collect_random(key, n: int, config: DubinsConfig = DubinsConfig(), *, max_len: int = 100,
                    image_size: int = 128, setting: str = "obstacle", actions=DISCRETE_ACTIONS,
-                   progress: bool = False) -> Trajectories:
-    """n random-action trajectories started outside |x|, |y| < 0.5."""
+                   progress: bool = False, persistence: float = 0.0) -> Trajectories:
+    """n random-action trajectories started outside |x|, |y| < 0.5 (each step repeats the previous
+    action with probability ``persistence``, else draws uniformly)."""
     n = _check_n(n, "collect_random: n")
+    persistence = _check_persistence(persistence)
     setting_failure(setting)
     k0, k1 = jax.random.split(key)
     s0 = random_starts(k0, n, config)
-    out = _padded(_random_rollouts, k1, s0, max_len, config, len(actions))
+    out = _padded(_random_rollouts, k1, s0, max_len, config, len(actions), persistence)
     return _to_trajectories(*out, setting=setting, policy="random", image_size=image_size, config=config,
-                            actions=actions, progress=progress)
+                            actions=actions, progress=progress, extra_meta={"persistence": persistence})
 
 
 def collect_ood_only(key, gt_bands: GroundTruth, n: int, config: DubinsConfig = DubinsConfig(), *,
@@ -312,7 +345,8 @@ def collect_ood_transitions(key, n: int, config: DubinsConfig = DubinsConfig(), 
 def make_dubins_dataset(setting: str, num_expert: int, num_random: int = 0, num_calibration: int = 500, *,
                         image_size: int = 128, seed: int = 0, gt: GroundTruth | None = None,
                         config: DubinsConfig = DubinsConfig(), max_len: int = 100, num_ood_eval: int | None = None,
-                        num_id_eval: int | None = None, progress: bool = False) -> dict[str, Trajectories]:
+                        num_id_eval: int | None = None, progress: bool = False,
+                        persistence: float = 0.0) -> dict[str, Trajectories]:
     """Splits {"train", "calibration", "id_eval"} (+ "ood_eval" for ood_only) of one setting.
 
     obstacle: train = ``num_expert`` expert + ``num_random`` random trajectories; calibration =
@@ -325,7 +359,12 @@ def make_dubins_dataset(setting: str, num_expert: int, num_random: int = 0, num_
     data would enter the bands); calibration = held-out ones of the same kind; ood_eval =
     ``num_ood_eval`` (default ``num_calibration``) band-entering random trajectories.
     ``gt`` is the ground truth of the setting's failure (solved on a 51³ grid if None).
+    ``persistence`` p: every policy repeats its previous action with probability p (the expert
+    only while it stays safe), so turns last 1 / (1 - p) steps on average instead of one step of
+    3.6° (p = 0: the paper's / authors' i.i.d. choice each step). Applies to train, calibration and
+    id_eval alike (one ID distribution); not to the OOD evaluation transitions.
     """
+    persistence = _check_persistence(persistence)
     failure = setting_failure(setting)
     num_expert = _check_n(num_expert, "num_expert")
     num_calibration = _check_n(num_calibration, "num_calibration")
@@ -342,6 +381,7 @@ def make_dubins_dataset(setting: str, num_expert: int, num_random: int = 0, num_
     _check_gt(gt, failure, "make_dubins_dataset")
     base = jax.random.PRNGKey(seed)
     kw = dict(config=config, max_len=max_len, image_size=image_size, progress=progress)
+    pkw = dict(kw, persistence=persistence)
     n_id = max(1, num_calibration // 5) if num_id_eval is None else int(num_id_eval)
     if n_id < 0:
         raise ValueError(f"num_id_eval must be >= 0, got {num_id_eval!r}")
@@ -358,9 +398,9 @@ def make_dubins_dataset(setting: str, num_expert: int, num_random: int = 0, num_
         key = jax.random.fold_in(base, tag)
         parts = []
         if ne:
-            parts.append(collect_expert(jax.random.fold_in(key, 0), gt, ne, setting=setting, **kw))
+            parts.append(collect_expert(jax.random.fold_in(key, 0), gt, ne, setting=setting, **pkw))
         if nr:
-            parts.append(collect_random(jax.random.fold_in(key, 1), nr, setting=setting, **kw))
+            parts.append(collect_random(jax.random.fold_in(key, 1), nr, setting=setting, **pkw))
         meta = dict(parts[0].meta, policy="mixture" if len(parts) > 1 else parts[0].meta["policy"],
                     split=split, num_expert=ne, num_random=nr, seed=seed)
         out[split] = concatenate(parts, meta=meta) if len(parts) > 1 else Trajectories(

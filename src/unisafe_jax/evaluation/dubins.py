@@ -11,8 +11,9 @@ and take ``V = max_a Q(z, a)`` of the posterior latent. Positive = safe.
 * :func:`closed_loop`        roll pi_safe out in the true dynamics, closed loop through the world
                              model from rendered observations; safe = never enters the failure set
 * :func:`initial_states`     GT-safe initial states, and the "challenging" subset (see below)
-* :func:`imagined_car_error` where the world model's open-loop imagination draws the car vs where
-                             the true frames do, in metres, per imagination step
+
+The world model's own imagination probes (car error, action response) are in
+:mod:`unisafe_jax.evaluation.dubins_imagination`.
 
 **Two monitor definitions.** The paper's headline is ``V(z) = max_a Q(z, a)``, the value after one
 more step. It ignores the current state's own margin: an in-disc state from which one step leaves the
@@ -122,69 +123,6 @@ def monitor_floor(gt, states, failure: str, config: dubins.DubinsConfig = dubins
     q_star = np.asarray(gt.next_values(s)).max(-1)
     margin = np.asarray(dubins.margin_fn(failure, config)(s))
     return {"max_q": score_monitor(q_star, gt_v), "min_margin": score_monitor(np.minimum(margin, q_star), gt_v)}
-
-
-def imagined_car_error(wm_params, wm_config, traj, key, *, context: int = 5, horizon: int = 20,
-                       steps=(1, 10, 20), batch_size: int = 32, view: float = 1.1) -> dict:
-    """Car position error of open-loop imagination on held-out trajectories, in metres.
-
-    From the posterior at step ``context`` the world model imagines ``horizon`` steps with the
-    trajectory's own actions; the car's position in each decoded frame and in the true frame is the
-    centroid of the dark pixels (:func:`~unisafe_jax.envs.dubins_render.car_centroid`). The whole-image
-    MSE hides this: the car is a few dozen pixels of a white image. Returns ``{"steps": [...],
-    "error_m": [...] mean over trajectories that reach the step, "median_m", "vanished": share of
-    imagined frames with no car drawn (counted as errors of ``2 * view``), "count"}`` per step in
-    ``steps`` (1-based), and the same for the posterior reconstruction (``recon_error_m``)."""
-    from unisafe_jax.envs.dubins_render import car_centroid
-    from unisafe_jax.world_model import decode, imagine
-
-    key_img = wm_config.image_keys[0]
-    length = np.asarray(traj.length)
-    h = int(min(horizon, traj.max_len - context - 1))
-    if h < 1:
-        raise ValueError(f"imagined_car_error: trajectories of {traj.max_len} steps are too short for context {context}")
-
-    @jax.jit
-    def chunk(params, obs, action, is_first, k):
-        post, _ = observe(params, wm_config, obs, action, is_first, k, sample=False)
-        start = jax.tree_util.tree_map(lambda x: x[:, context], post)
-        states, _ = imagine(params, wm_config, start, k, actions=action[:, context:context + h], sample=False)
-        imag = decode(params, wm_config, get_feat(states))[key_img]
-        recon = decode(params, wm_config, get_feat(post))[key_img][:, context + 1:context + 1 + h]
-        true = obs[key_img][:, context + 1:context + 1 + h]
-        xy_t, _ = car_centroid(true, view)
-        xy_i, _ = car_centroid(jnp.clip(imag, 0.0, 1.0), view)
-        xy_r, _ = car_centroid(jnp.clip(recon, 0.0, 1.0), view)
-        return (jnp.linalg.norm(xy_i - xy_t, axis=-1), jnp.linalg.norm(xy_r - xy_t, axis=-1),
-                jnp.isnan(xy_i[..., 0]), jnp.isnan(xy_t[..., 0]))
-
-    errs, recs, vans, ok = [], [], [], []
-    n = traj.num
-    for i, start in enumerate(range(0, n, batch_size)):
-        idx = np.arange(start, min(start + batch_size, n))
-        idx = np.concatenate([idx, np.repeat(idx[-1:], batch_size - len(idx))])
-        e, r, v, t_nan = jax.device_get(chunk(wm_params, {key_img: jnp.asarray(np.asarray(traj.obs[key_img])[idx])},
-                                              jnp.asarray(np.asarray(traj.action)[idx]),
-                                              jnp.asarray(np.asarray(traj.is_first)[idx]), jax.random.fold_in(key, i)))
-        m = min(batch_size, n - start)
-        reach = (context + 1 + np.arange(h))[None, :] < length[idx[:m], None]
-        errs.append(e[:m]), recs.append(r[:m]), vans.append(v[:m]), ok.append(reach & ~t_nan[:m])
-    e, r, v, ok = (np.concatenate(x) for x in (errs, recs, vans, ok))
-    e = np.where(v, 2.0 * view, e)
-    out = {"steps": [], "error_m": [], "median_m": [], "recon_error_m": [], "vanished": [], "count": []}
-    for s_ in steps:
-        j = s_ - 1
-        if j >= h or not ok[:, j].any():
-            continue
-        sel = ok[:, j]
-        out["steps"].append(int(s_))
-        out["error_m"].append(float(np.mean(e[sel, j])))
-        out["median_m"].append(float(np.median(e[sel, j])))
-        out["recon_error_m"].append(float(np.nanmean(np.where(np.isnan(r[sel, j]), 2.0 * view, r[sel, j]))))
-        out["vanished"].append(float(np.mean(v[sel, j])))
-        out["count"].append(int(sel.sum()))
-    out["context"] = context
-    return out
 
 
 def initial_states(gt, num: int, key, *, challenging: bool = False, box: float = 1.0,

@@ -128,20 +128,20 @@ def fit_seeds(config: WorldModelConfig, train_config: TrainConfig, keys, traject
     return [WorldModel(config, p, {**metrics, "seed_index": i}) for i, p in enumerate(params)]
 
 
-def evaluate_model(world_model: WorldModel, held_out, key, horizon: int = 20, context: int = 5) -> dict:
+def evaluate_model(world_model: WorldModel, held_out, key, horizon: int = 20, context: int = 5,
+                   probes: dict | None = None, probe_data=None) -> dict:
     """Held-out figures: failure accuracy / balanced accuracy, reconstruction and per-step
-    imagination MSE (:func:`~unisafe_jax.world_model.evaluate.evaluate_world_model`), and on the
-    Dubins car the car's position error in imagination (metres; ``car_error``)."""
+    imagination MSE (:func:`~unisafe_jax.world_model.evaluate.evaluate_world_model`), plus one entry
+    per task probe: ``probes`` maps a name to ``fn(params, config, trajectories, key) -> dict`` (e.g.
+    :func:`unisafe_jax.evaluation.dubins_imagination.dubins_probes`), run on ``probe_data``
+    (default: ``held_out``)."""
     from unisafe_jax.world_model.evaluate import evaluate_world_model
 
     ev = evaluate_world_model(world_model.params, world_model.config, held_out, key, horizon=horizon,
                               context=context)
-    if str(held_out.meta.get("env", "")).startswith("dubins") and world_model.config.image_keys:
-        from unisafe_jax.evaluation.dubins import imagined_car_error
-
-        if int(np.max(held_out.length)) > context + 1:
-            ev["car_error"] = imagined_car_error(world_model.params, world_model.config, held_out,
-                                                 jax.random.fold_in(key, 7), context=context, horizon=horizon)
+    data = held_out if probe_data is None else probe_data
+    for i, (name, fn) in enumerate(sorted((probes or {}).items())):
+        ev[name] = fn(world_model.params, world_model.config, data, jax.random.fold_in(key, 7 + i))
     return ev
 
 

@@ -51,6 +51,23 @@ class WorldModelConfig:
     failure_weighting: str = "balanced"   # "balanced": each class weighs half; "none"
     failure_max_weight: float = 50.0  # cap on the class weight of the rare class
     failure_grad_to_model: bool = True    # failure loss shapes the representation (Dreamer heads)
+    # Latent overshooting (PlaNet, Hafner et al. 2019): K > 1 adds, for every window step t and every
+    # distance j = 2..K, the dynamics KL between the posterior at t + j and the prior imagined j steps
+    # open loop from the posterior at t with the true actions, mean over j, weighted
+    # kl_dyn_scale * overshoot_scale. 0 / 1: off (DreamerV3's one-step KL only).
+    overshoot: int = 0
+    overshoot_scale: float = 1.0
+    # Open-loop image term: c > 0 imagines from the posterior at window step c to the window's end
+    # with the true actions (prior samples) and adds the image (and vector) reconstruction loss of
+    # the decoded imagined frames against the true ones, weighted open_loop_scale. Unlike the KL
+    # terms it scores the imagined car in pixels, so an ignored action costs the car's displacement.
+    # 0: off (the paper's loss).
+    open_loop: int = 0
+    open_loop_scale: float = 1.0
+    # Moving-foreground weighting of the image loss: each pixel's squared error is weighted
+    # 1 + image_foreground_weight * |x - median over the window's frames of x| (max over channels),
+    # so what moves (the car, a gripper) outweighs the static scene it is a few pixels of. 0: off.
+    image_foreground_weight: float = 0.0
     ensemble_heads: int = 0           # EnsembleRSSM baseline: K prior heads sharing the GRU
     compute_dtype: str = "float32"    # "bfloat16": mixed precision -- convs, dense layers and the GRU in bf16;
                                       # parameters, optimiser state, LayerNorms, statistics, KL, losses float32
@@ -66,6 +83,14 @@ class WorldModelConfig:
             raise ValueError(f"failure_weighting must be 'balanced' or 'none', got {self.failure_weighting!r}")
         if self.compute_dtype not in ("float32", "bfloat16"):
             raise ValueError(f"compute_dtype must be 'float32' or 'bfloat16', got {self.compute_dtype!r}")
+        if self.overshoot < 0 or not self.overshoot_scale >= 0:
+            raise ValueError(f"overshoot must be >= 0 and overshoot_scale >= 0, got {self.overshoot}, "
+                             f"{self.overshoot_scale}")
+        if not self.image_foreground_weight >= 0:
+            raise ValueError(f"image_foreground_weight must be >= 0, got {self.image_foreground_weight}")
+        if self.open_loop < 0 or not self.open_loop_scale >= 0:
+            raise ValueError(f"open_loop must be >= 0 and open_loop_scale >= 0, got {self.open_loop}, "
+                             f"{self.open_loop_scale}")
         if self.scan_unroll < 1:
             raise ValueError(f"scan_unroll must be >= 1, got {self.scan_unroll}")
         if self.discrete < 0 or self.stoch < 1 or self.deter < 1 or self.ensemble_heads < 0:

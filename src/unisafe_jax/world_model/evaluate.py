@@ -123,6 +123,38 @@ def evaluate_world_model(params, config: WorldModelConfig, traj: Trajectories, k
     }
 
 
+MIN_FAILURE_STEPS = 20     # fewer failure steps than this in a split: the failure head cannot be trusted
+CHANCE_BALANCED_ACCURACY = 0.6
+
+
+def failure_head_report(train: Trajectories, held: Trajectories, evaluation: dict) -> dict:
+    """Class balance of the training and held-out splits beside the head's held-out balanced
+    accuracy, with ``warnings`` (a list of sentences; empty when all is well): too few failure steps
+    to learn from or to score on, or a head at chance (balanced accuracy < 0.6, e.g. "all safe").
+    ``evaluation``: the dict of :func:`evaluate_world_model`."""
+    def counts(t):
+        lab = np.asarray(t.label)[t.valid_mask()]
+        return int(np.sum(lab < 0)), int(lab.size)
+
+    (tf, tn), (hf, hn) = counts(train), counts(held)
+    bacc = evaluation.get("failure_balanced_accuracy", float("nan"))
+    warn = []
+    if tf < MIN_FAILURE_STEPS:
+        warn.append(f"the training split has {tf} failure steps of {tn} (< {MIN_FAILURE_STEPS}): the failure "
+                    "head cannot learn the failure set; collect more failing (random) trajectories")
+    if hf == 0:
+        warn.append("the held-out split has no failure step: the head's balanced accuracy is undefined")
+    elif hf < MIN_FAILURE_STEPS:
+        warn.append(f"the held-out split has only {hf} failure steps: its balanced accuracy is noisy")
+    if np.isfinite(bacc) and bacc < CHANCE_BALANCED_ACCURACY:
+        c = evaluation.get("failure_counts", {})
+        warn.append(f"the failure head is at chance on held-out data (balanced accuracy {bacc:.2f}; "
+                    f"predicted failure on {c.get('tn', 0) + c.get('fn', 0)} of {hn} steps)")
+    return {"train_failure_steps": tf, "train_steps": tn, "train_failure_fraction": tf / max(tn, 1),
+            "held_failure_steps": hf, "held_steps": hn, "held_failure_fraction": hf / max(hn, 1),
+            "balanced_accuracy": bacc, "warnings": warn}
+
+
 def open_loop_frames(params, config: WorldModelConfig, traj: Trajectories, index: int, key, context: int = 5,
                      horizon: int = 20, image_key: str | None = None) -> dict[str, np.ndarray]:
     """Frames of trajectory ``index`` for a figure: ``true``, ``recon`` (posterior) and ``imagined``

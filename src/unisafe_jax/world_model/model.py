@@ -154,6 +154,102 @@ def _masked_mean(x, mask):
     return jnp.sum(x * mask) / jnp.maximum(jnp.sum(mask), 1.0)
 
 
+def _shift(x, j: int):
+    """x (B, T, ...) -> x[:, t + j] at position t; past the end the last step repeats (finite
+    statistics there: a masked KL of zero-std padding would still poison the gradients with NaN)."""
+    if j == 0:
+        return x
+    pad = jnp.repeat(x[:, -1:], j, 1)
+    return jnp.concatenate([x[:, j:], pad], 1)
+
+
+def overshooting_kl(params, config: WorldModelConfig, post: RSSMState, action, mask, key, member=None,
+                    sample: bool = True):
+    """Latent overshooting term (``config.overshoot = K > 1``), a scalar.
+
+    From the posterior at every window step t, imagine j = 1..K steps open loop with the true actions
+    ``action[:, t .. t+j-1]`` (prior samples, as imagination samples) and score
+    ``max(free, KL(sg(post_{t+j}) || prior_j))`` for j = 2..K (j = 1 is the one-step KL already in the
+    loss), masked where ``t + j`` is past the window or the episode, mean over valid (t, j); ``sample``
+    False: the priors' means (for tests). Windows
+    never cross episodes (``sampler``), so no episode boundary lies inside a window."""
+    k_max = int(config.overshoot)
+    b, t = mask.shape
+    flat = lambda x: x.reshape((b * t,) + x.shape[2:])
+    state = jax.tree_util.tree_map(flat, post)
+    target = rssm.stop_gradient_state(post)
+    total, count = 0.0, 0.0
+    keys = jax.random.split(key, k_max)
+    for j in range(1, k_max + 1):
+        a = flat(_shift(action.astype(jnp.float32), j - 1))
+        state = rssm.img_step(params, config, state, a, keys[j - 1], sample, member)
+        if j < 2:
+            continue
+        tgt = jax.tree_util.tree_map(lambda x: flat(_shift(x, j)), target)
+        past_end = jnp.concatenate([mask[:, j:], jnp.zeros_like(mask[:, :j])], 1)   # 0 beyond the window
+        valid = flat(past_end) * flat(mask)
+        kl = jnp.maximum(rssm.kl_divergence(config, tgt, state), config.kl_free)
+        total = total + jnp.sum(kl * valid)
+        count = count + jnp.sum(valid)
+    return total / jnp.maximum(count, 1.0)
+
+
+def foreground_weights(config: WorldModelConfig, obs: dict, mask) -> dict:
+    """Per-pixel image-loss weights ``1 + w |x - median_t x|`` (max over channels), ``w =
+    config.image_foreground_weight``: the median over a window's valid frames is its static scene, so
+    moving things get the weight. obs images (B, T, H, W, 3) uint8, mask (B, T) -> {key: (B, T, H, W)};
+    empty when the weight is 0. Padded steps take the window's first frame (they must not vote)."""
+    w = config.image_foreground_weight
+    if not w:
+        return {}
+    out = {}
+    valid = mask.astype(bool)[..., None, None, None]
+    for k in config.image_keys:
+        x = obs[k].astype(jnp.float32) / 255.0
+        x = jnp.where(valid, x, x[:, :1])
+        bg = jnp.median(x, axis=1, keepdims=True)
+        out[k] = 1.0 + w * jnp.max(jnp.abs(x - bg), -1)
+    return out
+
+
+def _recon_error(config: WorldModelConfig, recon: dict, obs: dict, weights: dict | None = None):
+    """Per-step reconstruction errors: images sum over pixels of (weighted) squared error in [0, 1]
+    units, vectors sum over dims of symlog squared error -> ({key: (...)}, image total (...))."""
+    errs, img = {}, 0.0
+    for k in config.image_keys:
+        sq = jnp.sum((recon[k] - obs[k].astype(jnp.float32) / 255.0) ** 2, -1)
+        if weights and k in weights:
+            sq = sq * weights[k]
+        errs[k] = jnp.sum(sq, (-2, -1))
+        img = img + errs[k]
+    for k in config.vector_keys:
+        errs[k] = jnp.sum((symlog(recon[k]) - symlog(obs[k])) ** 2, -1)
+    return errs, img
+
+
+def open_loop_loss(params, config: WorldModelConfig, post: RSSMState, batch: dict, key, member=None,
+                   weights: dict | None = None):
+    """Open-loop reconstruction term (``config.open_loop = c > 0``), a scalar: imagine from the
+    posterior at window step c with the true actions ``action[:, c:-1]`` (prior samples), decode, and
+    score ``image_scale * image error + vector_scale * vector error`` against ``obs[:, c+1:]`` on
+    valid steps. Needs windows longer than c + 1 steps."""
+    c = int(config.open_loop)
+    t = batch["mask"].shape[1]
+    if t <= c + 1:
+        raise ValueError(f"open_loop={c} needs training windows of more than {c + 1} steps, got {t}")
+    start = jax.tree_util.tree_map(lambda x: x[:, c], post)
+    states, _ = rssm.imagine(params, config, start, key, actions=batch["action"][:, c:t - 1].astype(jnp.float32),
+                             sample=True, member=member)
+    recon = decode(params, config, get_feat(states))
+    future = {k: v[:, c + 1:] for k, v in batch["obs"].items()}
+    errs, img = _recon_error(config, recon, future, {k: v[:, c + 1:] for k, v in (weights or {}).items()})
+    mask = batch["mask"][:, c + 1:].astype(jnp.float32)
+    total = config.image_scale * _masked_mean(img, mask) if config.image_keys else 0.0
+    for k in config.vector_keys:
+        total = total + config.vector_scale * _masked_mean(errs[k], mask)
+    return total
+
+
 def world_model_loss(params, config: WorldModelConfig, batch: dict, key, class_weights, member=None):
     """Scalar loss and metrics on a batch: ``obs`` dict (B, T, ...), ``action`` (B, T, A),
     ``is_first`` (B, T) bool, ``label`` (B, T) int, ``mask`` (B, T) float (1 on valid steps)."""
@@ -164,16 +260,14 @@ def world_model_loss(params, config: WorldModelConfig, batch: dict, key, class_w
     recon = decode(params, config, feat)
     metrics = {}
     total = 0.0
-    img_err = 0.0
+    fg = foreground_weights(config, obs, mask)
+    errs, img_err = _recon_error(config, recon, obs, fg)
     for k in config.image_keys:
-        err = jnp.sum((recon[k] - obs[k].astype(jnp.float32) / 255.0) ** 2, (-3, -2, -1))
-        img_err = img_err + err
-        metrics[f"recon_{k}"] = _masked_mean(err, mask)
+        metrics[f"recon_{k}"] = _masked_mean(errs[k], mask)
     if config.image_keys:
         total = total + config.image_scale * _masked_mean(img_err, mask)
     for k in config.vector_keys:
-        err = jnp.sum((symlog(recon[k]) - symlog(obs[k])) ** 2, -1)
-        metrics[f"recon_{k}"] = _masked_mean(err, mask)
+        metrics[f"recon_{k}"] = _masked_mean(errs[k], mask)
         total = total + config.vector_scale * metrics[f"recon_{k}"]
     head_in = feat if config.failure_grad_to_model else jax.lax.stop_gradient(feat)
     logit = failure_logit(params, config, head_in)
@@ -188,6 +282,14 @@ def world_model_loss(params, config: WorldModelConfig, batch: dict, key, class_w
     dyn = jnp.maximum(rssm.kl_divergence(config, sg(post), prior), config.kl_free)
     rep = jnp.maximum(rssm.kl_divergence(config, post, sg(prior)), config.kl_free)
     total = total + config.kl_dyn_scale * _masked_mean(dyn, mask) + config.kl_rep_scale * _masked_mean(rep, mask)
+    if config.open_loop > 0:
+        metrics["open_loop_recon"] = open_loop_loss(params, config, post, batch, jax.random.fold_in(key, 19), member,
+                                                    fg)
+        total = total + config.open_loop_scale * metrics["open_loop_recon"]
+    if config.overshoot > 1:
+        metrics["overshoot_kl"] = overshooting_kl(params, config, post, batch["action"], mask,
+                                                  jax.random.fold_in(key, 17), member)
+        total = total + config.kl_dyn_scale * config.overshoot_scale * metrics["overshoot_kl"]
     pred_safe = logit > 0
     metrics.update(
         kl=_masked_mean(kl, mask),
