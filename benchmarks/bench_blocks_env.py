@@ -99,7 +99,7 @@ def main(argv=None):
     p.add_argument("--skip-env", action="store_true", help="skip the env throughput rows (e.g. --ppo alone)")
     args = p.parse_args(argv)
     pr = select_preset(PRESETS, args.preset)
-    out = ensure_out_dir(args.out)
+    out = ensure_out_dir(args.out, args, on_change="history")
     from unisafe_jax.envs.blocks.env import BlockPluckEnv, BlocksConfig, resolve_geom_loop
 
     env = BlockPluckEnv(BlocksConfig())

@@ -104,7 +104,7 @@ def main(argv=None):
     p = base_parser(__doc__.splitlines()[0])
     args = p.parse_args(argv)
     preset = select_preset(PRESETS, args.preset)
-    out = ensure_out_dir(args.out)
+    out = ensure_out_dir(args.out, args, on_change="history")
     res = run(preset, jax.random.PRNGKey(args.seed))
     write_json(out / "bench_blocks_filter.json", res)
     return res

@@ -190,7 +190,7 @@ def main(argv=None):
     parser.add_argument("--skip-trained", action="store_true", help="skip the trained-ensemble accuracy check")
     args = parser.parse_args(argv)
     p = select_preset(PRESETS, args.preset)
-    out = ensure_out_dir(args.out)
+    out = ensure_out_dir(args.out, args, on_change="history")
     config = EnsembleConfig(num_members=p["num_members"], d_in=p["d_in"], d_out=p["d_out"])
     flops = config.flops_per_query()
     key = jax.random.PRNGKey(args.seed)

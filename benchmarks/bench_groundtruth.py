@@ -126,7 +126,7 @@ def main(argv=None):
     pre = select_preset(PRESETS, args.preset)
     reps = args.reps or pre["reps"]
     grids = tuple(args.grids) if args.grids else pre["grids"]
-    out = ensure_out_dir(args.out)
+    out = ensure_out_dir(args.out, args, on_change="history")
     results = {"device": device_info(), "preset": args.preset, "reps": reps, "grids": {}}
     for n in grids:
         print(f"grid {n}^3 ...", flush=True)

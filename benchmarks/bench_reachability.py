@@ -172,7 +172,7 @@ def main(argv=None) -> dict:
     p.add_argument("--skip", nargs="*", default=[], choices=["ddqn", "imagination", "latent_ddqn", "filter"])
     p.add_argument("--filter-dtypes", nargs="+", default=["float32"], choices=["float32", "bfloat16", "bfloat16_pad64"])
     args = p.parse_args(argv)
-    out = ensure_out_dir(args.out)
+    out = ensure_out_dir(args.out, args, on_change="history")
     sz = select_preset(SIZES, args.preset)
     res = {"preset": args.preset, "sizes": sz, "device": device_info()}
     if "ddqn" not in args.skip:

@@ -91,7 +91,7 @@ def main(argv=None):
     batches = tuple(args.batches or cfg.batches)
     sizes = tuple(args.sizes or cfg.sizes)
     shadows = (False,) if args.no_shadows else cfg.shadows
-    out_dir = ensure_out_dir(args.out)
+    out_dir = ensure_out_dir(args.out, args, on_change="history")
 
     m = mujoco.MjModel.from_xml_string(arm_like_xml())
     mx = mjx.put_model(m)

@@ -152,7 +152,7 @@ def main(argv=None):
         from unisafe_jax.envs.blocks.cpu import configure_mjx_cpu
         configure_mjx_cpu()           # before the first JAX call below starts the backend
     pr = select_preset(PRESETS, args.preset)
-    out = ensure_out_dir(args.out)
+    out = ensure_out_dir(args.out, args, on_change="history")
     total = jax.device_count()
     counts = ([int(c) for c in args.device_counts.split(",")] if args.device_counts else
               [2 ** i for i in range(total.bit_length()) if 2 ** i <= total])

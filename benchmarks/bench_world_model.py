@@ -144,7 +144,7 @@ def main(argv=None):
                    help="time only the default chunk mode (lax.scan on GPU, host loop on CPU)")
     args = p.parse_args(argv)
     pre = select_preset(PRESETS, args.preset)
-    out = ensure_out_dir(args.out)
+    out = ensure_out_dir(args.out, args, on_change="history")
     dtypes = args.dtypes.split(",") if args.dtypes else (
         ["float32"] if jax.default_backend() == "cpu" else ["float32", "bfloat16"])
     traj = random_dataset(pre["n"], pre["t"], pre["image"], args.seed)

@@ -57,7 +57,7 @@ def main(argv=None):
     pre = dict(select_preset(PRESETS, args.preset))
     if args.unrolls:
         pre["unrolls"] = tuple(args.unrolls)
-    out = ensure_out_dir(args.out)
+    out = ensure_out_dir(args.out, args, on_change="history")
     b, t, size = pre["batch"], pre["length"], pre["image"]
     config = world_model_preset(pre["arch"], (("image", (size, size, 3), "uint8"),), ACTIONS,
                                 compute_dtype=args.dtype)

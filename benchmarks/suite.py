@@ -41,11 +41,13 @@ def main(argv=None) -> dict:
     p.add_argument("--only", nargs="+", choices=list(BENCHMARKS), default=None, help="benchmarks to run (default: all)")
     p.add_argument("--budget-s", type=float, default=None, help="start no benchmark after this many seconds")
     args = p.parse_args(argv)
+    if args.budget_s is not None and not args.budget_s > 0:
+        p.error(f"--budget-s must be > 0 seconds (a budget of {args.budget_s} would run nothing)")
     names = args.only or list(BENCHMARKS)
     if MJX & set(names):      # before device_info() starts JAX; on a CPU the whole suite then runs one XLA thread
         from unisafe_jax.envs.blocks.cpu import configure_mjx_cpu
         configure_mjx_cpu()
-    out = ensure_out_dir(args.out)
+    out = ensure_out_dir(args.out, args, on_change="history")
     suite = {"preset": args.preset, "device": device_info(), "results": {}, "skipped": {}, "errors": {}}
     t0 = time.perf_counter()
     for name in names:

@@ -106,7 +106,7 @@ def main(argv=None) -> dict:
     if "image" not in flt.obs_spec:
         raise ValueError(f"{args.filter}: this example needs a Dubins filter (image observations), "
                          f"got keys {sorted(flt.obs_spec)}")
-    out = ensure_out_dir(args.out)
+    out = ensure_out_dir(args.out, args)
     size = int(flt.obs_spec["image"][0][0])
     env = DubinsEnv(DubinsEnvConfig(image_size=size, failure=args.failure, start_heading="goal"))
     key = jax.random.PRNGKey(args.seed)

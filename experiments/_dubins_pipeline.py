@@ -421,12 +421,13 @@ def start(parser, args, sizes: Sizes, failure: str, experiment: str, variants: i
 
 def start_run(sizes: Sizes, out, seeds, failure: str, experiment: str, progress: bool = False) -> Run:
     """The Python-API start of a Dubins experiment: output directory, stage cache, ground truth."""
-    from unisafe_jax.cli import ensure_out_dir
+    from unisafe_jax.cli import claim_out_dir, ensure_out_dir
 
     seeds = [int(s) for s in seeds]
     if not seeds:
         raise ValueError("start_run: at least one seed is needed")
-    out = ensure_out_dir(out)
+    out = ensure_out_dir(out)   # locked, provenance recorded; the stage cache recomputes what changed
+    claim_out_dir(out, {"sizes": sizes, "seeds": seeds, "failure": failure}, f"experiments.{experiment}", "history")
     t_start = time.perf_counter()
     pipe = Pipeline(out, sizes, progress=progress)
     gt_rec = pipe.groundtruth(failure)

@@ -197,7 +197,7 @@ def main(argv=None):
     preset = select_preset(PRESETS, args.preset)
     num_train = args.num if args.num is not None else preset.num_train
     image_size = args.image_size or preset.image_size
-    out = ensure_out_dir(args.out)
+    out = ensure_out_dir(args.out, args)
 
     from unisafe_jax.envs.blocks.env import BlockPluckEnv, BlocksConfig
     cfg = BlocksConfig(setting=args.setting, obs_mode="dict", image_size=image_size,

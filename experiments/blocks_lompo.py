@@ -250,7 +250,7 @@ def main(argv=None):
         P.log("(blocks_lompo adds a reward head -- seconds -- and one SAC run per task policy, about the "
               "reachability row's SAC time each; the estimate above leaves them out)")
         return est
-    out = ensure_out_dir(args.out)
+    out = ensure_out_dir(args.out, args, on_change="history")   # stage cache: recomputes what changed
     return experiment(args.preset, out, setting=args.setting, policy=args.policy,
                       policy_checkpoint=args.policy_checkpoint, seed=args.seed, sizes=sizes, penalty=args.penalty,
                       unpenalized=args.unpenalized, progress=args.progress)

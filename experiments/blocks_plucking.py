@@ -159,7 +159,7 @@ def main(argv=None):
     sizes = P.sizes_from_args(args)
     if args.dry_run:
         return P.dry_run(args, sizes)
-    out = ensure_out_dir(args.out)
+    out = ensure_out_dir(args.out, args, on_change="history")   # stage cache: recomputes what changed
     return experiment(args.preset, out, setting=args.setting, policy=args.policy,
                       policy_checkpoint=args.policy_checkpoint, seed=args.seed, sizes=sizes,
                       progress=args.progress)

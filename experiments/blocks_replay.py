@@ -132,7 +132,7 @@ def main(argv=None):
     if args.dry_run:
         import dataclasses
         return P.dry_run(args, dataclasses.replace(sizes, methods=tuple(methods)))
-    out = ensure_out_dir(args.out)
+    out = ensure_out_dir(args.out, args, on_change="history")   # stage cache: recomputes what changed
     return experiment(args.preset, out, setting=args.setting, policy=args.policy,
                       policy_checkpoint=args.policy_checkpoint, seed=args.seed, sizes=sizes, methods=methods,
                       progress=args.progress)

@@ -41,7 +41,7 @@ def main(argv=None):
     args = p.parse_args(argv)
     if args.eval_episodes is not None and args.eval_episodes < 0:
         p.error(f"--eval-episodes must be >= 0, got {args.eval_episodes}")
-    out = ensure_out_dir(args.out)
+    out = ensure_out_dir(args.out, args)
     summary = dict(policy=args.policy, preset=args.preset, device=device_info())
     t0 = time.perf_counter()
     if args.policy == "ppo":

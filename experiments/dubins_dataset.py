@@ -59,9 +59,11 @@ def main(argv=None):
         p.error("--setting ood_only takes no random trajectories (they would enter the bands): --num-random 0")
     if args.num_id_eval is not None and args.num_id_eval < 0:
         p.error(f"--num-id-eval must be >= 0, got {args.num_id_eval}")
+    if args.max_len < 2:
+        p.error(f"--max-len must be >= 2 (a transition needs two steps), got {args.max_len}")
     if pre["grid"] < 3:
         p.error(f"--grid must be >= 3, got {pre['grid']}")
-    out = ensure_out_dir(args.out)
+    out = ensure_out_dir(args.out, args)
     failure = setting_failure(args.setting)
 
     t0 = time.perf_counter()

@@ -43,7 +43,7 @@ def main(argv=None):
     n = args.grid if args.grid is not None else preset["grid"]
     if n < 3:
         p.error(f"--grid must be >= 3, got {n}")
-    out = ensure_out_dir(args.out)
+    out = ensure_out_dir(args.out, args)
     refine = parse_refine(args.refine)
     bar = tqdm(total=2, desc=f"ground truth {args.failure} {n}^3")
     gt = solve_dubins(args.failure, (n, n, n), horizon=args.horizon, tol=args.tol, refine=refine,

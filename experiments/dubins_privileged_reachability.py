@@ -81,7 +81,7 @@ def main(argv=None) -> dict:
     p.add_argument("--updates", type=int, default=None, help="override the preset's number of updates")
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
-    out = ensure_out_dir(args.out)
+    out = ensure_out_dir(args.out, args)
     from unisafe_jax.groundtruth.grid import solve_dubins
 
     t0 = time.perf_counter()

@@ -34,7 +34,7 @@ def main(argv=None) -> dict:
     p.add_argument("--uncertainty", type=Path, nargs="+", required=True, help="train_uncertainty output dirs")
     args = p.parse_args(argv)
     pre = select_preset(PRESETS, args.preset)
-    out = ensure_out_dir(args.out)
+    out = ensure_out_dir(args.out, args)
     from unisafe_jax.data.trajectories import load_trajectories
     from unisafe_jax.uncertainty import load_uncertainty
     from unisafe_jax.world_model import get_feat, imagine, load_world_model, observe

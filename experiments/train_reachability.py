@@ -60,7 +60,7 @@ def main(argv=None) -> dict:
     variant = get_variant(args.variant)
     if variant.use_ood and args.uncertainty is None:
         p.error(f"variant {variant.name} needs --uncertainty DIR")
-    out = ensure_out_dir(args.out)
+    out = ensure_out_dir(args.out, args)
 
     from unisafe_jax.data.trajectories import load_trajectories
     from unisafe_jax.reachability.imagination import pool_from_encoded

@@ -63,7 +63,7 @@ def main(argv=None):
                 "--imagined-horizon and ensemble_rssm need --world-model")
     if args.latents is None and args.data is None:
         p.error("give --data (or --latents)")
-    out = ensure_out_dir(args.out)
+    out = ensure_out_dir(args.out, args)
     key = jax.random.PRNGKey(args.seed)
     from unisafe_jax.world_model import WorldModel
 

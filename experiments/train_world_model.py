@@ -59,7 +59,13 @@ def main(argv=None):
         t_over["lr"] = args.lr
     if args.kl_free is not None and not args.kl_free >= 0:
         p.error(f"--kl-free must be >= 0, got {args.kl_free}")
-    out = ensure_out_dir(args.out)
+    if not 0.0 < args.eval_fraction < 1.0:
+        p.error(f"--eval-fraction must lie in (0, 1), got {args.eval_fraction}")
+    if args.horizon < 1:
+        p.error(f"--horizon must be >= 1 (open-loop imagination steps), got {args.horizon}")
+    if args.max_eval == 0 or args.max_eval < -1:
+        p.error(f"--max-eval must be >= 1, or -1 for the preset's, got {args.max_eval}")
+    out = ensure_out_dir(args.out, args)
     train, held, source = world_model_split(args.data, args.eval_fraction,
                                             MAX_EVAL[args.preset] if args.max_eval < 0 else args.max_eval,
                                             args.eval_split)

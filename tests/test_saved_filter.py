@@ -45,12 +45,12 @@ def test_mismatched_filter_is_refused(parts, tmp_path):
         load_filter(tmp_path / "f", expect_obs_spec={"image": ((32, 32, 3), jnp.uint8)})
     man_path = tmp_path / "f" / "filter.json"
     man = json.loads(man_path.read_text())
-    man["action_dim"] = 7
+    man["action_space"]["dim"] = 7
     man_path.write_text(json.dumps(man))
-    with pytest.raises(ValueError, match="action_dim"):
+    with pytest.raises(ValueError, match="action_space"):
         load_filter(tmp_path / "f")
-    man["action_dim"] = 3
-    man["parts"]["value"] = "../../elsewhere"
+    man["action_space"]["dim"] = 3
+    man["parts"]["value"]["path"] = "../../elsewhere"
     man_path.write_text(json.dumps(man))
     with pytest.raises(ValueError, match="outside"):
         load_filter(tmp_path / "f")

@@ -8,8 +8,9 @@ One jitted, batchable decision per step::
     a_safe = pi_safe(z);  fallback = not allow and D(z, a_safe) <= eps
     a_exec = a_task if allow, a_safe if fallback, HALT otherwise
 
-HALT is reported by ``info["halted"]`` and ``a_exec`` then holds the halt action: index -1 for
-discrete actions (an invalid index, so it cannot be executed by accident); for continuous ones
+HALT is reported by ``info["halted"]`` and ``a_exec`` then holds the halt action: :data:`HALT_ACTION`
+(the most negative int32: an index that NumPy and Python refuse, not -1, which would pick the last
+action, and whose one-hot vector is all zeros) for discrete actions; for continuous ones
 the action that **freezes** the robot: ``FilterFns.halt_action(prev_action)``, by default the zero
 vector, and with :func:`hold_dims_halt` zero except the dimensions held at their last executed
 value -- for the block task's delta-pose + absolute-gripper action, a zero end-effector delta and
@@ -37,6 +38,7 @@ world model; :func:`world_model_fns` wires the RSSM, a DDQN or SAC solver and an
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 from typing import Any, Callable, Mapping
 
@@ -44,6 +46,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import struct
+
+HALT_ACTION: int = int(np.iinfo(np.int32).min)   # a discrete filter's a_exec on HALT (never a valid index)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -157,7 +161,7 @@ def decide(fns: FilterFns, config: FilterConfig, params, state: FilterState, obs
     fallback = valid & ~latched & ~allow & (u_safe <= config.epsilon)
     halt = ~allow & ~fallback
     if fns.discrete:
-        a_exec = jnp.where(allow, a_task, jnp.where(fallback, a_safe, -1)).astype(jnp.int32)
+        a_exec = jnp.where(allow, a_task, jnp.where(fallback, a_safe, HALT_ACTION)).astype(jnp.int32)
         halt_vec = jnp.zeros_like(a_task_vec, jnp.float32)
     else:
         sel = lambda m: m[:, None]
@@ -242,8 +246,10 @@ def world_model_fns(wm_config, u_apply: Callable, solver: str, solver_config, nu
         qf = lambda params, z, a: jnp.take_along_axis(ddqn.q_values(params["q"], solver_config, na, z),
                                                       a[:, None].astype(jnp.int32), -1)[:, 0]
         sa = lambda params, z: ddqn.safe_action(params["q"], solver_config, na, z)
-        return FilterFns(observe, get_feat, qf, sa, u, lambda a: acts[jnp.clip(a, 0, na - 1)], True,
-                         num_actions=na)
+        def action_vec(a):   # an index outside [0, nA) (e.g. HALT_ACTION, NaN scores) -> NaN: invalid input
+            ok = ((a >= 0) & (a < na))[..., None]
+            return jnp.where(ok, acts[jnp.clip(a, 0, na - 1)], jnp.nan)
+        return FilterFns(observe, get_feat, qf, sa, u, action_vec, True, num_actions=na)
     if solver == "sac":
         if getattr(solver_config, "target", "safety") != "safety":
             raise ValueError(f"a safety filter needs a safety value; this SAC was trained on the "
@@ -255,7 +261,7 @@ def world_model_fns(wm_config, u_apply: Callable, solver: str, solver_config, nu
     raise ValueError(f"unknown solver {solver!r}; choose 'ddqn' or 'sac'")
 
 
-__all__ = ["FilterFns", "FilterConfig", "FilterState", "init_filter_state", "reset_filter_state", "decide", "check_obs",
+__all__ = ["HALT_ACTION", "FilterFns", "FilterConfig", "FilterState", "init_filter_state", "reset_filter_state", "decide", "check_obs",
            "make_safety_filter", "world_model_fns", "hold_dims_halt"]
 
 
@@ -274,6 +280,7 @@ class SafetyFilter:
     obs_spec: Mapping[str, tuple]
     action_dim: int
     world_model_config: Any
+    manifest: Mapping | None = None      # filter.json of a saved filter (unisafe_jax.saved_filter); None in memory
 
     @classmethod
     def from_parts(cls, world_model, uncertainty, value, config: FilterConfig | None = None,
@@ -329,91 +336,22 @@ class SafetyFilter:
 __all__ += ["SafetyFilter"]
 
 
-# --- saving and loading a filter ----------------------------------------------------------------
-
-MANIFEST = "filter.json"
-FORMAT_VERSION = 1
-
-
-def _manifest(flt: SafetyFilter, world_model, uncertainty, value) -> dict:
-    import jax
-
-    import unisafe_jax
-
-    return {"format_version": FORMAT_VERSION, "unisafe_jax_version": unisafe_jax.__version__,
-            "jax_version": jax.__version__,
-            "obs_spec": {k: [list(shape), str(dtype)] for k, (shape, dtype) in flt.obs_spec.items()},
-            "action_dim": flt.action_dim, "discrete": bool(flt.fns.discrete),
-            "filter_config": dataclasses.asdict(flt.config),
-            "uncertainty_method": None if uncertainty is None else uncertainty.method,
-            "solver": value.solver, "variant": value.variant,
-            "parts": {"world_model": "world_model", "uncertainty": None if uncertainty is None else "uncertainty",
-                      "value": "value"}}
+def _flatten_filter(f: SafetyFilter):
+    static = (f.fns, f.config, tuple(f.obs_spec.items()), f.action_dim, f.world_model_config,
+              None if f.manifest is None else json.dumps(f.manifest, sort_keys=True))
+    return (f.params,), static
 
 
-def save_filter(directory, world_model, uncertainty, value, config: FilterConfig | None = None,
-                halt_hold_dims: tuple[int, ...] = ()) -> SafetyFilter:
-    """Write a filter's parts (``world_model/``, ``uncertainty/``, ``value/``) and a manifest
-    (``filter.json``: versions, observation spec, action size, filter config) into ``directory``;
-    returns the filter. :func:`load_filter` rebuilds it."""
-    from pathlib import Path
-
-    from unisafe_jax.io import write_json
-
-    flt = SafetyFilter.from_parts(world_model, uncertainty, value, config, halt_hold_dims)
-    d = Path(directory)
-    d.mkdir(parents=True, exist_ok=True)
-    world_model.save(d / "world_model")
-    if uncertainty is not None:
-        uncertainty.save(d / "uncertainty")
-    value.save(d / "value")
-    man = _manifest(flt, world_model, uncertainty, value)
-    man["halt_hold_dims"] = list(halt_hold_dims)
-    write_json(d / MANIFEST, man)
-    return flt
+def _unflatten_filter(static, children):
+    fns, config, spec, action_dim, wm_config, man = static
+    return SafetyFilter(fns=fns, config=config, params=children[0], obs_spec=dict(spec), action_dim=action_dim,
+                        world_model_config=wm_config, manifest=None if man is None else json.loads(man))
 
 
-def load_filter(directory, expect_obs_spec: Mapping[str, tuple] | None = None) -> SafetyFilter:
-    """Rebuild a filter written by :func:`save_filter`. The manifest is checked against the parts
-    (and against ``expect_obs_spec`` {key: (shape, dtype)} when given): any difference raises a
-    ``ValueError`` naming it. Part paths come from the manifest but must stay inside ``directory``."""
-    from pathlib import Path
+# a pytree: params are the leaves, everything else static (a SafetyFilter can be a jit argument)
+jax.tree_util.register_pytree_node(SafetyFilter, _flatten_filter, _unflatten_filter)
 
-    from unisafe_jax.io import read_json
-    from unisafe_jax.reachability.api import SafetyValue
-    from unisafe_jax.uncertainty import Uncertainty
-    from unisafe_jax.world_model import WorldModel
-
-    d = Path(directory).resolve()
-    if not (d / MANIFEST).exists():
-        raise FileNotFoundError(f"{d / MANIFEST}: missing; not a saved safety filter")
-    man = read_json(d / MANIFEST)
-    if man.get("format_version") != FORMAT_VERSION:
-        raise ValueError(f"{d}: filter format {man.get('format_version')} != {FORMAT_VERSION} (this version reads)")
-
-    def part(name):
-        rel = man["parts"].get(name)
-        if rel is None:
-            return None
-        p = (d / rel).resolve()
-        if d not in p.parents:
-            raise ValueError(f"{d / MANIFEST}: part {name!r} points outside the filter directory ({rel!r})")
-        return p
-
-    wm = WorldModel.load(part("world_model"))
-    u = Uncertainty.load(part("uncertainty"), world_model=wm) if part("uncertainty") else None
-    value = SafetyValue.load(part("value"))
-    cfg = FilterConfig(**man["filter_config"])
-    flt = SafetyFilter.from_parts(wm, u, value, cfg, tuple(man.get("halt_hold_dims", ())))
-    got = _manifest(flt, wm, u, value)
-    for k in ("obs_spec", "action_dim", "discrete", "uncertainty_method", "solver"):
-        if got[k] != man[k]:
-            raise ValueError(f"{d}: manifest {k} {man[k]!r} does not match the saved parts ({got[k]!r})")
-    if expect_obs_spec is not None:
-        want = {k: [list(s), str(jnp.dtype(t))] for k, (s, t) in expect_obs_spec.items()}
-        if want != man["obs_spec"]:
-            raise ValueError(f"{d}: the filter observes {man['obs_spec']}, the environment gives {want}")
-    return flt
-
+# saving and loading: unisafe_jax.saved_filter (manifest v2), re-exported here
+from unisafe_jax.saved_filter import load_filter, save_filter  # noqa: E402
 
 __all__ += ["save_filter", "load_filter"]

@@ -336,6 +336,8 @@ def make_dubins_dataset(setting: str, num_expert: int, num_random: int = 0, num_
                          "pass num_random=0")
     if image_size not in (64, 128) and image_size < 8:
         raise ValueError(f"image_size must be >= 8 (64 or 128 usual), got {image_size}")
+    if not isinstance(max_len, (int, np.integer)) or max_len < 2:
+        raise ValueError(f"max_len must be an integer >= 2 (a transition needs two steps), got {max_len!r}")
     if gt is None:
         from unisafe_jax.groundtruth.grid import solve_dubins
         gt = solve_dubins(failure, (51, 51, 51), config)

@@ -35,7 +35,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from unisafe_jax.io import read_json, remove_stale_temporaries, write_json
+from unisafe_jax.io import _default_mode, read_json, remove_stale_temporaries, write_json
 
 FORMAT_NAME = "unisafe_jax.trajectories"
 FORMAT_VERSION = 1
@@ -170,12 +170,25 @@ def validate_trajectories(traj: Trajectories, where: str = "trajectories") -> No
                 hint = " (channels first? images are channels last)" if v.ndim == 5 and v.shape[2] == 3 else ""
                 raise ValueError(f"{where}: image obs[{k!r}] must be (N, T, H, W, 3) uint8, got {v.shape}{hint}")
         elif v.dtype == np.float32:
+            if v.ndim != 3:
+                hint = (" (a float image? images must be uint8 in [0, 255], channels last: "
+                        "np.round(x * 255).astype(np.uint8) for one in [0, 1])" if v.ndim >= 4 else "")
+                raise ValueError(f"{where}: float32 obs[{k!r}] must be vectors (N, T, D), got {v.shape}{hint}")
             if not np.isfinite(v).all():
                 raise ValueError(f"{where}: obs[{k!r}] contains NaN or inf")
         else:
             raise ValueError(f"{where}: obs[{k!r}] must be uint8 images or float32 vectors, got {v.dtype}")
     if not np.isfinite(action).all():
         raise ValueError(f"{where}: action contains NaN or inf")
+    if traj.meta.get("action_space") == "discrete" and n:   # one-hot vectors of the chosen index on valid steps
+        valid_steps = action[np.arange(t)[None, :] < length[:, None]]
+        if action.shape[-1] < 2:
+            raise ValueError(f"{where}: a discrete dataset's actions must be one-hot (N, T, num_actions >= 2), "
+                             f"got {action.shape} (indices? use np.eye(num_actions)[index])")
+        if not (np.isin(valid_steps, (0.0, 1.0)).all() and (valid_steps.sum(-1) == 1).all()):
+            bad = int(np.sum(~(np.isin(valid_steps, (0.0, 1.0)).all(-1) & (valid_steps.sum(-1) == 1))))
+            raise ValueError(f"{where}: a discrete dataset's actions must be one-hot on valid steps; {bad} step(s) "
+                             "are not (soft scores or several actions?)")
     if not np.isfinite(np.asarray(traj.state)).all():
         raise ValueError(f"{where}: state contains NaN or inf")
     if traj.reward is not None:
@@ -222,12 +235,18 @@ def save_trajectories(path: str | os.PathLike, traj: Trajectories) -> Path:
         arr = np.ascontiguousarray(arr)
         remove_stale_temporaries(path, name)   # of a write killed before its rename
         fd, tmp = tempfile.mkstemp(prefix=f".{name}.", suffix=".tmp.npy", dir=path)
-        with os.fdopen(fd, "wb") as f:
-            np.save(f, arr, allow_pickle=False)
-            f.flush()
-            os.fsync(f.fileno())
         final = path / f"{name}.npy"
-        os.replace(tmp, final)
+        try:   # a failed write (a full disk) removes its temporary; the file gets the umask's mode
+            _default_mode(fd)
+            with os.fdopen(fd, "wb") as f:
+                np.save(f, arr, allow_pickle=False)
+                f.flush()
+                os.fsync(f.fileno())
+            os.replace(tmp, final)
+        except BaseException:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+            raise
         entries[name] = {"shape": list(arr.shape), "dtype": arr.dtype.str, "bytes": final.stat().st_size}
     write_json(meta_path, {
         "format": FORMAT_NAME, "format_version": FORMAT_VERSION,
