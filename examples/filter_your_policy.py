@@ -10,8 +10,9 @@ filter's intervention and HALT rates (a HALT ends its episode, so "completed saf
 neither failures nor HALTs), writes ``summary.json`` and ``trajectories.png`` (paths, the
 filter's fallbacks in orange, HALTs as red crosses). The core, in a few lines::
 
-    flt = load_filter(args.filter)
-    env = BraxSafetyFilter(DubinsEnv(DubinsEnvConfig(image_size=32)), flt)
+    flt = load_filter(args.filter)                         # the manifest's task is checked against the env's
+    size = flt.obs_spec["image"][0][0]                     # the image size the filter was trained on
+    env = BraxSafetyFilter(DubinsEnv(DubinsEnvConfig(image_size=size)), flt)
     state = jax.vmap(env.reset)(jax.random.split(key, episodes))
     def step(state, _):
         state = jax.vmap(env.step)(state, jax.vmap(policy)(state))
@@ -39,6 +40,7 @@ from unisafe_jax.cli import base_parser, ensure_out_dir, select_preset  # noqa: 
 from unisafe_jax.envs.dubins import DISCRETE_ACTIONS  # noqa: E402
 from unisafe_jax.envs.dubins_brax import DubinsEnv, DubinsEnvConfig  # noqa: E402
 from unisafe_jax.filter import load_filter  # noqa: E402
+from unisafe_jax.saved_filter import check_task  # noqa: E402
 from unisafe_jax.wrappers import BraxSafetyFilter  # noqa: E402
 
 PRESETS = {"smoke": dict(episodes=8, steps=12, grid=17), "quick": dict(episodes=256, steps=60, grid=51),
@@ -99,13 +101,17 @@ def plot(path: Path, plain, filtered, radius: float = 0.5, count: int = 24) -> N
 def main(argv=None) -> dict:
     p = base_parser(__doc__.splitlines()[0])
     p.add_argument("--filter", type=Path, required=True, help="a saved filter (an experiment's filter_unisafe/)")
-    p.add_argument("--failure", default="obstacle", help="the environment's failure set (the filter's)")
+    p.add_argument("--failure", default=None,
+                   help="the environment's failure set (default: the one the filter was trained for; another is refused)")
     args = p.parse_args(argv)
     pre = select_preset(PRESETS, args.preset)
     flt = load_filter(args.filter)
     if "image" not in flt.obs_spec:
         raise ValueError(f"{args.filter}: this example needs a Dubins filter (image observations), "
                          f"got keys {sorted(flt.obs_spec)}")
+    trained_for = (flt.manifest.get("task") or {}).get("failure")
+    args.failure = args.failure or trained_for or "obstacle"
+    check_task(flt, "dubins", args.failure, who=f"--filter {args.filter}")   # before any work or write
     out = ensure_out_dir(args.out, args)
     size = int(flt.obs_spec["image"][0][0])
     env = DubinsEnv(DubinsEnvConfig(image_size=size, failure=args.failure, start_heading="goal"))
@@ -122,6 +128,7 @@ def main(argv=None) -> dict:
     fail_f = np.asarray(filtered[1].any(0))
     n_safe = max(int(savable.sum()), 1)
     summary = {"episodes": pre["episodes"], "steps": pre["steps"], "image_size": size, "filter": str(args.filter),
+               "failure": args.failure,
                "failure_rate_unfiltered": float(plain[1].any(0).mean()),
                "failure_rate_filtered": float(filtered[1].any(0).mean()),
                "halt_rate": float(filtered[4].any(0).mean()),

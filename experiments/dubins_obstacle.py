@@ -19,6 +19,7 @@ DIR/stages/ are reused when their configuration is unchanged.
 from __future__ import annotations
 
 import time
+from pathlib import Path
 import numpy as np
 
 from experiments import _dubins_pipeline as P
@@ -130,8 +131,11 @@ def run(ctx: P.Run, sizes: P.Sizes, uq_method: str) -> dict:
             if seed == seeds[0]:
                 evals[v] = dict(np.load(out / f"eval_{v}_s{seed}.npz", allow_pickle=False))
     cal_scores = P.calibration_trajectory_scores(us[0], sizes.alpha_trans)
+    from unisafe_jax.data.trajectories import load_trajectories
     from unisafe_jax.filter import save_filter
-    save_filter(out / "filter_unisafe", pipe.obj(wms[0]), us[0], pipe.obj(reaches["unisafe"][0]))  # load_filter(DIR)
+    save_filter(out / "filter_unisafe", pipe.obj(wms[0]), us[0], pipe.obj(reaches["unisafe"][0]),  # load_filter(DIR)
+                task={"env": "dubins", "failure": "obstacle"},
+                data=load_trajectories(Path(datas[0]["dir"]) / "train"))
 
     summary = P.summarize(per_seed)
     value_slices(out / "value_slices.png", evals, title="Dubins obstacle: learned V vs ground truth (dashed)")

@@ -24,4 +24,11 @@ def test_readme_example_runs(capsys):
     assert u.epsilon_hat is not None and 0.0 <= u.report["fpr_id"] <= 1.0
     decided = [bool(info[k][0]) for k in ("allowed", "intervened", "halted")]
     assert sum(decided) == 1                                    # exactly one branch
-    assert int(a_exec[0]) in (-1, 0, 1, 2)
+    from unisafe_jax.filter import HALT_ACTION
+    assert int(a_exec[0]) in (HALT_ACTION, 0, 1, 2)
+    # the "Several devices" block runs in the same session, as written (it uses config, key, data)
+    from tests.test_readme_snippets import python_blocks
+    block = next(b for b in python_blocks() if "data_parallel" in b)
+    before = scope["model"]
+    exec(compile(block, str(README), "exec"), scope)   # noqa: S102
+    assert scope["model"] is not before and scope["model"].metrics["train_steps"] > 0

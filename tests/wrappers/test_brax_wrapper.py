@@ -37,8 +37,8 @@ def test_vmapped_wrapper_matches_the_batched_filter(dubins_parts, env):
         state = step(state, _task_actions(t))
         np.testing.assert_array_equal(np.asarray(state.info["filter_allowed"]) > 0, np.asarray(d["allowed"]))
         np.testing.assert_array_equal(np.asarray(state.info["filter_halted"]) > 0, np.asarray(d["halted"]))
-        np.testing.assert_allclose(state.info["filter_q"], d["q_task"], rtol=1e-5, atol=1e-6)
-        np.testing.assert_allclose(state.info["filter_u"], d["u_task"], rtol=1e-5, atol=1e-6)
+        for k in ("q_task", "u_task", "u_safe", "value"):          # the filter's names, prefixed
+            np.testing.assert_allclose(state.info[f"filter_{k}"], d[k], rtol=1e-5, atol=1e-6)
         # exactly one branch per environment, and the environment received what was decided
         branches = sum(np.asarray(state.info[k]) for k in ("filter_allowed", "filter_intervened", "filter_halted"))
         np.testing.assert_array_equal(branches, 1.0)
@@ -58,7 +58,8 @@ def test_allowed_task_action_passes_unchanged(dubins_parts, env):
         state, plain = step(state, _task_actions(t)), plain_step(plain, _task_actions(t))
         np.testing.assert_array_equal(state.info["filter_allowed"], 1.0)
         np.testing.assert_allclose(state.pipeline_state, plain.pipeline_state, atol=1e-6)
-        np.testing.assert_array_equal(state.info["cost"], plain.info["cost"])    # the env's own cost is kept
+        np.testing.assert_array_equal(state.info["env_cost"], plain.info["cost"])   # the env's own cost is kept
+        np.testing.assert_array_equal(state.info["cost"], 0.0)                   # cost: the filter overrode
 
 
 def test_halt_ends_a_discrete_episode(dubins_parts, env):

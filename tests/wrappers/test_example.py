@@ -44,3 +44,24 @@ def test_unsafe_policy_heads_for_the_disc():
 def test_example_refuses_a_missing_filter(tmp_path):
     with pytest.raises(Exception, match="filter"):
         _load().main(["--preset", "smoke", "--filter", str(tmp_path / "nothing"), "--out", str(tmp_path / "ex")])
+
+
+def test_example_uses_the_failure_set_the_filter_was_trained_for(dubins_parts, tmp_path):
+    save_filter(tmp_path / "filter", *dubins_parts, task={"env": "dubins", "failure": "obstacle"})
+    summary = _load().main(["--preset", "smoke", "--filter", str(tmp_path / "filter"), "--out", str(tmp_path / "ex")])
+    assert summary["failure"] == "obstacle"
+
+
+def test_wrap_anywhere_runs_brax_training_and_a_gym_vector_env(dubins_parts, tmp_path):
+    pytest.importorskip("gymnasium")
+    spec = importlib.util.spec_from_file_location("wrap_anywhere", EXAMPLE.parent / "wrap_anywhere.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    save_filter(tmp_path / "filter", *dubins_parts, task={"env": "dubins", "failure": "obstacle"})
+    summary = mod.main(["--preset", "smoke", "--filter", str(tmp_path / "filter"), "--out", str(tmp_path / "w")])
+    brax, vec = summary["brax_training_wrap"], summary["gymnasium_sync_vector_env"]
+    assert brax["episode_metrics_keys"] == ["filter_allowed", "filter_halted", "filter_intervened", "filter_invalid"]
+    for s in (brax, vec):
+        assert 0.0 <= s["filter_intervened_rate"] + s["filter_halted_rate"] <= 1.0
+        assert s["cost_rate"] == pytest.approx(s["filter_intervened_rate"] + s["filter_halted_rate"])
+    assert json.loads((tmp_path / "w" / "summary.json").read_text()) == summary

@@ -43,21 +43,22 @@ def test_gym_wrapper_matches_the_filter(dubins_parts):
     ref_state = flt.init(1)
     for t in range(5):
         a_ref, ref_state, d = flt(ref_state, {"image": obs[None]}, np.array([1], np.int32))
-        obs, _, terminated, _, info = env.step(1)
+        obs, _, terminated, truncated, info = env.step(1)
         assert info["filter_allowed"] == bool(d["allowed"][0]) and info["filter_halted"] == bool(d["halted"][0])
-        assert info["filter_q"] == pytest.approx(float(d["q_task"][0]), rel=1e-5, abs=1e-6)
+        assert info["filter_q_task"] == pytest.approx(float(d["q_task"][0]), rel=1e-5, abs=1e-6)
         assert isinstance(info["filter_action"], int)
         if info["filter_allowed"]:
             assert info["filter_action"] == 1                          # the task action unchanged
-        if terminated:
+        if terminated or truncated:
             break
 
 
-def test_gym_halt_terminates(dubins_parts):
+def test_gym_halt_truncates(dubins_parts):
     env = GymSafetyFilter(NumpyDubins(), make_filter(dubins_parts, epsilon=-1e30), obs_fn=lambda o: {"image": o})
     env.reset(seed=0)
-    _, _, terminated, _, info = env.step(0)
-    assert terminated and info["filter_halted"]
+    _, _, terminated, truncated, info = env.step(0)
+    assert truncated and not terminated and info["filter_halted"]   # HALT: truncation (the MDP did not end)
+    assert info["cost"] == 1.0
 
 
 def test_gym_wrapper_needs_reset_and_a_dict(dubins_parts):

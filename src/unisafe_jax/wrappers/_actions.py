@@ -13,14 +13,14 @@ decision keys, and ``cost``: 1.0 where the filter overrode the task action (fall
 0.0 -- the wrapped environment's own ``cost``, if it has one, moves to ``env_cost``.
 """
 
-FLAGS = ("allowed", "intervened", "halted", "invalid")           # 0/1 per step (brax: also in state.metrics)
-VALUES = ("q_task", "u_task", "u_safe", "value")                  # the filter's figures, -inf where not finite
-INFO_NAMES = tuple(f"filter_{k}" for k in FLAGS + VALUES) + ("filter_task_action", "filter_action", "cost")
-
 from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+
+FLAGS = ("allowed", "intervened", "halted", "invalid")           # 0/1 per step (brax: also in state.metrics)
+VALUES = ("q_task", "u_task", "u_safe", "value")                  # the filter's figures, -inf where not finite
+INFO_NAMES = tuple(f"filter_{k}" for k in FLAGS + VALUES) + ("filter_task_action", "filter_action", "cost")
 
 
 def to_filter_action(discrete: bool, action: jax.Array) -> jax.Array:

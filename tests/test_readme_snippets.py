@@ -1,0 +1,42 @@
+"""Every python block of the README runs as written (issue 31): the "Using the pieces" and "Several
+devices" blocks in tests/test_readme_example.py, the wrapper blocks here, on a small saved filter at the
+path the README names (runs/first_filter/filter, in a temporary working directory)."""
+
+import re
+from pathlib import Path
+
+import pytest
+
+README = Path(__file__).resolve().parents[1] / "README.md"
+
+
+def python_blocks() -> list[str]:
+    return re.findall(r"```python\n(.*?)```", README.read_text(), re.S)
+
+
+def test_every_readme_block_is_run_by_a_test():
+    blocks = python_blocks()
+    kinds = ["SafetyFilter.from_parts" in b and "R.fit(" in b or "data_parallel" in b or "BraxSafetyFilter" in b
+             or "GymVectorSafetyFilter" in b for b in blocks]
+    assert len(blocks) == 4 and all(kinds), "a README python block that no test runs"
+
+
+@pytest.fixture(scope="module")
+def readme_cwd(dubins_parts, tmp_path_factory):
+    from unisafe_jax.filter import save_filter
+
+    cwd = tmp_path_factory.mktemp("readme")
+    save_filter(cwd / "runs" / "first_filter" / "filter", *dubins_parts, task={"env": "dubins", "failure": "obstacle"})
+    return cwd
+
+
+@pytest.mark.parametrize("marker", ["BraxSafetyFilter", "GymVectorSafetyFilter"])
+def test_readme_wrapper_blocks_run_as_written(readme_cwd, monkeypatch, capsys, marker):
+    if marker.startswith("Gym"):
+        pytest.importorskip("gymnasium")
+    block = next(b for b in python_blocks() if marker in b)
+    monkeypatch.chdir(readme_cwd)
+    scope: dict = {}
+    exec(compile(block, str(README), "exec"), scope)   # noqa: S102 -- the README's own code
+    lines = capsys.readouterr().out.strip().splitlines()
+    assert len(lines) == 5 and lines[-1].startswith("4 ")
