@@ -1,7 +1,10 @@
 """Filter your own policy: a saved UNISafe filter around an environment and a deliberately unsafe policy.
 
+    python examples/filter_your_policy.py --filter examples/tiny_filter --out runs/example      # a toy filter, shipped
     python -m experiments.dubins_obstacle --preset quick --out runs/obstacle      # leaves runs/obstacle/filter_unisafe
-    python examples/filter_your_policy.py --filter runs/obstacle/filter_unisafe --out runs/example
+    python examples/filter_your_policy.py --filter runs/obstacle/filter_unisafe --out runs/example2
+
+``--failure`` defaults to the failure set the filter was trained for (its manifest); another is refused.
 
 The policy drives the Dubins car straight at the grey disc (starts headed roughly toward it). The same episodes (same starts) run
 once without and once with the filter (``BraxSafetyFilter`` around the brax ``DubinsEnv``, all

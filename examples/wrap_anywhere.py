@@ -1,7 +1,6 @@
 """A saved filter around brax's training wrappers and around a gymnasium vector env.
 
-    python -m experiments.first_filter --out runs/first_filter
-    python examples/wrap_anywhere.py --filter runs/first_filter/filter --out runs/wrap
+    python examples/wrap_anywhere.py --filter examples/tiny_filter --out runs/wrap
 
 1. brax: ``brax.envs.wrappers.training.wrap(BraxSafetyFilter(DubinsEnv(...), flt))`` (episode limit,
    auto-reset, vmap -- what brax's PPO / SAC trainers build) under brax's ``EvalWrapper``: the

@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from unisafe_jax.filter import FilterConfig, FilterFns, init_filter_state, make_safety_filter
+from unisafe_jax.filter import HALT_ACTION, FilterConfig, FilterFns, init_filter_state, make_safety_filter
 
 NA = 3
 
@@ -47,7 +47,8 @@ def test_three_branches_discrete(discrete_filter):
     obs = {"q": jnp.asarray(Q), "u": jnp.asarray(U)}
     a_task = jnp.array([0, 0, 0, 0, 0], jnp.int32)
     a_exec, new, info = discrete_filter({}, state, obs, a_task)
-    np.testing.assert_array_equal(np.asarray(a_exec), [0, 1, -1, 1, -1])
+    H = HALT_ACTION                                    # a named HALT, not the index -1
+    np.testing.assert_array_equal(np.asarray(a_exec), [0, 1, H, 1, H])
     np.testing.assert_array_equal(np.asarray(info["allowed"]), [1, 0, 0, 0, 0])
     np.testing.assert_array_equal(np.asarray(info["intervened"]), [0, 1, 0, 1, 0])
     np.testing.assert_array_equal(np.asarray(info["halted"]), [0, 0, 1, 0, 1])

@@ -1,6 +1,6 @@
 """Every python block of the README runs as written (issue 31): the "Using the pieces" and "Several
-devices" blocks in tests/test_readme_example.py, the wrapper blocks here, on a small saved filter at the
-path the README names (runs/first_filter/filter, in a temporary working directory)."""
+devices" blocks in tests/test_readme_example.py, the wrapper blocks here, from the repository root (they
+load the toy filter shipped in examples/tiny_filter)."""
 
 import re
 from pathlib import Path
@@ -21,21 +21,12 @@ def test_every_readme_block_is_run_by_a_test():
     assert len(blocks) == 4 and all(kinds), "a README python block that no test runs"
 
 
-@pytest.fixture(scope="module")
-def readme_cwd(dubins_parts, tmp_path_factory):
-    from unisafe_jax.filter import save_filter
-
-    cwd = tmp_path_factory.mktemp("readme")
-    save_filter(cwd / "runs" / "first_filter" / "filter", *dubins_parts, task={"env": "dubins", "failure": "obstacle"})
-    return cwd
-
-
 @pytest.mark.parametrize("marker", ["BraxSafetyFilter", "GymVectorSafetyFilter"])
-def test_readme_wrapper_blocks_run_as_written(readme_cwd, monkeypatch, capsys, marker):
+def test_readme_wrapper_blocks_run_as_written(monkeypatch, capsys, marker):
     if marker.startswith("Gym"):
         pytest.importorskip("gymnasium")
     block = next(b for b in python_blocks() if marker in b)
-    monkeypatch.chdir(readme_cwd)
+    monkeypatch.chdir(README.parent)
     scope: dict = {}
     exec(compile(block, str(README), "exec"), scope)   # noqa: S102 -- the README's own code
     lines = capsys.readouterr().out.strip().splitlines()

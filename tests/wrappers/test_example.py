@@ -65,3 +65,21 @@ def test_wrap_anywhere_runs_brax_training_and_a_gym_vector_env(dubins_parts, tmp
         assert 0.0 <= s["filter_intervened_rate"] + s["filter_halted_rate"] <= 1.0
         assert s["cost_rate"] == pytest.approx(s["filter_intervened_rate"] + s["filter_halted_rate"])
     assert json.loads((tmp_path / "w" / "summary.json").read_text()) == summary
+
+
+def test_the_shipped_tiny_filter_loads_and_wraps_the_brax_env():
+    """examples/tiny_filter (made by `python -m experiments.first_filter`, quick preset): a first filter with
+    no training at all; under 2 MB, its parts' hashes check, and it wraps the brax Dubins env."""
+    import jax
+
+    from unisafe_jax.envs.dubins_brax import DubinsEnv, DubinsEnvConfig
+    from unisafe_jax.filter import load_filter
+    from unisafe_jax.wrappers import BraxSafetyFilter
+
+    d = EXAMPLE.parent / "tiny_filter"
+    assert sum(p.stat().st_size for p in d.rglob("*") if p.is_file()) < 2 * 2**20
+    flt = load_filter(d)
+    assert flt.manifest["task"] == {"env": "dubins", "failure": "obstacle"}
+    env = BraxSafetyFilter(DubinsEnv(DubinsEnvConfig(image_size=flt.obs_spec["image"][0][0])), flt)
+    state = env.step(env.reset(jax.random.PRNGKey(0)), jax.nn.one_hot(1, 3))
+    assert float(state.info["filter_allowed"] + state.info["filter_intervened"] + state.info["filter_halted"]) == 1.0

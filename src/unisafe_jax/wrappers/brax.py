@@ -2,7 +2,8 @@
 
     from unisafe_jax.filter import load_filter
     from unisafe_jax.wrappers import BraxSafetyFilter
-    env = BraxSafetyFilter(DubinsEnv(DubinsEnvConfig(image_size=32)), load_filter("runs/obstacle/filter_unisafe"))
+    flt = load_filter("runs/obstacle/filter_unisafe")
+    env = BraxSafetyFilter(DubinsEnv(DubinsEnvConfig(image_size=flt.obs_spec["image"][0][0])), flt)
     state = jax.jit(jax.vmap(env.reset))(keys)                # or brax's VmapWrapper / training wrappers
     state = jax.jit(jax.vmap(env.step))(state, task_actions)  # the filter decides, then the env steps
 
