@@ -168,7 +168,7 @@ def test_first_step_decides_on_the_one_frame_posterior():
     state = init_filter_state(jnp.zeros((5, 2 * NA + 1)), NA)
     a_exec, new, info = f({}, state, {"q": jnp.asarray(Q), "u": jnp.asarray(U)}, jnp.zeros(5, jnp.int32))
     np.testing.assert_array_equal(np.asarray(new.latent)[:4, -1], 1.0)      # decided with is_first = True
-    np.testing.assert_array_equal(np.asarray(a_exec), [0, 1, -1, 1, -1])   # the same three branches
+    np.testing.assert_array_equal(np.asarray(a_exec), [0, 1, HALT_ACTION, 1, HALT_ACTION])  # the same branches
     np.testing.assert_array_equal(np.asarray(new.is_first), [0, 0, 0, 0, 1])
     a_exec, new, _ = f({}, new, {"q": jnp.asarray(Q[:1].repeat(5, 0)), "u": jnp.asarray(U[:1].repeat(5, 0))},
                        jnp.zeros(5, jnp.int32))

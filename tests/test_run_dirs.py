@@ -22,7 +22,7 @@ def _dataset(out, *extra):
     from experiments import dubins_dataset
 
     return dubins_dataset.main(["--preset", "smoke", "--out", str(out), "--num-expert", "2", "--num-calibration", "2",
-                                "--num-id-eval", "0", "--grid", "5", "--max-len", "4", *extra])
+                                "--num-id-eval", "0", "--grid", "9", "--max-len", "20", *extra])
 
 
 def test_a_rerun_with_another_setting_is_refused_and_leaves_no_stale_split(tmp_path):
