@@ -19,8 +19,9 @@ def _load():
 
 
 def test_example_runs_on_a_saved_filter(dubins_parts, tmp_path):
-    save_filter(tmp_path / "filter", *dubins_parts)
+    save_filter(tmp_path / "filter", *dubins_parts, task={"env": "dubins", "failure": "obstacle"})
     summary = _load().main(["--preset", "smoke", "--filter", str(tmp_path / "filter"), "--out", str(tmp_path / "ex")])
+    assert summary["failure"] == "obstacle"                        # --failure defaults to the filter's task
     on_disk = json.loads((tmp_path / "ex" / "summary.json").read_text())
     assert on_disk == summary
     for k in ("failure_rate_unfiltered", "failure_rate_filtered", "halt_rate", "fallback_step_share"):
@@ -44,12 +45,6 @@ def test_unsafe_policy_heads_for_the_disc():
 def test_example_refuses_a_missing_filter(tmp_path):
     with pytest.raises(Exception, match="filter"):
         _load().main(["--preset", "smoke", "--filter", str(tmp_path / "nothing"), "--out", str(tmp_path / "ex")])
-
-
-def test_example_uses_the_failure_set_the_filter_was_trained_for(dubins_parts, tmp_path):
-    save_filter(tmp_path / "filter", *dubins_parts, task={"env": "dubins", "failure": "obstacle"})
-    summary = _load().main(["--preset", "smoke", "--filter", str(tmp_path / "filter"), "--out", str(tmp_path / "ex")])
-    assert summary["failure"] == "obstacle"
 
 
 def test_wrap_anywhere_runs_brax_training_and_a_gym_vector_env(dubins_parts, tmp_path):
