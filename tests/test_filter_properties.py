@@ -8,7 +8,7 @@ import numpy as np
 from hypothesis import given, settings, strategies as st
 from hypothesis.extra.numpy import arrays
 
-from unisafe_jax.filter import FilterConfig, init_filter_state, make_safety_filter, reset_filter_state
+from unisafe_jax.filter import HALT_ACTION, FilterConfig, init_filter_state, make_safety_filter, reset_filter_state
 
 from tests.test_filter import NA, SPEC, _fns
 
@@ -47,7 +47,7 @@ def test_decisions_are_never_nan_and_take_one_branch(q, u, a):
         assert not np.isnan(info[k]).any(), k
     branches = info["allowed"].astype(int) + info["intervened"].astype(int) + info["halted"].astype(int)
     assert (branches == 1).all()
-    assert ((a_exec >= -1) & (a_exec < NA)).all()
+    assert (((a_exec >= 0) & (a_exec < NA)) == ~info["halted"]).all() and (a_exec[info["halted"]] == HALT_ACTION).all()
 
 
 @SETTINGS
@@ -63,7 +63,7 @@ def test_any_non_finite_input_halts(q, u, a):
 def test_allowed_task_actions_pass_unchanged(q, u, a):
     a_exec, _, info = _decide(q, u, a)
     np.testing.assert_array_equal(a_exec[info["allowed"]], a[info["allowed"]])
-    np.testing.assert_array_equal(a_exec[info["halted"]], -1)
+    np.testing.assert_array_equal(a_exec[info["halted"]], HALT_ACTION)
 
 
 @SETTINGS
