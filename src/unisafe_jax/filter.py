@@ -351,7 +351,14 @@ def _unflatten_filter(static, children):
 # a pytree: params are the leaves, everything else static (a SafetyFilter can be a jit argument)
 jax.tree_util.register_pytree_node(SafetyFilter, _flatten_filter, _unflatten_filter)
 
-# saving and loading: unisafe_jax.saved_filter (manifest v2), re-exported here
-from unisafe_jax.saved_filter import load_filter, save_filter  # noqa: E402
+# saving and loading: unisafe_jax.saved_filter (manifest v2), re-exported here lazily (PEP 562), since
+# saved_filter builds on this module: no import cycle either way round.
+def __getattr__(name):
+    if name in ("save_filter", "load_filter"):
+        from unisafe_jax import saved_filter
+
+        return getattr(saved_filter, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
 
 __all__ += ["save_filter", "load_filter"]

@@ -80,23 +80,41 @@ def trajectories_fingerprint(traj) -> str:
     return h.hexdigest()
 
 
+def _non_default(cfg, as_dict=None) -> dict:
+    """A configuration dataclass as a dict of the fields that differ from their defaults (fields
+    without a default always kept): a field added later with a default leaves the hash of every
+    configuration saved before it unchanged."""
+    from unisafe_jax.io import to_jsonable
+
+    d = dataclasses.asdict(cfg) if as_dict is None else as_dict
+    out = {}
+    for f in dataclasses.fields(cfg):
+        if f.name not in d:
+            continue
+        if f.default is not dataclasses.MISSING and to_jsonable(getattr(cfg, f.name)) == to_jsonable(f.default):
+            continue
+        out[f.name] = d[f.name]
+    return out
+
+
 def part_config_sha256(name: str, part) -> str | None:
-    """SHA-256 of the configuration a loaded part carries (None for a missing uncertainty)."""
+    """SHA-256 of the configuration a loaded part carries (None for a missing uncertainty); fields at
+    their default values are left out (:func:`_non_default`)."""
     if part is None:
         return None
     if name == "world_model":
         from unisafe_jax.world_model.config import config_to_dict
 
-        return _sha256_json(config_to_dict(part.config))
+        return _sha256_json(_non_default(part.config, config_to_dict(part.config)))
     if name == "uncertainty":
         cfg = part.model_config
-        cfg = dataclasses.asdict(cfg) if dataclasses.is_dataclass(cfg) else cfg
+        cfg = _non_default(cfg) if dataclasses.is_dataclass(cfg) else cfg
         if part.method == "ensemble_rssm":   # its "config" is the world model's: hashed with the world model
             cfg = None
         return _sha256_json({"method": part.method, "config": cfg, "epsilon_hat": part.epsilon_hat,
                              "score_scale": part.score_scale})
     if name == "value":
-        return _sha256_json({"solver": part.solver, "config": dataclasses.asdict(part.solver_config),
+        return _sha256_json({"solver": part.solver, "config": _non_default(part.solver_config),
                              "variant": part.variant, "num_actions": part.num_actions, "action_dim": part.action_dim,
                              "epsilon": part.epsilon, "score_scale": part.score_scale, "kappa": part.kappa,
                              "ood_form": part.ood_form, "delta": part.delta})
