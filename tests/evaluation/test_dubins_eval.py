@@ -147,6 +147,7 @@ def test_imagined_car_error_measures_metres_at_the_right_frames(tiny_wm, monkeyp
     states = np.stack([-0.7 + 0.05 * np.arange(t_len), np.full(t_len, 0.45), np.zeros(t_len)], -1).astype(np.float32)
     imgs = np.asarray(render(jnp.asarray(states), size))
     fixed = jnp.asarray(imgs[context + 1], jnp.float32) / 255.0        # the true frame at imagined step 1
+    jax.clear_caches()   # the probe's jitted chunk must be traced with the patched decoder
     monkeypatch.setattr(W, "decode", lambda p, c, feat: {"image": jnp.broadcast_to(fixed, feat.shape[:-1] + fixed.shape)})
     action = np.zeros((1, t_len, 3), np.float32)
     action[..., 1] = 1.0                                                   # u = 0: straight on

@@ -28,7 +28,8 @@ def _state(stoch):
 
 def _oracle(monkeypatch, mode="true"):
     """observe -> the true state as latent; imagine -> the true dynamics (or mirrored / frozen);
-    decode -> the pose vector of the latent state."""
+    decode -> the pose vector of the latent state. (The probes' jitted chunks are traced anew.)"""
+    jax.clear_caches()
     def observe(params, config, obs, action, is_first, key, sample=True):
         p = obs[DI.POSE_KEY]
         th = jnp.arctan2(p[..., 3], p[..., 2])

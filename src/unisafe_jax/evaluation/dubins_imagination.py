@@ -17,6 +17,8 @@ Positions are in metres; ``vanished`` frames are left out of an error and count 
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -45,14 +47,18 @@ def car_position(config, decoded: dict, view: float = 1.1):
     return xy, jnp.ones(xy.shape[:-1], bool)
 
 
-def _true_position(config, states, meta: dict, view: float):
+def _draw(meta: dict) -> str:
+    """The failure geometry a dataset's frames show (the OOD-only setting draws the bands)."""
+    return "bands" if meta.get("setting") == "ood_only" else "obstacle"
+
+
+def _true_position(config, states, draw: str, view: float):
     """Where the true frame of each state (..., 3) shows the car, measured as :func:`car_position`
     measures decoded frames (the rendered centroid for image models)."""
     if not config.image_keys:
         return jnp.asarray(states)[..., :2]
     from unisafe_jax.envs.dubins_render import car_centroid
 
-    draw = "bands" if meta.get("setting") == "ood_only" else "obstacle"
     img = dubins.render(jnp.asarray(states), size=config.image_size, failure=draw)
     xy, _ = car_centroid(img, view)
     return xy
@@ -66,6 +72,21 @@ def _batches(n: int, batch_size: int):
 
 def _obs(config, traj, idx) -> dict:
     return {k: jnp.asarray(np.asarray(traj.obs[k])[idx]) for k, _, _ in config.obs_spec}
+
+
+@functools.partial(jax.jit, static_argnames=("wm_config", "context", "h", "draw", "view"))
+def _car_chunk(params, obs, action, is_first, states, k, *, wm_config, context, h, draw, view):
+    post, _ = observe(params, wm_config, obs, action, is_first, k, sample=False)
+    start = jax.tree_util.tree_map(lambda x: x[:, context], post)
+    imag_states, _ = imagine(params, wm_config, start, k, actions=action[:, context:context + h], sample=False)
+    xy_i, drawn = car_position(wm_config, decode(params, wm_config, get_feat(imag_states)), view)
+    xy_r, drawn_r = car_position(wm_config, decode(params, wm_config, get_feat(post)), view)
+    xy_t = _true_position(wm_config, states, draw, view)                   # (B, T, 2)
+    future = xy_t[:, context + 1:context + 1 + h]
+    err = jnp.linalg.norm(xy_i - future, axis=-1)
+    rec = jnp.linalg.norm(xy_r[:, context + 1:context + 1 + h] - future, axis=-1)
+    still = jnp.linalg.norm(xy_t[:, context:context + 1] - future, axis=-1)
+    return err, drawn, rec, drawn_r[:, context + 1:context + 1 + h], still, ~jnp.isnan(future[..., 0])
 
 
 def imagined_car_error(wm_params, wm_config, traj, key, *, context: int = 5, horizon: int = 20,
@@ -83,25 +104,14 @@ def imagined_car_error(wm_params, wm_config, traj, key, *, context: int = 5, hor
         raise ValueError(f"imagined_car_error: trajectories of {traj.max_len} steps are too short for context {context}")
     meta = dict(traj.meta)
 
-    @jax.jit
-    def chunk(params, obs, action, is_first, states, k):
-        post, _ = observe(params, wm_config, obs, action, is_first, k, sample=False)
-        start = jax.tree_util.tree_map(lambda x: x[:, context], post)
-        imag_states, _ = imagine(params, wm_config, start, k, actions=action[:, context:context + h], sample=False)
-        xy_i, drawn = car_position(wm_config, decode(params, wm_config, get_feat(imag_states)), view)
-        xy_r, drawn_r = car_position(wm_config, decode(params, wm_config, get_feat(post)), view)
-        xy_t = _true_position(wm_config, states, meta, view)                   # (B, T, 2)
-        future = xy_t[:, context + 1:context + 1 + h]
-        err = jnp.linalg.norm(xy_i - future, axis=-1)
-        rec = jnp.linalg.norm(xy_r[:, context + 1:context + 1 + h] - future, axis=-1)
-        still = jnp.linalg.norm(xy_t[:, context:context + 1] - future, axis=-1)
-        return err, drawn, rec, drawn_r[:, context + 1:context + 1 + h], still, ~jnp.isnan(future[..., 0])
-
+    draw = _draw(meta)
     parts = []
     for i, (idx, padded) in enumerate(_batches(traj.num, batch_size)):
-        res = jax.device_get(chunk(wm_params, _obs(wm_config, traj, padded), jnp.asarray(np.asarray(traj.action)[padded]),
-                                   jnp.asarray(np.asarray(traj.is_first)[padded]),
-                                   jnp.asarray(np.asarray(traj.state)[padded]), jax.random.fold_in(key, i)))
+        res = jax.device_get(_car_chunk(wm_params, _obs(wm_config, traj, padded),
+                                        jnp.asarray(np.asarray(traj.action)[padded]),
+                                        jnp.asarray(np.asarray(traj.is_first)[padded]),
+                                        jnp.asarray(np.asarray(traj.state)[padded]), jax.random.fold_in(key, i),
+                                        wm_config=wm_config, context=context, h=h, draw=draw, view=view))
         m = len(idx)
         reach = (context + 1 + np.arange(h))[None, :] < length[idx, None]
         parts.append([r[:m] for r in res] + [reach])
@@ -125,6 +135,30 @@ def imagined_car_error(wm_params, wm_config, traj, key, *, context: int = 5, hor
     return out
 
 
+@functools.partial(jax.jit, static_argnames=("wm_config", "context", "horizon", "draw", "view", "dubins_config"))
+def _response_chunk(params, obs, action, is_first, s0, k, *, wm_config, context, horizon, draw, view, dubins_config):
+    post, _ = observe(params, wm_config, obs, action, is_first, k, sample=False)
+    start = jax.tree_util.tree_map(lambda x: x[:, context], post)
+    xy0_m, _ = car_position(wm_config, decode(params, wm_config, get_feat(start)), view)
+    b = s0.shape[0]
+    imag, drawn, true, inside = [], [], [], []
+    for a in range(3):
+        seq = jnp.broadcast_to(jnp.eye(3, dtype=jnp.float32)[a], (b, horizon, 3))
+        st, _ = imagine(params, wm_config, start, k, actions=seq, sample=False)
+        xy, d = car_position(wm_config, decode(params, wm_config, get_feat(st)), view)
+        imag.append(xy), drawn.append(d)
+
+        def body(s, _):
+            s = dubins.step_discrete(s, jnp.full((b,), a, jnp.int32), dubins_config)
+            return s, s
+        _, ts = jax.lax.scan(body, s0, None, length=horizon)
+        ts = jnp.swapaxes(ts, 0, 1)                                            # (B, H, 3)
+        true.append(_true_position(wm_config, ts, draw, view))
+        inside.append(jnp.all(dubins.in_box(ts, dubins_config), -1))
+    xy0_t = _true_position(wm_config, s0, draw, view)
+    return jnp.stack(imag), jnp.stack(drawn), jnp.stack(true), jnp.all(jnp.stack(inside), 0), xy0_m, xy0_t
+
+
 def action_response(wm_params, wm_config, traj, key, *, context: int = 5, horizon: int = 10,
                     steps=(5, 10), batch_size: int = 32, view: float = 1.1,
                     dubins_config: dubins.DubinsConfig = dubins.DubinsConfig()) -> dict:
@@ -143,40 +177,19 @@ def action_response(wm_params, wm_config, traj, key, *, context: int = 5, horizo
     rollouts' frames with no car); ``count`` (starts scored)."""
     length = np.asarray(traj.length)
     meta = dict(traj.meta)
-    acts = np.eye(3, dtype=np.float32)
     s_idx = np.asarray(steps) - 1
     if np.any(s_idx < 0) or np.any(s_idx >= horizon):
         raise ValueError(f"action_response: steps {tuple(steps)} must lie in 1..horizon={horizon}")
 
-    @jax.jit
-    def chunk(params, obs, action, is_first, s0, k):
-        post, _ = observe(params, wm_config, obs, action, is_first, k, sample=False)
-        start = jax.tree_util.tree_map(lambda x: x[:, context], post)
-        xy0_m, _ = car_position(wm_config, decode(params, wm_config, get_feat(start)), view)
-        b = s0.shape[0]
-        imag, drawn, true, inside = [], [], [], []
-        for a in range(3):
-            seq = jnp.broadcast_to(jnp.asarray(acts[a]), (b, horizon, 3))
-            st, _ = imagine(params, wm_config, start, k, actions=seq, sample=False)
-            xy, d = car_position(wm_config, decode(params, wm_config, get_feat(st)), view)
-            imag.append(xy), drawn.append(d)
-
-            def body(s, _):
-                s = dubins.step_discrete(s, jnp.full((b,), a, jnp.int32), dubins_config)
-                return s, s
-            _, ts = jax.lax.scan(body, s0, None, length=horizon)
-            ts = jnp.swapaxes(ts, 0, 1)                                            # (B, H, 3)
-            true.append(_true_position(wm_config, ts, meta, view))
-            inside.append(jnp.all(dubins.in_box(ts, dubins_config), -1))
-        xy0_t = _true_position(wm_config, s0, meta, view)
-        return jnp.stack(imag), jnp.stack(drawn), jnp.stack(true), jnp.all(jnp.stack(inside), 0), xy0_m, xy0_t
-
+    draw = _draw(meta)
     parts = []
     for i, (idx, padded) in enumerate(_batches(traj.num, batch_size)):
         s0 = np.asarray(traj.state)[padded, context]
-        res = jax.device_get(chunk(wm_params, _obs(wm_config, traj, padded), jnp.asarray(np.asarray(traj.action)[padded]),
-                                   jnp.asarray(np.asarray(traj.is_first)[padded]), jnp.asarray(s0),
-                                   jax.random.fold_in(key, i)))
+        res = jax.device_get(_response_chunk(wm_params, _obs(wm_config, traj, padded),
+                                             jnp.asarray(np.asarray(traj.action)[padded]),
+                                             jnp.asarray(np.asarray(traj.is_first)[padded]), jnp.asarray(s0),
+                                             jax.random.fold_in(key, i), wm_config=wm_config, context=context,
+                                             horizon=horizon, draw=draw, view=view, dubins_config=dubins_config))
         m = len(idx)
         keep = (length[idx] > context) & res[3][:m]
         parts.append((res[0][:, :m], res[1][:, :m], res[2][:, :m], keep, res[4][:m], res[5][:m], s0[:m]))
