@@ -20,6 +20,7 @@ import numpy as np
 from unisafe_jax.cli import select_preset
 
 ObsSpec = tuple[tuple[str, tuple[int, ...], str], ...]
+CONV_IMPLS = ("auto", "xla", "patches")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -56,6 +57,10 @@ class WorldModelConfig:
                                       # parameters, optimiser state, LayerNorms, statistics, KL, losses float32
     scan_unroll: int = 1              # time steps per iteration of the observe scan (lax.scan unroll):
                                       # fewer, larger GPU kernels per sequence; same results
+    conv_impl: str = "auto"           # 4x4 convs: "xla" (lax conv; cuDNN) | "patches" (im2col + one matmul per
+                                      # layer; networks.conv_patches) | "auto": patches where the training step
+                                      # is vmapped over seeds (XLA lowers per-seed convs to grouped convs,
+                                      # slow on cuDNN), xla elsewhere. Same parameters and numbers
 
     def __post_init__(self):
         if self.action_dim < 1:
@@ -66,6 +71,8 @@ class WorldModelConfig:
             raise ValueError(f"failure_weighting must be 'balanced' or 'none', got {self.failure_weighting!r}")
         if self.compute_dtype not in ("float32", "bfloat16"):
             raise ValueError(f"compute_dtype must be 'float32' or 'bfloat16', got {self.compute_dtype!r}")
+        if self.conv_impl not in CONV_IMPLS:
+            raise ValueError(f"conv_impl must be one of {CONV_IMPLS}, got {self.conv_impl!r}")
         if self.scan_unroll < 1:
             raise ValueError(f"scan_unroll must be >= 1, got {self.scan_unroll}")
         if self.discrete < 0 or self.stoch < 1 or self.deter < 1 or self.ensemble_heads < 0:
@@ -110,6 +117,14 @@ class WorldModelConfig:
             if k == key:
                 return tuple(shape)
         raise KeyError(f"observation {key!r} is not in obs_spec {[k for k, _, _ in self.obs_spec]}")
+
+
+def conv_impl(config: WorldModelConfig, vmapped_seeds: bool = False) -> str:
+    """The convolution path ``config.conv_impl`` resolves to: ``"auto"`` is ``"patches"`` when the
+    computation is vmapped over seeds (``vmapped_seeds``) and ``"xla"`` otherwise."""
+    if config.conv_impl != "auto":
+        return config.conv_impl
+    return "patches" if vmapped_seeds else "xla"
 
 
 def stoch_dim(config: WorldModelConfig) -> int:

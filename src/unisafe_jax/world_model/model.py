@@ -24,7 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from unisafe_jax.world_model import rssm
-from unisafe_jax.world_model.config import WorldModelConfig, stoch_dim
+from unisafe_jax.world_model.config import WorldModelConfig, conv_impl, stoch_dim
 from unisafe_jax.world_model.networks import MLP, DenseNormAct, MultiDecoder, MultiEncoder, NormGRU, StatsHead, symlog
 from unisafe_jax.world_model.rssm import RSSMState, get_feat
 
@@ -35,14 +35,14 @@ def _dtype(config: WorldModelConfig):
 
 def _encoder(config: WorldModelConfig) -> MultiEncoder:
     return MultiEncoder(config.image_keys, config.vector_keys, config.cnn_depth, config.cnn_kernel,
-                        config.cnn_min_res, config.mlp_layers, config.mlp_units, _dtype(config))
+                        config.cnn_min_res, config.mlp_layers, config.mlp_units, _dtype(config), conv_impl(config))
 
 
 def _decoder(config: WorldModelConfig) -> MultiDecoder:
     dims = tuple(config.shape_of(k)[0] for k in config.vector_keys)
     return MultiDecoder(config.image_keys, config.vector_keys, dims, config.image_size, config.cnn_depth,
                         config.cnn_kernel, config.cnn_min_res, config.mlp_layers, config.mlp_units,
-                        _dtype(config))
+                        _dtype(config), conv_impl(config))
 
 
 def _failure(config: WorldModelConfig) -> MLP:

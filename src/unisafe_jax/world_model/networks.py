@@ -3,6 +3,14 @@
 All modules take batch-first inputs with arbitrary leading dims ``(..., features)``; image
 modules take ``(..., H, W, C)``. Norm: LayerNorm (computed in float32); activation: SiLU.
 ``dtype`` is the compute dtype of convs / dense layers (params stay float32).
+
+``conv_impl`` of the image modules picks how the 4x4 stride-2 convolutions (and the decoder's
+sub-pixel transposed ones) are computed: ``"xla"`` -- ``lax.conv_general_dilated`` (cuDNN on a GPU);
+``"patches"`` -- the input's k x k windows gathered by strided slices (im2col) and one matmul per
+layer (:func:`conv_patches`). Same parameters, same numbers up to float reassociation. Under ``vmap``
+over seeds (each seed its own kernel) XLA turns a convolution into a grouped convolution, which cuDNN
+runs slowly; the patches path becomes one batched matmul (a ``dot_general`` with the seed axis as a
+batch dimension) instead. Kernel-2 layers are matmuls either way (:class:`PatchConv`).
 """
 
 from __future__ import annotations
@@ -50,6 +58,61 @@ class MLP(nn.Module):
         if self.out is not None:
             x = nn.Dense(self.out, dtype=jnp.float32)(x)
         return x
+
+
+CONV_IMPLS = ("xla", "patches")
+
+
+def _check_impl(impl: str) -> None:
+    if impl not in CONV_IMPLS:
+        raise ValueError(f"conv_impl must be one of {CONV_IMPLS}, got {impl!r}")
+
+
+def _windows(xp, k: int, stride: int, out_h: int, out_w: int):
+    """(N, Ho, Wo, k*k*C) windows of an already padded xp (N, Hp, Wp, C): entry (i, j, c) of output
+    pixel (m, n) is xp[:, stride*m + i, stride*n + j, c] -- the HWIO order of a conv kernel."""
+    n, _, _, c = xp.shape
+    cols = [jax.lax.slice(xp, (0, i, j, 0), (n, i + stride * (out_h - 1) + 1, j + stride * (out_w - 1) + 1, c),
+                          (1, stride, stride, 1)) for i in range(k) for j in range(k)]
+    return jnp.stack(cols, axis=3).reshape(n, out_h, out_w, k * k * c)
+
+
+def conv_patches(x, kernel, stride: int = 2):
+    """``nn.Conv(..., strides=stride, padding="SAME")`` of x (N, H, W, Cin) with kernel (k, k, Cin, Cout),
+    computed as im2col (strided slices of the padded input) and one matmul (N Ho Wo, k k Cin) x
+    (k k Cin, Cout). SAME padding as XLA's: total ``max((out - 1) stride + k - H, 0)``, the smaller half
+    before."""
+    n, h, w, c = x.shape
+    k = kernel.shape[0]
+    pads = []
+    for size in (h, w):
+        out = -(-size // stride)
+        total = max((out - 1) * stride + k - size, 0)
+        pads.append((total // 2, total - total // 2, out))
+    xp = jnp.pad(x, ((0, 0), pads[0][:2], pads[1][:2], (0, 0)))
+    cols = _windows(xp, k, stride, pads[0][2], pads[1][2])
+    return cols @ kernel.reshape(k * k * c, kernel.shape[-1])
+
+
+class StridedConv(nn.Module):
+    """Drop-in for ``nn.Conv(features, (kernel, kernel), strides=(2, 2), padding="SAME", use_bias=False)``
+    (same parameter ``kernel`` (k, k, Cin, Cout), same initialisation and outputs) computed by
+    ``impl``: ``"xla"`` (``lax.conv_general_dilated``) or ``"patches"`` (:func:`conv_patches`)."""
+
+    features: int
+    kernel: int = 4
+    impl: str = "xla"
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, x):
+        _check_impl(self.impl)
+        kernel = self.param("kernel", nn.initializers.lecun_normal(),
+                            (self.kernel, self.kernel, x.shape[-1], self.features))
+        x, kernel = x.astype(self.dtype), kernel.astype(self.dtype)
+        if self.impl == "patches":
+            return conv_patches(x, kernel, 2)
+        return jax.lax.conv_general_dilated(x, kernel, (2, 2), "SAME", dimension_numbers=("NHWC", "HWIO", "NHWC"))
 
 
 def _flatten_leading(x, trailing: int):
@@ -105,6 +168,7 @@ class ConvEncoder(nn.Module):
     kernel: int = 4
     min_res: int = 4
     dtype: Any = jnp.float32
+    conv_impl: str = "xla"            # kernel 4: "xla" | "patches" (see the module docstring)
 
     @nn.compact
     def __call__(self, x):
@@ -115,8 +179,7 @@ class ConvEncoder(nn.Module):
             if self.kernel == 2:
                 x = PatchConv(ch, dtype=self.dtype, name=f"Conv_{i}")(x)
             else:
-                x = nn.Conv(ch, (self.kernel, self.kernel), strides=(2, 2), padding="SAME",
-                            use_bias=False, dtype=self.dtype, name=f"Conv_{i}")(x)
+                x = StridedConv(ch, self.kernel, self.conv_impl, dtype=self.dtype, name=f"Conv_{i}")(x)
             i += 1
             x = nn.LayerNorm(epsilon=1e-3, dtype=jnp.float32, name=f"LayerNorm_{i - 1}")(x)
             x = nn.silu(x)
@@ -124,20 +187,24 @@ class ConvEncoder(nn.Module):
         return x.reshape(lead + (-1,))
 
 
-def conv_transpose_2x(x, kernel):
+def conv_transpose_2x(x, kernel, impl: str = "xla"):
     """``nn.ConvTranspose(k=4, stride 2, padding "SAME")`` of x (N, H, W, Cin) with kernel
     (4, 4, Cin, Cout), computed as one stride-1 2x2 convolution with 4 x Cout outputs followed by
     a pixel shuffle (the sub-pixel identity). Output pixel (2m + a, 2n + b) sees inputs rows
     {m - 1 + a, m + a} with taps kernel[a::2] (same for columns), so phase (a, b) is the 2x2 conv
     with kernel[a::2, b::2] read at offset (a, b). Same numbers as the transposed conv; on an H100
     XLA's lhs-dilated transposed-conv path made the paper decoder's fwd+bwd 10x slower than the
-    encoder's (64 vs 6.4 ms)."""
+    encoder's (64 vs 6.4 ms). ``impl="patches"``: the 2x2 conv as im2col + one matmul."""
+    _check_impl(impl)
     n, h, w, cin = x.shape
     cout = kernel.shape[-1]
     phases = jnp.stack([kernel[a::2, b::2] for a in range(2) for b in range(2)], axis=-2)  # (2,2,Cin,4,Cout)
-    y = jax.lax.conv_general_dilated(jnp.pad(x, ((0, 0), (1, 1), (1, 1), (0, 0))),
-                                     phases.reshape(2, 2, cin, 4 * cout), (1, 1), "VALID",
-                                     dimension_numbers=("NHWC", "HWIO", "NHWC"))
+    xp = jnp.pad(x, ((0, 0), (1, 1), (1, 1), (0, 0)))
+    if impl == "patches":
+        y = _windows(xp, 2, 1, h + 1, w + 1) @ phases.reshape(4 * cin, 4 * cout)
+    else:
+        y = jax.lax.conv_general_dilated(xp, phases.reshape(2, 2, cin, 4 * cout), (1, 1), "VALID",
+                                         dimension_numbers=("NHWC", "HWIO", "NHWC"))
     y = y.reshape(n, h + 1, w + 1, 2, 2, cout)
     rows = [jnp.stack([y[:, a:a + h, b:b + w, a, b] for b in range(2)], axis=3) for a in range(2)]
     out = jnp.stack(rows, axis=2)                                   # (N, H, 2, W, 2, Cout)
@@ -152,11 +219,12 @@ class ConvTranspose2x(nn.Module):
     features: int
     use_bias: bool = True
     dtype: Any = jnp.float32
+    impl: str = "xla"                 # "xla" | "patches" (:func:`conv_transpose_2x`)
 
     @nn.compact
     def __call__(self, x):
         kernel = self.param("kernel", nn.initializers.lecun_normal(), (4, 4, x.shape[-1], self.features))
-        y = conv_transpose_2x(x.astype(self.dtype), kernel.astype(self.dtype))
+        y = conv_transpose_2x(x.astype(self.dtype), kernel.astype(self.dtype), self.impl)
         if self.use_bias:
             y = y + self.param("bias", nn.initializers.zeros, (self.features,)).astype(self.dtype)
         return y
@@ -172,6 +240,7 @@ class ConvDecoder(nn.Module):
     min_res: int = 4
     dtype: Any = jnp.float32
     subpixel: bool = True             # kernel 4: ConvTranspose2x (same function, faster on GPUs)
+    conv_impl: str = "xla"            # of ConvTranspose2x: "xla" | "patches"
 
     @nn.compact
     def __call__(self, feat):
@@ -190,7 +259,7 @@ class ConvDecoder(nn.Module):
             # the output layer stays float32: its bias / kernel gradients sum over every pixel
             dt = jnp.float32 if last else self.dtype
             if self.kernel == 4 and self.subpixel:   # same parameters and outputs, faster on GPUs
-                x = ConvTranspose2x(out, use_bias=last, dtype=dt, name=f"ConvTranspose_{i}")(x)
+                x = ConvTranspose2x(out, use_bias=last, dtype=dt, impl=self.conv_impl, name=f"ConvTranspose_{i}")(x)
             elif self.kernel == 2:                   # non-overlapping: a matmul + depth-to-space
                 x = PatchConvTranspose(out, use_bias=last, dtype=dt, name=f"ConvTranspose_{i}")(x)
             else:
@@ -246,13 +315,15 @@ class MultiEncoder(nn.Module):
     mlp_layers: int
     mlp_units: int
     dtype: Any = jnp.float32
+    conv_impl: str = "xla"
 
     @nn.compact
     def __call__(self, obs):
         outs = []
         if self.image_keys:
             img = jnp.concatenate([obs[k].astype(jnp.float32) / 255.0 - 0.5 for k in self.image_keys], -1)
-            outs.append(ConvEncoder(self.depth, self.kernel, self.min_res, self.dtype)(img.astype(self.dtype)))
+            outs.append(ConvEncoder(self.depth, self.kernel, self.min_res, self.dtype,
+                                    self.conv_impl)(img.astype(self.dtype)))
         if self.vector_keys:
             vec = jnp.concatenate([symlog(obs[k].astype(jnp.float32)) for k in self.vector_keys], -1)
             outs.append(MLP(self.mlp_layers, self.mlp_units, dtype=self.dtype)(vec))
@@ -272,13 +343,14 @@ class MultiDecoder(nn.Module):
     mlp_layers: int
     mlp_units: int
     dtype: Any = jnp.float32
+    conv_impl: str = "xla"
 
     @nn.compact
     def __call__(self, feat):
         out = {}
         if self.image_keys:
             img = ConvDecoder(self.depth, self.size, 3 * len(self.image_keys), self.kernel,
-                              self.min_res, self.dtype)(feat.astype(self.dtype))
+                              self.min_res, self.dtype, conv_impl=self.conv_impl)(feat.astype(self.dtype))
             for i, k in enumerate(self.image_keys):
                 out[k] = img[..., 3 * i: 3 * i + 3] + 0.5
         if self.vector_keys:

@@ -28,7 +28,7 @@ from unisafe_jax.data.trajectories import Trajectories
 from unisafe_jax.sharding import constrain_batch, num_shards, per_device, replicate, shard_batch
 from unisafe_jax.world_model import checkpoint as ckpt
 from unisafe_jax.world_model import sampler
-from unisafe_jax.world_model.config import TrainConfig, WorldModelConfig
+from unisafe_jax.world_model.config import TrainConfig, WorldModelConfig, conv_impl
 from unisafe_jax.world_model.model import failure_class_weights, init_world_model, world_model_loss
 from unisafe_jax.world_model.rssm import num_heads
 
@@ -84,6 +84,8 @@ def make_train_chunk(config: WorldModelConfig, train_config: TrainConfig, num_st
     relevant = dataclasses.replace(train_config, steps=0, chunk=0, checkpoint_every=0, keep_checkpoints=0)
     if not _use_scan(relevant):
         relevant = dataclasses.replace(relevant, scan_chunk="loop")
+    # conv_impl "auto": im2col + batched matmuls for vmapped seeds (per-seed convs would be grouped convs)
+    config = dataclasses.replace(config, conv_impl=conv_impl(config, vmapped_seeds=bool(seeds)))
     return _make_train_chunk(config, relevant, int(num_steps), bool(seeds), bool(shard_windows))
 
 
