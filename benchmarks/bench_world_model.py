@@ -9,6 +9,16 @@ compiling warm-up chunk), once as one ``lax.scan`` per chunk and once as a host 
 jitted step (the CPU default), for the ratio. Imagination:
 open-loop (given actions) and closed-loop (a linear argmax policy on feat), 20 steps, 4096 start
 latents, median wall time of repeated calls. Writes DIR/bench_world_model.json.
+
+Conv paths and seeds (issue 32): for every dtype and every ``--conv-impls`` path (``xla``: lax
+convolutions, cuDNN on a GPU; ``patches``: im2col + one matmul per layer) the single-seed
+``lax.scan`` chunk and, for every ``--seeds`` count S (default 3), S vmapped world models; the table
+printed at the end gives model-steps/s and the S-seed / 1-seed ratio per (dtype, path). Each
+configuration is compiled once ahead of time (its XLA FLOP count read from the compiled chunk: XLA
+counts a scan body once, so that is one step's). Single seed and S seeds both run ``lax.scan`` chunks
+(the GPU default) on every backend. ``--profile NAMES``: a ``jax.profiler`` trace of one more chunk of
+those configurations under DIR/profile/<name>/ and their optimised HLO in DIR/hlo/<name>.txt.
+Partial results are written after every configuration (a time-out keeps what finished).
 """
 
 from __future__ import annotations
@@ -79,32 +89,71 @@ def bf16_peak(kind: str) -> float:
     return next((v for k, v in BF16_PEAK.items() if k in kind), float("nan"))
 
 
-def bench_training(config, tcfg, data, starts, weights, chunk: int, chunks: int) -> dict:
-    state = init_train_state(config, tcfg, jax.random.PRNGKey(0))
-    fn = make_train_chunk(config, tcfg, chunk)
-    compile_s, times, m = _time_chunks(fn, state, data, starts, weights, chunks)
-    # FLOPs of one jitted training step, outside any chunk scan (XLA counts a while-loop body once;
-    # the RSSM's observe scan inside the step is counted once too: the convolutions dominate).
-    flops = xla_flops(jax.jit(functools.partial(train_step, config, tcfg)), state, data, starts, weights)
+def _aot(fn, *args):
+    """(callable, seconds to compile, XLA FLOPs of one call, optimised HLO text) of ``fn`` at ``args``:
+    a jitted function is lowered and compiled ahead of time (one compilation serves timing, the FLOP
+    count and the HLO dump); a Python host loop is returned as it is (compiled by its first call)."""
+    if not hasattr(fn, "lower"):
+        return fn, 0.0, float("nan"), None
+    t0 = time.perf_counter()
+    compiled = fn.lower(*args).compile()
+    seconds = time.perf_counter() - t0
+    try:
+        cost = compiled.cost_analysis()
+        cost = cost[0] if isinstance(cost, (list, tuple)) else cost
+        flops = float(cost.get("flops", float("nan")))
+    except Exception:   # noqa: BLE001 - cost analysis is optional and backend-dependent
+        flops = float("nan")
+    try:
+        text = compiled.as_text()
+    except Exception:   # noqa: BLE001
+        text = None
+    return compiled, seconds, flops, text
+
+
+def _profile(out, name: str, fn, state, data, starts, weights, hlo: str | None):
+    """One more chunk under ``jax.profiler.trace`` -> DIR/profile/<name>/, and the HLO -> DIR/hlo/<name>.txt."""
+    if hlo is not None:
+        (out / "hlo").mkdir(exist_ok=True)
+        (out / "hlo" / f"{name}.txt").write_text(hlo)
+    with jax.profiler.trace(str(out / "profile" / name)):
+        state, m = _block(fn(state, data, starts, weights))
+    return state
+
+
+def bench_training(config, tcfg, data, starts, weights, chunk: int, chunks: int, profile=None) -> dict:
+    init = lambda: init_train_state(config, tcfg, jax.random.PRNGKey(0))
+    shapes = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), init())
+    fn, aot_s, flops, hlo = _aot(make_train_chunk(config, tcfg, chunk), shapes, data, starts, weights)
+    compile_s, times, m = _time_chunks(fn, init(), data, starts, weights, chunks)
+    if flops != flops:   # host loop: FLOPs of one jitted training step (outside any chunk scan)
+        flops = xla_flops(jax.jit(functools.partial(train_step, config, tcfg)), shapes, data, starts, weights)
+    if profile is not None:
+        _profile(profile[0], profile[1], fn, init(), data, starts, weights, hlo)
     sps = chunk * len(times) / sum(times)
     peak = bf16_peak(jax.devices()[0].device_kind)
-    return {"chunk": chunk, "compile_and_first_chunk_s": compile_s, "chunk_seconds": times,
-            "steps_per_second": sps, "final_loss": float(m["loss"]), "xla_flops_per_step": flops,
+    return {"chunk": chunk, "compile_s": aot_s, "compile_and_first_chunk_s": aot_s + compile_s,
+            "chunk_seconds": times, "steps_per_second": sps, "model_steps_per_second": sps,
+            "final_loss": float(m["loss"]), "xla_flops_per_step": flops,
             "achieved_flops_per_second": flops * sps, "bf16_peak_flops_per_second": peak,
             "fraction_of_bf16_peak": flops * sps / peak}
 
 
-def bench_training_seeds(config, tcfg, traj, seeds: int, chunk: int, chunks: int) -> dict:
+def bench_training_seeds(config, tcfg, traj, seeds: int, chunk: int, chunks: int, profile=None) -> dict:
     """S world models in one vmapped step (``make_train_chunk(..., seeds=True)``): model-steps/s."""
     from unisafe_jax.world_model.train import init_train_states, stack_datasets
 
     data, starts, weights = stack_datasets(config, [traj] * seeds)
-    state = init_train_states(config, tcfg, jax.random.split(jax.random.PRNGKey(0), seeds))
-    fn = make_train_chunk(config, tcfg, chunk, seeds=True)
-    compile_s, times, m = _time_chunks(fn, state, data, starts, weights, chunks)
+    init = lambda: init_train_states(config, tcfg, jax.random.split(jax.random.PRNGKey(0), seeds))
+    shapes = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), init())
+    fn, aot_s, flops, hlo = _aot(make_train_chunk(config, tcfg, chunk, seeds=True), shapes, data, starts, weights)
+    compile_s, times, m = _time_chunks(fn, init(), data, starts, weights, chunks)
+    if profile is not None:
+        _profile(profile[0], profile[1], fn, init(), data, starts, weights, hlo)
     sps = chunk * len(times) / sum(times)
-    return {"seeds": seeds, "chunk": chunk, "compile_and_first_chunk_s": compile_s, "chunk_seconds": times,
-            "steps_per_second": sps, "model_steps_per_second": seeds * sps, "final_loss": float(jnp.mean(m["loss"]))}
+    return {"seeds": seeds, "chunk": chunk, "compile_s": aot_s, "compile_and_first_chunk_s": aot_s + compile_s,
+            "chunk_seconds": times, "steps_per_second": sps, "model_steps_per_second": seeds * sps,
+            "xla_flops_per_step": flops, "final_loss": float(jnp.mean(m["loss"]))}
 
 
 def bench_imagination(config, params, latents: int, repeats: int) -> dict:
@@ -134,55 +183,106 @@ def bench_imagination(config, params, latents: int, repeats: int) -> dict:
     return out
 
 
+def conv_table(results: dict) -> str:
+    """Model-steps/s per dtype and conv path: one seed, S vmapped seeds, and their ratio."""
+    lines = ["| dtype | conv path | 1 seed steps/s | S seeds: model-steps/s (ratio to 1 seed) |", "|---|---|---|---|"]
+    for dt, run in results["runs"].items():
+        for impl, r in run.get("conv", {}).items():
+            one = r.get("single", {}).get("model_steps_per_second", float("nan"))
+            multi = ", ".join(f"S={v['seeds']}: {v['model_steps_per_second']:.1f} ({v['model_steps_per_second'] / one:.2f}x)"
+                              for k, v in r.items() if k.startswith("seeds"))
+            lines.append(f"| {dt} | {impl} | {one:.1f} | {multi or '-'} |")
+    return "\n".join(lines)
+
+
 @with_devices
 def main(argv=None):
     p = base_parser(__doc__.splitlines()[0], default_preset="smoke")
     p.add_argument("--dtypes", default=None, help="comma-separated compute dtypes (default: float32 on CPU, "
                                                    "float32,bfloat16 on GPU)")
-    p.add_argument("--seeds", default="", help="comma-separated seed counts S to also train vmapped (e.g. 3,8)")
+    p.add_argument("--seeds", default="3", help="comma-separated seed counts S to also train vmapped "
+                                               "(default 3; '' for none)")
+    p.add_argument("--conv-impls", default="xla,patches",
+                   help="comma-separated conv paths to time (WorldModelConfig.conv_impl: xla, patches)")
+    p.add_argument("--scan-unroll", type=int, default=None, help="WorldModelConfig.scan_unroll (observe scan)")
+    p.add_argument("--chunks", type=int, default=None, help="timed chunks per configuration (default: preset's)")
     p.add_argument("--no-compare", action="store_true",
-                   help="time only the default chunk mode (lax.scan on GPU, host loop on CPU)")
+                   help="skip the host-loop timing (scan vs loop comparison of the xla path)")
+    p.add_argument("--no-imagine", action="store_true", help="skip the imagination latency")
+    p.add_argument("--chunk", type=int, default=None, help="training steps per timed chunk (default: preset's)")
+    p.add_argument("--profile", default="",
+                   help="comma-separated configurations <dtype>_<conv path>_s<seeds> (e.g. bfloat16_xla_s1, "
+                        "float32_patches_s3) or 'all': a jax.profiler trace of one more chunk of each "
+                        "(DIR/profile/<name>/) and its optimised HLO (DIR/hlo/<name>.txt); a short --chunk "
+                        "keeps the trace small")
     args = p.parse_args(argv)
     pre = select_preset(PRESETS, args.preset)
     out = ensure_out_dir(args.out)
     dtypes = args.dtypes.split(",") if args.dtypes else (
         ["float32"] if jax.default_backend() == "cpu" else ["float32", "bfloat16"])
+    impls = [x for x in args.conv_impls.split(",") if x]
+    seed_counts = [int(x) for x in args.seeds.split(",") if x]
+    bad = [x for x in impls if x not in ("xla", "patches")] + [d for d in dtypes if d not in ("float32", "bfloat16")]
+    if bad or not impls or any(s < 2 for s in seed_counts) or min(args.chunks or 1, args.chunk or 1) < 1:
+        p.error(f"bad --conv-impls / --dtypes {bad or ''} (conv paths: xla, patches; dtypes: float32, bfloat16), "
+                "or a --seeds count < 2, or --chunks / --chunk < 1")
+    chunks = args.chunks or pre["chunks"]
+    chunk = args.chunk or pre["chunk"]
+    profiled = set(x for x in args.profile.split(",") if x)
     traj = random_dataset(pre["n"], pre["t"], pre["image"], args.seed)
     results = {"preset": args.preset, "device": device_info(), "image_size": pre["image"],
                "batch": [pre["batch"], pre["length"]], "imagination": {"latents": pre["latents"], "horizon": HORIZON},
                "runs": {}}
+    save = lambda: write_json(out / "bench_world_model.json", results)   # partial results survive a time-out
     for dt in dtypes:
-        config = world_model_preset(pre["arch"], (("image", (pre["image"],) * 2 + (3,), "uint8"),), ACTIONS,
-                                    compute_dtype=dt)
+        over = {"compute_dtype": dt, **({"scan_unroll": args.scan_unroll} if args.scan_unroll else {})}
+        base = world_model_preset(pre["arch"], (("image", (pre["image"],) * 2 + (3,), "uint8"),), ACTIONS, **over)
         tcfg = train_preset("paper", batch_size=pre["batch"], seq_len=pre["length"])
-        data = sampler.device_dataset(config, traj)
+        data = sampler.device_dataset(base, traj)
         starts = sampler.valid_starts(traj.length)
-        weights = jnp.asarray(failure_class_weights(config, traj.label))
-        run = {"config": {"deter": config.deter, "stoch": config.stoch, "discrete": config.discrete,
-                          "cnn_depth": config.cnn_depth, "hidden": config.hidden, "compute_dtype": dt}}
-        for mode in ("scan", "loop") if not args.no_compare else ("auto",):
-            run[f"train_{mode}"] = bench_training(config, dataclasses.replace(tcfg, scan_chunk=mode), data, starts,
-                                                  weights, pre["chunk"], pre["chunks"])
-        if not args.no_compare:
-            run["scan_over_loop_speedup"] = run["train_scan"]["steps_per_second"] / run["train_loop"]["steps_per_second"]
-        for sd in [int(x) for x in args.seeds.split(",") if x]:
-            r = bench_training_seeds(config, tcfg, traj, sd, pre["chunk"], pre["chunks"])
-            run[f"train_seeds{sd}"] = r
-            print(f"[{dt}] {sd} vmapped seeds: {r['steps_per_second']:.2f} steps/s = "
-                  f"{r['model_steps_per_second']:.1f} model-steps/s", flush=True)
-            write_json(out / "bench_world_model.json", {**results, "runs": {**results["runs"], dt: run}})
-        auto = "scan" if jax.default_backend() != "cpu" else "loop"
-        run["train"] = run.get(f"train_{auto}", run.get("train_auto"))
-        params = init_train_state(config, tcfg, jax.random.PRNGKey(0))["params"]
-        run["imagine"] = bench_imagination(config, params, pre["latents"], pre["repeats"])
+        weights = jnp.asarray(failure_class_weights(base, traj.label))
+        run = {"config": {"deter": base.deter, "stoch": base.stoch, "discrete": base.discrete,
+                          "cnn_depth": base.cnn_depth, "hidden": base.hidden, "compute_dtype": dt,
+                          "scan_unroll": base.scan_unroll}, "conv": {}}
         results["runs"][dt] = run
-        write_json(out / "bench_world_model.json", results)   # partial results survive a time-out
+        for impl in impls:
+            config = dataclasses.replace(base, conv_impl=impl)
+            r = run["conv"][impl] = {}
+            prof = lambda name: (out, name) if (name in profiled or "all" in profiled) else None
+            scan = dataclasses.replace(tcfg, scan_chunk="scan")     # the GPU default, on every backend here
+            r["single"] = bench_training(config, scan, data, starts, weights, chunk, chunks, prof(f"{dt}_{impl}_s1"))
+            print(f"[{dt} {impl}] 1 seed: {r['single']['steps_per_second']:.2f} steps/s "
+                  f"(compile {r['single']['compile_s']:.0f} s)", flush=True)
+            save()
+            for sd in seed_counts:
+                v = r[f"seeds{sd}"] = bench_training_seeds(config, scan, traj, sd, chunk, chunks,
+                                                           prof(f"{dt}_{impl}_s{sd}"))
+                print(f"[{dt} {impl}] {sd} vmapped seeds: {v['steps_per_second']:.2f} steps/s = "
+                      f"{v['model_steps_per_second']:.1f} model-steps/s "
+                      f"({v['model_steps_per_second'] / r['single']['model_steps_per_second']:.2f}x one seed)", flush=True)
+                save()
+        first = run["conv"][impls[0]]["single"]
+        run["train_scan"] = first
+        if not args.no_compare:
+            config = dataclasses.replace(base, conv_impl=impls[0])
+            run["train_loop"] = bench_training(config, dataclasses.replace(tcfg, scan_chunk="loop"), data, starts,
+                                               weights, chunk, chunks)
+            run["scan_over_loop_speedup"] = first["steps_per_second"] / run["train_loop"]["steps_per_second"]
+        auto = "scan" if jax.default_backend() != "cpu" else "loop"
+        run["train"] = run.get(f"train_{auto}", first)
+        if not args.no_imagine:
+            params = init_train_state(base, tcfg, jax.random.PRNGKey(0))["params"]
+            run["imagine"] = bench_imagination(base, params, pre["latents"], pre["repeats"])
+        save()
         print(f"[{dt}] train {run['train']['steps_per_second']:.2f} steps/s "
               f"({run['train']['xla_flops_per_step'] / 1e9:.1f} GFLOP/step, "
-              f"{100 * run['train']['fraction_of_bf16_peak']:.2f}% of bf16 peak); imagine {HORIZON} x {pre['latents']}: "
-              f"{1e3 * run['imagine']['open_loop']['median_s']:.1f} ms (open loop), "
-              f"{1e3 * run['imagine']['policy']['median_s']:.1f} ms (policy)", flush=True)
-    write_json(out / "bench_world_model.json", results)
+              f"{100 * run['train']['fraction_of_bf16_peak']:.2f}% of bf16 peak)"
+              + ("" if args.no_imagine else f"; imagine {HORIZON} x {pre['latents']}: "
+                 f"{1e3 * run['imagine']['open_loop']['median_s']:.1f} ms (open loop), "
+                 f"{1e3 * run['imagine']['policy']['median_s']:.1f} ms (policy)"), flush=True)
+    results["table"] = conv_table(results)
+    print(results["table"], flush=True)
+    save()
     return results
 
 

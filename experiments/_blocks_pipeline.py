@@ -108,7 +108,13 @@ def add_args(parser) -> None:
     parser.add_argument("--methods", default=None,
                         help=f"comma-separated subset of {','.join(METHODS)} (default: the preset's), or 'all'")
     parser.add_argument("--dry-run", action="store_true",
-                        help="print the estimated wall-clock of every stage on this device (measured) and stop")
+                        help="print the estimated wall-clock of every stage on this device (measured) and stop "
+                             "(with --time-budget: also the plan, kept in DIR/time_budget.json)")
+    parser.add_argument("--time-budget", type=float, default=None, metavar="MINUTES",
+                        help="fit the whole run into MINUTES on this device: the stage rates are measured (the "
+                             "--dry-run probe) and the training lengths (world model, ensemble, SAC) scaled by one "
+                             "common fraction <= 1 (experiments/_plan.py); the plan is kept in "
+                             "DIR/time_budget.json and reused by a resumed run")
 
 
 def dry_run(args, sizes) -> dict:
@@ -121,10 +127,59 @@ def dry_run(args, sizes) -> dict:
     return est
 
 
+BUDGET_LABELS = {"world_model": "world model", "uncertainty": "ensemble", "reachability": "SAC"}
+
+
+def budgeted(args, sizes: Sizes, experiment: str, probe_sizes: Sizes | None = None, extra_sac_runs: int = 0):
+    """``--time-budget``: (scaled sizes, plan record) from the measured rates
+    (:func:`experiments._plan.budget_plan`, the plan kept in ``--out``); ``--dry-run`` prints the plan
+    and exits. Without a budget: (sizes, None). ``probe_sizes``: the sizes the probe times (default
+    ``sizes``); ``extra_sac_runs``: SAC-sized trainings the probe's method list does not hold (the
+    LOMPO task policies), added to the reachability row."""
+    if getattr(args, "time_budget", None) is None:
+        return sizes, None
+    import time
+
+    from experiments import _budget_blocks, _plan
+    from unisafe_jax.cli import ensure_out_dir
+
+    t0 = time.perf_counter()
+    out = ensure_out_dir(args.out)
+    key = {"experiment": experiment, "preset": sizes.stage_preset, "seed": args.seed, "setting": args.setting,
+           "policy": args.policy, "sizes": dataclasses.asdict(sizes), "device": str(jax.devices()[0])}
+    def probe():
+        est = _budget_blocks.estimate(probe_sizes or sizes, args.setting, args.policy, args.policy_checkpoint)
+        r = est["rows"]["reachability"]
+        if extra_sac_runs:
+            r["seconds"] += extra_sac_runs * r["steps"] * r["step_s"]
+            r["note"] += f" + {extra_sac_runs} task-policy run(s)"
+        est["rows"]["total"] = {"seconds": sum(v["seconds"] for k, v in est["rows"].items() if k != "total")}
+        return est
+    rec = _plan.budget_plan(out, key, args.time_budget, probe, log=log, started=t0)
+    print(_budget_blocks.table(rec["estimate"]), flush=True)
+    print(_plan.plan_table(rec["plan"]), flush=True)
+    if args.dry_run:
+        raise SystemExit(0)
+    return _plan.scaled_sizes(sizes, rec["plan"]), rec
+
+
+def record_budget(out: Path, rec: dict | None, results: dict, md: str, name: str = "results") -> None:
+    """A budgeted run: ``time_budget`` (the plan) in results.json and its departure line in results.md."""
+    if rec is None:
+        return
+    from experiments._plan import departure_line
+
+    results["time_budget"] = {**rec["plan"], "estimate": rec["estimate"]}
+    write_outputs(out, results, md.rstrip("\n") + "\n\n" + departure_line(rec["plan"], BUDGET_LABELS) + "\n", name)
+
+
 def sizes_from_args(args) -> Sizes:
     from unisafe_jax.cli import select_preset
 
     sizes = select_preset(SIZES, args.preset)
+    budget = getattr(args, "time_budget", None)
+    if budget is not None and not (np.isfinite(budget) and budget > 0):
+        raise ValueError(f"--time-budget must be a positive number of minutes, got {budget}")
     over = {k: getattr(args, k) for k in ("wm_steps", "uq_steps", "reach_updates", "num_train", "eval_envs",
                                          "image_size") if getattr(args, k, None) is not None}
     for k, v in over.items():
@@ -152,7 +207,10 @@ def log(msg: str) -> None:
 
 
 def _key_of(config) -> dict:
-    return dataclasses.asdict(config) if dataclasses.is_dataclass(config) else dict(config)
+    from experiments._dubins_pipeline import IMPLEMENTATION_FIELDS
+
+    d = dataclasses.asdict(config) if dataclasses.is_dataclass(config) else dict(config)
+    return {k: v for k, v in d.items() if k not in IMPLEMENTATION_FIELDS}
 
 
 def _obs_spec(image_size: int):

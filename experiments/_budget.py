@@ -58,7 +58,7 @@ def world_model_rate(sizes, seeds: int) -> dict:
     first, per = _timed(run)
     steps = sizes.wm_steps if sizes.wm_steps is not None else tcfg.steps
     return {"steps": steps, "compile_s": max(0.0, first - per), "step_s": per / chunk,
-            "seconds": max(0.0, first - per) + steps * per / chunk}
+            "seconds": max(0.0, first - per) + steps * per / chunk, "quantum": tcfg.chunk}
 
 
 def ensemble_rate(sizes) -> dict:
@@ -84,7 +84,7 @@ def ensemble_rate(sizes) -> dict:
     first, per = _timed(run)
     steps = sizes.uq_steps if sizes.uq_steps is not None else u.steps
     return {"steps": steps, "compile_s": max(0.0, first - per), "step_s": per / 20,
-            "seconds": max(0.0, first - per) + steps * per / 20}
+            "seconds": max(0.0, first - per) + steps * per / 20, "quantum": u.chunk_steps}
 
 
 def ddqn_rate(sizes, seeds: int) -> dict:
@@ -125,25 +125,102 @@ def ddqn_rate(sizes, seeds: int) -> dict:
             return m
     first, per = _timed(run)
     return {"steps": sc.num_updates, "compile_s": max(0.0, first - per), "step_s": per / chunk,
-            "seconds": max(0.0, first - per) + sc.num_updates * per / chunk}
+            "seconds": max(0.0, first - per) + sc.num_updates * per / chunk, "quantum": sc.chunk_updates}
 
 
-def estimate(sizes, seeds: int, variants: int = 2, methods: int = 1) -> dict:
-    """Per-stage seconds of a Dubins experiment (``variants`` value functions and ``methods``
-    uncertainty methods per seed) on this device; see the module docstring."""
+def frame_rate(sizes, failure: str = "obstacle", n: int = 256) -> dict:
+    """Seconds per rendered and encoded frame (the unit of the evaluation grid, the closed loops and
+    the rendered start pools): ``encode_states`` of ``n`` states (two frames each) through a random
+    world model of the preset's sizes."""
+    from unisafe_jax.evaluation import dubins as ev
+    from unisafe_jax.world_model import init_world_model, world_model_preset
+
+    wcfg = world_model_preset(sizes.stage_preset, (("image", (sizes.image_size,) * 2 + (3,), "uint8"),), 3)
+    params = init_world_model(wcfg, jax.random.PRNGKey(0))
+    states = jnp.asarray(ev.evaluation_states(16, 1))[:n]
+    first, per = _timed(lambda: ev.encode_states(params, wcfg, states, jax.random.PRNGKey(1), failure=failure,
+                                                 image_size=sizes.image_size, chunk=int(states.shape[0])).deter, reps=1)
+    return {"compile_s": max(0.0, first - per), "frame_s": per / (2 * int(states.shape[0]))}
+
+
+def data_rate(sizes, setting: str, gt) -> dict:
+    """Seconds per collected trajectory of ``make_dubins_dataset`` (rollouts + rendering), from a
+    small dataset made twice (the first call compiles)."""
+    from unisafe_jax.data.dubins import make_dubins_dataset
+
+    nr = 0 if setting == "ood_only" else 2
+    kw = dict(image_size=sizes.image_size, seed=0, gt=gt, num_id_eval=2,
+              num_ood_eval=2 if setting == "ood_only" else None)
+    count = 6 + nr + 4 + 2 + (2 if setting == "ood_only" else 0)
     t0 = time.perf_counter()
-    wm = world_model_rate(sizes, seeds)
+    make_dubins_dataset(setting, 6, nr, 4, **kw)
+    first = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    make_dubins_dataset(setting, 6, nr, 4, **kw)
+    per = time.perf_counter() - t0
+    return {"compile_s": max(0.0, first - per), "trajectory_s": per / count}
+
+
+def dataset_trajectories(sizes, setting: str, num_random: int | None = None) -> int:
+    """Trajectories of one dataset stage (train + calibration + id_eval [+ ood_eval])."""
+    nr = (0 if setting == "ood_only" else sizes.num_random) if num_random is None else num_random
+    n_id = max(1, sizes.num_calibration // 5) if sizes.num_id_eval is None else sizes.num_id_eval
+    ood = (sizes.num_ood_eval or sizes.num_calibration) if setting == "ood_only" else 0
+    return sizes.num_expert + nr + sizes.num_calibration + n_id + ood
+
+
+def estimate(sizes, seeds: int, variants: int = 2, methods: int = 1, *, vmapped: bool | None = None,
+             world_models: int | None = None, setting: str | None = None, gt=None, datasets: list[int] | None = None,
+             evaluations: int | None = None, rollouts: bool = True, challenging: bool = True) -> dict:
+    """Per-stage seconds of a Dubins experiment on this device; see the module docstring.
+
+    ``variants`` value functions and ``methods`` uncertainty methods per seed. ``vmapped`` (default:
+    several seeds): the seeds' world models train in one vmapped step and each variant's value
+    functions in one ``vmap`` (dubins_obstacle); otherwise every run is its own (``world_models``
+    of them, default ``seeds``). With ``setting`` and the ground truth ``gt`` the data and
+    evaluation are probed too (rows ``data`` / ``evaluation``, fixed work): ``datasets`` lists each
+    dataset stage's trajectories (default: one per seed of the preset's sizes), ``evaluations`` the
+    evaluated (seed, variant) pairs (default seeds x variants), ``rollouts`` / ``challenging`` which
+    closed loops each evaluation runs."""
+    t0 = time.perf_counter()
+    vm = seeds > 1 if vmapped is None else bool(vmapped)
+    n_wm = 1 if vm else (seeds if world_models is None else world_models)
+    wm = world_model_rate(sizes, seeds if vm else 1)
     ens = ensemble_rate(sizes)
-    dq = ddqn_rate(sizes, seeds)
-    vm = seeds > 1
+    dq = ddqn_rate(sizes, seeds if vm else 1)
+    wm_fixed = wm["compile_s"] if vm else n_wm * wm["compile_s"]
+    n_reach = variants if vm else variants * seeds
     rows = {
-        "world_model": {**wm, "note": f"{seeds} seeds together" if vm else "one seed"},
-        "uncertainty": {**ens, "seconds": ens["compile_s"] + seeds * methods * (ens["seconds"] - ens["compile_s"]),
+        "world_model": {**wm, "fixed_s": wm_fixed, "seconds": wm_fixed + n_wm * (wm["seconds"] - wm["compile_s"]),
+                        "note": f"{seeds} seeds together" if vm else f"{n_wm} run(s), one after another"},
+        "uncertainty": {**ens, "fixed_s": ens["compile_s"],
+                        "seconds": ens["compile_s"] + seeds * methods * (ens["seconds"] - ens["compile_s"]),
                         "note": f"{seeds * methods} ensembles, one compilation"},
-        "reachability": {**dq, "seconds": variants * (dq["seconds"] if vm else dq["compile_s"] + seeds * (
-            dq["seconds"] - dq["compile_s"])), "note": f"{variants} variants" + (", seeds together" if vm else "")},
+        "reachability": {**dq, "fixed_s": n_reach * dq["compile_s"],
+                         "seconds": n_reach * dq["seconds"],
+                         "note": f"{variants} variants" + (", seeds together" if vm else f" x {seeds} seeds")},
     }
-    rows["total_training"] = {"seconds": sum(r["seconds"] for r in rows.values())}
+    if setting is not None and gt is not None:
+        failure = "bands" if setting == "ood_only" else "obstacle"
+        fr = frame_rate(sizes, failure)
+        dr = data_rate(sizes, setting, gt)
+        datasets = [dataset_trajectories(sizes, setting)] * seeds if datasets is None else list(datasets)
+        shapes = len(set(datasets))
+        rows["data"] = {"trains": False, "fixed_s": shapes * dr["compile_s"] + sum(datasets) * dr["trajectory_s"],
+                        "note": f"{len(datasets)} dataset(s), {sum(datasets)} trajectories x "
+                                f"{1e3 * dr['trajectory_s']:.0f} ms (disk writes not timed)"}
+        rows["data"]["seconds"] = rows["data"]["fixed_s"]
+        evaluations = seeds * variants if evaluations is None else evaluations
+        grid = sizes.eval_xy ** 2 * sizes.eval_theta
+        loop = (sizes.rollouts_total + (sizes.rollouts_challenging if challenging else 0)) if rollouts else 0
+        frames_eval = 2 * grid + loop * (2 + sizes.rollout_steps)
+        frames_pool = 2 * sizes.render_starts * n_reach * (1 if not vm else seeds)
+        compiles = 1 + (1 + challenging if rollouts else 0) + 1        # grid, closed loops, start pool
+        sec = compiles * fr["compile_s"] + (evaluations * frames_eval + frames_pool) * fr["frame_s"]
+        rows["evaluation"] = {"trains": False, "fixed_s": sec, "seconds": sec,
+                              "note": f"{evaluations} evaluation(s) of {frames_eval} frames + start pools "
+                                      f"{frames_pool} frames, x {1e3 * fr['frame_s']:.2f} ms per frame"}
+    rows["total_training" if "data" not in rows else "total"] = {"seconds": sum(r["seconds"] for r in rows.values())}
     return {"device": str(jax.devices()[0]), "rows": rows, "probe_seconds": time.perf_counter() - t0}
 
 
@@ -152,12 +229,14 @@ def table(est: dict, left_out: str = "data, encoding and evaluation") -> str:
     lines = [f"Estimated wall-clock on {est['device']} (probe took {est['probe_seconds']:.0f} s; "
              f"{left_out} not included):"]
     for name, r in est["rows"].items():
-        if "steps" in r:
+        if "steps" in r and r.get("trains", True):
             lines.append(f"  {name:14s} {r['steps']:>7d} steps x {1e3 * r['step_s']:7.1f} ms + compile "
                          f"{r['compile_s']:5.1f} s  = {r['seconds']:7.0f} s  ({r['note']})")
+        elif "note" in r:
+            lines.append(f"  {name:14s} {'(fixed work)':>52s}= {r['seconds']:7.0f} s  ({r['note']})")
         else:
             lines.append(f"  {name:14s} {'':>52s}= {r['seconds']:7.0f} s")
     return "\n".join(lines)
 
 
-__all__ = ["estimate", "table"]
+__all__ = ["estimate", "table", "frame_rate", "data_rate", "dataset_trajectories"]

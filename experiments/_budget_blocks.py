@@ -90,7 +90,7 @@ def world_model_rate(sizes) -> dict:
         box["s"], m = fn(box["s"], data, starts, w)
         return m
     first, per = _timed(run)
-    return _row(tcfg.steps, first, per, chunk, f"batch {tcfg.batch_size} x {tcfg.seq_len}")
+    return {**_row(tcfg.steps, first, per, chunk, f"batch {tcfg.batch_size} x {tcfg.seq_len}"), "quantum": tcfg.chunk}
 
 
 def ensemble_rate(sizes) -> dict:
@@ -121,7 +121,8 @@ def ensemble_rate(sizes) -> dict:
         box["s"], loss = _train_chunk(cfg, box["s"], (jnp.asarray(x), jnp.asarray(y), None, jnp.int32(len(x))), chunk)
         return loss
     first, per = _timed(run)
-    return _row(u.steps, first, per, chunk, f"K = {cfg.num_members}, batch {cfg.batch_size}")
+    return {**_row(u.steps, first, per, chunk, f"K = {cfg.num_members}, batch {cfg.batch_size}"),
+            "quantum": u.chunk_steps}
 
 
 def sac_rate(sizes) -> dict:
@@ -150,7 +151,8 @@ def sac_rate(sizes) -> dict:
         box["s"], m = sac.sac_train_chunk(sc, env, box["s"], chunk)
         return m
     first, per = _timed(run)
-    return _row(sc.num_updates, first, per, chunk, f"{sc.num_envs} imagined rollouts, batch {sc.batch_size}")
+    return {**_row(sc.num_updates, first, per, chunk, f"{sc.num_envs} imagined rollouts, batch {sc.batch_size}"),
+            "quantum": sc.chunk_updates}
 
 
 def estimate(sizes, setting: str = "normal", policy: str = "scripted", checkpoint=None) -> dict:
@@ -167,19 +169,22 @@ def estimate(sizes, setting: str = "normal", policy: str = "scripted", checkpoin
     n_wm = 1 + ("safeonly" in methods)
     loops = math.ceil(sizes.eval_envs / sizes.eval_batch) * sizes.max_steps
     per_loop = col["step_s"] * sizes.eval_batch / sizes.collect_batch   # env part scales with the batch
+    n_ens = 1 + sum(m.startswith("unisafe_total") for m in methods) + ("safeonly" in methods)
+    # fixed_s: what does not shrink with the training lengths (experiments._plan); trains: False for work
+    # whose size the time budget leaves alone (data collection, closed loops)
     rows = {
-        "data": col,
-        "world_model": {**wm, "seconds": n_wm * wm["seconds"],
+        "data": {**col, "trains": False, "fixed_s": col["seconds"]},
+        "world_model": {**wm, "seconds": n_wm * wm["seconds"], "fixed_s": n_wm * wm["compile_s"],
                         "note": wm["note"] + (", twice (SafeOnly's own)" if n_wm > 1 else "")},
-        "uncertainty": {**ens, "seconds": ens["seconds"] * (1 + sum(m.startswith("unisafe_total") for m in methods)
-                                                            + ("safeonly" in methods)),
+        "uncertainty": {**ens, "seconds": ens["seconds"] * n_ens, "fixed_s": n_ens * ens["compile_s"],
                         "note": ens["note"] + "; one ensemble scored per method"},
         "reachability": {**sa, "seconds": sa["compile_s"] + len(trained) * (sa["seconds"] - sa["compile_s"]),
-                         "note": sa["note"] + f"; {len(trained)} method(s)"},
-        "closed_loop": {"steps": loops, "compile_s": col["compile_s"], "step_s": per_loop,
+                         "fixed_s": sa["compile_s"], "note": sa["note"] + f"; {len(trained)} method(s)"},
+        "closed_loop": {"steps": loops, "compile_s": col["compile_s"], "step_s": per_loop, "trains": False,
                         "seconds": len(methods) * (col["compile_s"] + loops * per_loop),
                         "note": f"{len(methods)} method(s) x {sizes.eval_envs} envs, simulator only"},
     }
+    rows["closed_loop"]["fixed_s"] = rows["closed_loop"]["seconds"]
     rows["total"] = {"seconds": sum(r["seconds"] for r in rows.values())}
     return {"device": str(jax.devices()[0]), "rows": rows, "probe_seconds": time.perf_counter() - t0}
 

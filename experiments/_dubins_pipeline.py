@@ -98,7 +98,13 @@ def add_budget_args(parser) -> None:
     g.add_argument("--reach-updates", type=int, default=None, help="DDQN updates")
     g.add_argument("--dry-run", action="store_true",
                    help="time a few steps of every trainable stage on this device, print the estimated "
-                        "wall-clock per stage for the planned sizes and seeds, and stop")
+                        "wall-clock per stage for the planned sizes and seeds, and stop (with --time-budget: "
+                        "also the data and evaluation, and the plan, kept in DIR/time_budget.json)")
+    g.add_argument("--time-budget", type=float, default=None, metavar="MINUTES",
+                   help="fit the whole run into MINUTES on this device: the stage rates are measured (the "
+                        "--dry-run probe, data and evaluation included) and the training lengths (world model, "
+                        "ensemble, DDQN) scaled by one common fraction <= 1 (experiments/_plan.py); the plan "
+                        "is kept in DIR/time_budget.json and reused by a resumed run")
 
 
 # UNISafe's default score per preset. quick departs from the paper: on the CPU-sized world model the
@@ -130,6 +136,9 @@ def sizes_from_args(args) -> Sizes:
     from unisafe_jax.cli import select_preset
 
     sizes = select_preset(SIZES, args.preset)
+    budget = getattr(args, "time_budget", None)
+    if budget is not None and not (np.isfinite(budget) and budget > 0):
+        raise ValueError(f"--time-budget must be a positive number of minutes, got {budget}")
     over = {k: getattr(args, k) for k in ("wm_steps", "uq_steps", "reach_updates")
             if getattr(args, k, None) is not None}
     for k, v in over.items():
@@ -147,9 +156,15 @@ def _short(rec: dict) -> str:
     return rec["name"].replace("/", "_")
 
 
+# fields that pick how a stage computes, not what: left out of the cache keys (cached stages stay valid)
+IMPLEMENTATION_FIELDS = ("conv_impl",)
+
+
 def _key_of(config) -> dict:
-    """A cache key of a configuration dataclass (its fields, recursively)."""
-    return dataclasses.asdict(config) if dataclasses.is_dataclass(config) else dict(config)
+    """A cache key of a configuration dataclass (its fields, recursively; :data:`IMPLEMENTATION_FIELDS`
+    left out)."""
+    d = dataclasses.asdict(config) if dataclasses.is_dataclass(config) else dict(config)
+    return {k: v for k, v in d.items() if k not in IMPLEMENTATION_FIELDS}
 
 
 class Pipeline(StageCache):
@@ -389,34 +404,70 @@ class Run:
     t_start: float
     experiment: str = ""
     preset: str = ""
+    budget: dict | None = None        # --time-budget: {"key", "plan", "estimate"} (experiments._plan)
 
     def finish(self, fields: dict, md: str) -> dict:
         """results.json = the shared keys (experiment, preset, seeds, sizes, stage / total seconds,
-        device) + ``fields``; results.md = ``md`` (also printed). Returns the results dict."""
+        device) + ``fields``; results.md = ``md`` (also printed). Returns the results dict. A budgeted
+        run adds ``time_budget`` (the plan) and a departure line to results.md."""
         from unisafe_jax.io import device_info
 
         results = {"experiment": self.experiment, "preset": self.preset, "seeds": self.seeds,
                    "sizes": self.pipe.sizes, **fields, "stage_seconds": self.pipe.stage_seconds(),
                    "total_seconds": time.perf_counter() - self.t_start, "device": device_info()}
+        if self.budget is not None:
+            from experiments._plan import departure_line
+
+            results["time_budget"] = {**self.budget["plan"], "estimate": self.budget["estimate"]}
+            md = md.rstrip("\n") + "\n\n" + departure_line(self.budget["plan"], BUDGET_LABELS) + "\n"
         write_outputs(self.out, results, md)
         print(md)
         return results
 
 
-def start(parser, args, sizes: Sizes, failure: str, experiment: str, variants: int = 2, methods: int = 1) -> Run:
+BUDGET_LABELS = {"world_model": "world model", "uncertainty": "ensemble / flow", "reachability": "DDQN"}
+
+
+def start(parser, args, sizes: Sizes, failure: str, experiment: str, variants: int = 2, methods: int = 1,
+          **estimate_kw) -> Run:
     """Shared CLI start of every Dubins experiment: checks the seeds, answers ``--dry-run`` (the
     estimated wall-clock of ``variants`` value functions and ``methods`` uncertainty methods per seed,
-    then exit), then :func:`start_run`."""
+    then exit), then :func:`start_run`. ``--time-budget``: the ground truth first, then the plan
+    (:func:`experiments._plan.budget_plan`; ``estimate_kw``: how the experiment runs its stages, see
+    :func:`experiments._budget.estimate`) whose training lengths the pipeline then trains."""
     if args.seeds < 1:
         parser.error("--seeds must be >= 1")
+    if getattr(args, "time_budget", None) is not None:
+        return _start_budgeted(args, sizes, failure, experiment, variants, methods, estimate_kw)
     if getattr(args, "dry_run", False):
         from experiments import _budget
 
-        est = _budget.estimate(sizes, args.seeds, variants=variants, methods=methods)
+        est = _budget.estimate(sizes, args.seeds, variants=variants, methods=methods, **estimate_kw)
         print(_budget.table(est), flush=True)
         raise SystemExit(0)
     return start_run(sizes, args.out, [args.seed + i for i in range(args.seeds)], failure, experiment,
                      progress=args.progress)
+
+
+def _start_budgeted(args, sizes: Sizes, failure: str, experiment: str, variants: int, methods: int,
+                    estimate_kw: dict) -> Run:
+    from experiments import _budget, _plan
+
+    t0 = time.perf_counter()
+    seeds = [args.seed + i for i in range(args.seeds)]
+    run = start_run(sizes, args.out, seeds, failure, experiment, progress=args.progress)
+    setting = "ood_only" if failure == "bands" else "obstacle"
+    key = {"experiment": experiment, "preset": sizes.stage_preset, "seeds": seeds, "sizes": dataclasses.asdict(sizes),
+           "variants": variants, "methods": methods, "estimate": estimate_kw, "device": str(jax.devices()[0])}
+    probe = lambda: _budget.estimate(sizes, len(seeds), variants, methods, setting=setting, gt=run.gt, **estimate_kw)
+    rec = _plan.budget_plan(run.out, key, args.time_budget, probe, log=log, started=t0)
+    print(_budget.table(rec["estimate"], "plots and disk writes"), flush=True)
+    print(_plan.plan_table(rec["plan"]), flush=True)
+    if getattr(args, "dry_run", False):
+        raise SystemExit(0)
+    run.pipe.sizes = _plan.scaled_sizes(sizes, rec["plan"])
+    run.budget = rec
+    return run
 
 
 def start_run(sizes: Sizes, out, seeds, failure: str, experiment: str, progress: bool = False) -> Run:

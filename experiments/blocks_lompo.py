@@ -245,15 +245,22 @@ def main(argv=None):
     if not (np.isfinite(args.penalty) and args.penalty >= 0):
         p.error(f"--penalty must be finite and >= 0, got {args.penalty}")
     sizes = P.sizes_from_args(args)
+    # the budget's probe: the dry-run's stand-in methods + one SAC-sized run per LOMPO task policy (the
+    # reward head is not probed: seconds, inside the safety margin)
+    sizes, budget = P.budgeted(args, sizes, "blocks_lompo",
+                               dataclasses.replace(sizes, methods=("no_filter", "unisafe_jrd_abs")),
+                               extra_sac_runs=1 + bool(args.unpenalized))
     if args.dry_run:
         est = P.dry_run(args, dataclasses.replace(sizes, methods=("no_filter", "unisafe_jrd_abs")))
         P.log("(blocks_lompo adds a reward head -- seconds -- and one SAC run per task policy, about the "
               "reachability row's SAC time each; the estimate above leaves them out)")
         return est
     out = ensure_out_dir(args.out)
-    return experiment(args.preset, out, setting=args.setting, policy=args.policy,
-                      policy_checkpoint=args.policy_checkpoint, seed=args.seed, sizes=sizes, penalty=args.penalty,
-                      unpenalized=args.unpenalized, progress=args.progress)
+    results = experiment(args.preset, out, setting=args.setting, policy=args.policy,
+                         policy_checkpoint=args.policy_checkpoint, seed=args.seed, sizes=sizes, penalty=args.penalty,
+                         unpenalized=args.unpenalized, progress=args.progress)
+    P.record_budget(out, budget, results, markdown(results), name="lompo")
+    return results
 
 
 if __name__ == "__main__":

@@ -157,12 +157,15 @@ def main(argv=None):
     P.add_args(p)
     args = p.parse_args(argv)
     sizes = P.sizes_from_args(args)
+    sizes, budget = P.budgeted(args, sizes, "blocks_plucking")
     if args.dry_run:
         return P.dry_run(args, sizes)
     out = ensure_out_dir(args.out)
-    return experiment(args.preset, out, setting=args.setting, policy=args.policy,
-                      policy_checkpoint=args.policy_checkpoint, seed=args.seed, sizes=sizes,
-                      progress=args.progress)
+    results = experiment(args.preset, out, setting=args.setting, policy=args.policy,
+                         policy_checkpoint=args.policy_checkpoint, seed=args.seed, sizes=sizes,
+                         progress=args.progress)
+    P.record_budget(out, budget, results, markdown(results))
+    return results
 
 
 if __name__ == "__main__":

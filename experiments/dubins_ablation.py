@@ -55,7 +55,10 @@ def main(argv=None) -> dict:
     counts = SIZES_BY_PRESET[args.preset] if args.random is None else tuple(int(x) for x in args.random.split(","))
     if any(c < 0 for c in counts):
         p.error("--random counts must be >= 0")
-    run = P.start(p, args, sizes, "obstacle", "dubins_ablation", variants=2 * len(counts), methods=len(counts))
+    from experiments._budget import dataset_trajectories
+    run = P.start(p, args, sizes, "obstacle", "dubins_ablation", variants=2 * len(counts), methods=len(counts),
+                  vmapped=False, world_models=args.seeds * len(counts), rollouts=False,
+                  datasets=[dataset_trajectories(sizes, "obstacle", n) for n in counts for _ in range(args.seeds)])
     out, seeds, pipe, gt_rec, gt = run.out, run.seeds, run.pipe, run.gt_rec, run.gt
 
     per_seed = {n: [] for n in counts}

@@ -85,7 +85,8 @@ def main(argv=None) -> dict:
     if unknown or not methods:
         p.error(f"unknown method(s) {unknown}; choose from {list(METHODS)}")
     run = P.start(p, args, sizes, "bands", "dubins_ood_only", variants=len(methods),
-                  methods=len({(METHODS[m][0], tuple(sorted(METHODS[m][1].items()))) for m in methods}))
+                  methods=len({(METHODS[m][0], tuple(sorted(METHODS[m][1].items()))) for m in methods}),
+                  vmapped=False, world_models=args.seeds * (1 + ("ensemble_rssm" in methods)), challenging=False)
     out, seeds, pipe, gt_rec, gt = run.out, run.seeds, run.pipe, run.gt_rec, run.gt
 
     per_seed = {m: [] for m in methods}

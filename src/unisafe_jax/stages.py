@@ -75,7 +75,8 @@ class StageCache:
     ``_stage(name, config, fn, load)`` runs ``fn(dir) -> (summary, object)`` through
     :func:`run_stage` (``config`` extended with the subclass's ``rev``: bump it when a stage's
     computation changes without its configuration changing); a cached stage's object comes from
-    ``load(dir)``. Returns the stage record (``name``, ``dir``, ``hash``, ``summary``, ``cached``);
+    ``load(dir)``; an interrupted stage of the same configuration is resumed in its directory (its
+    checkpoints kept), one of another configuration wiped. Returns the stage record (``name``, ``dir``, ``hash``, ``summary``, ``cached``);
     ``obj(record)`` is the object, ``stage_seconds()`` the wall-clock per stage."""
 
     rev: int = 0
@@ -94,7 +95,9 @@ class StageCache:
             summary, obj = fn(Path(d))
             made["obj"] = obj
             return summary
-        rec = run_stage(self.out / "stages", name, config, run, log=self.log)
+        # resume_partial: an interrupted stage of the same configuration keeps its directory, so its
+        # trainer resumes from the checkpoints there (run_loop) instead of starting over
+        rec = run_stage(self.out / "stages", name, config, run, log=self.log, resume_partial=True)
         self.records[name] = rec
         if "obj" in made:
             self.objects[name] = made["obj"]
