@@ -130,12 +130,13 @@ def dry_run(args, sizes) -> dict:
 BUDGET_LABELS = {"world_model": "world model", "uncertainty": "ensemble", "reachability": "SAC"}
 
 
-def budgeted(args, sizes: Sizes, experiment: str, probe_sizes: Sizes | None = None, extra_sac_runs: int = 0):
+def budgeted(args, sizes: Sizes, experiment: str, probe_sizes: Sizes | None = None, extra_sac_runs: int = 0,
+             parser=None):
     """``--time-budget``: (scaled sizes, plan record) from the measured rates
     (:func:`experiments._plan.budget_plan`, the plan kept in ``--out``); ``--dry-run`` prints the plan
     and exits. Without a budget: (sizes, None). ``probe_sizes``: the sizes the probe times (default
     ``sizes``); ``extra_sac_runs``: SAC-sized trainings the probe's method list does not hold (the
-    LOMPO task policies), added to the reachability row."""
+    LOMPO task policies), added to the reachability row. A budget too small: ``parser.error``."""
     if getattr(args, "time_budget", None) is None:
         return sizes, None
     import time
@@ -155,7 +156,12 @@ def budgeted(args, sizes: Sizes, experiment: str, probe_sizes: Sizes | None = No
             r["note"] += f" + {extra_sac_runs} task-policy run(s)"
         est["rows"]["total"] = {"seconds": sum(v["seconds"] for k, v in est["rows"].items() if k != "total")}
         return est
-    rec = _plan.budget_plan(out, key, args.time_budget, probe, log=log, started=t0)
+    try:
+        rec = _plan.budget_plan(out, key, args.time_budget, probe, log=log, started=t0)
+    except _plan.BudgetError as e:
+        if parser is None:
+            raise
+        parser.error(str(e))
     print(_budget_blocks.table(rec["estimate"]), flush=True)
     print(_plan.plan_table(rec["plan"]), flush=True)
     if args.dry_run:

@@ -438,7 +438,12 @@ def start(parser, args, sizes: Sizes, failure: str, experiment: str, variants: i
     if args.seeds < 1:
         parser.error("--seeds must be >= 1")
     if getattr(args, "time_budget", None) is not None:
-        return _start_budgeted(args, sizes, failure, experiment, variants, methods, estimate_kw)
+        from experiments._plan import BudgetError
+
+        try:
+            return _start_budgeted(args, sizes, failure, experiment, variants, methods, estimate_kw)
+        except BudgetError as e:
+            parser.error(str(e))
     if getattr(args, "dry_run", False):
         from experiments import _budget
 
@@ -449,6 +454,13 @@ def start(parser, args, sizes: Sizes, failure: str, experiment: str, variants: i
                      progress=args.progress)
 
 
+def budget_key(experiment: str, sizes: Sizes, seeds, variants: int, methods: int, estimate_kw: dict) -> dict:
+    """What the measured rates of a budgeted run depend on (experiments._plan.budget_plan's ``key``)."""
+    return {"experiment": experiment, "preset": sizes.stage_preset, "seeds": [int(x) for x in seeds],
+            "sizes": dataclasses.asdict(sizes), "variants": variants, "methods": methods, "estimate": estimate_kw,
+            "device": str(jax.devices()[0])}
+
+
 def _start_budgeted(args, sizes: Sizes, failure: str, experiment: str, variants: int, methods: int,
                     estimate_kw: dict) -> Run:
     from experiments import _budget, _plan
@@ -457,8 +469,7 @@ def _start_budgeted(args, sizes: Sizes, failure: str, experiment: str, variants:
     seeds = [args.seed + i for i in range(args.seeds)]
     run = start_run(sizes, args.out, seeds, failure, experiment, progress=args.progress)
     setting = "ood_only" if failure == "bands" else "obstacle"
-    key = {"experiment": experiment, "preset": sizes.stage_preset, "seeds": seeds, "sizes": dataclasses.asdict(sizes),
-           "variants": variants, "methods": methods, "estimate": estimate_kw, "device": str(jax.devices()[0])}
+    key = budget_key(experiment, sizes, seeds, variants, methods, estimate_kw)
     probe = lambda: _budget.estimate(sizes, len(seeds), variants, methods, setting=setting, gt=run.gt, **estimate_kw)
     rec = _plan.budget_plan(run.out, key, args.time_budget, probe, log=log, started=t0)
     print(_budget.table(rec["estimate"], "plots and disk writes"), flush=True)

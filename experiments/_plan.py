@@ -154,32 +154,39 @@ def scaled_sizes(sizes, plan: dict):
 
 def budget_plan(out, key: dict, budget_min: float, probe, margin: float = DEFAULT_MARGIN, log=print,
                 started: float | None = None) -> dict:
-    """The plan of a budgeted run: reused from ``out/time_budget.json`` when it was made for the same
-    ``key`` (experiment, preset, seeds, sizes, device, budget; a resumed run must get the same lengths,
-    or its cached stages and checkpoints would not match), else ``probe() -> estimate`` is measured,
-    planned (:func:`plan_budget`, the time since ``started`` counted as spent) and saved. Returns
-    ``{"key", "plan", "estimate"}``."""
+    """The plan of a budgeted run, kept in ``out/time_budget.json``: the measured rates
+    (``probe() -> estimate``) are reused while ``key`` (experiment, preset, seeds, sizes, device) is
+    unchanged, and so is the plan of each budget already planned -- a resumed run must get the same
+    lengths, or its cached stages and checkpoints would not match. A new budget is planned from the
+    kept rates (:func:`plan_budget`; the time since ``started`` counted as spent, the probe's own
+    time included when it ran). Returns ``{"key", "plan", "estimate", "measured"}``."""
     import time
     from pathlib import Path
 
     from unisafe_jax.io import read_json, to_jsonable, write_json
 
     path = Path(out) / PLAN_FILE
-    key = to_jsonable({**key, "budget_min": float(budget_min), "margin": float(margin)})
+    key = to_jsonable(key)
+    saved = None
     if path.exists():
         try:
             saved = read_json(path)
         except ValueError:
             saved = None
-        if saved is not None and saved.get("key") == key:
-            log(f"time budget: reusing the plan in {path} (measured {saved.get('measured', '?')}; delete it to re-measure)")
-            return saved
-        log(f"time budget: {path} was planned for another configuration; measuring again")
-    est = probe()
+        if saved is not None and saved.get("key") != key:
+            log(f"time budget: {path} was measured for another configuration; measuring again")
+            saved = None
+    name = f"{float(budget_min):g} min, margin {float(margin):g}"
+    if saved is not None and name in saved.get("plans", {}):
+        log(f"time budget: reusing the plan for {name} in {path} (delete the file to re-measure)")
+        return {"key": key, "plan": saved["plans"][name], "estimate": saved["estimate"], "measured": saved["measured"]}
+    if saved is None:
+        saved = {"key": key, "estimate": probe(), "plans": {},
+                 "measured": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime())}
+    else:
+        log(f"time budget: planning {name} from the rates measured {saved['measured']} ({path})")
     elapsed = 0.0 if started is None else time.perf_counter() - started
-    rows = est["rows"]
-    plan = plan_budget(rows_to_stages(rows), 60.0 * budget_min, margin, elapsed)
-    rec = {"key": key, "plan": plan, "estimate": est,
-           "measured": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime())}
-    write_json(path, rec)
-    return rec
+    plan = plan_budget(rows_to_stages(saved["estimate"]["rows"]), 60.0 * budget_min, margin, elapsed)
+    saved["plans"][name] = plan
+    write_json(path, saved)
+    return {"key": key, "plan": plan, "estimate": saved["estimate"], "measured": saved["measured"]}

@@ -249,7 +249,7 @@ def main(argv=None):
     # reward head is not probed: seconds, inside the safety margin)
     sizes, budget = P.budgeted(args, sizes, "blocks_lompo",
                                dataclasses.replace(sizes, methods=("no_filter", "unisafe_jrd_abs")),
-                               extra_sac_runs=1 + bool(args.unpenalized))
+                               extra_sac_runs=1 + bool(args.unpenalized), parser=p)
     if args.dry_run:
         est = P.dry_run(args, dataclasses.replace(sizes, methods=("no_filter", "unisafe_jrd_abs")))
         P.log("(blocks_lompo adds a reward head -- seconds -- and one SAC run per task policy, about the "

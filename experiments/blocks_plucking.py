@@ -157,7 +157,7 @@ def main(argv=None):
     P.add_args(p)
     args = p.parse_args(argv)
     sizes = P.sizes_from_args(args)
-    sizes, budget = P.budgeted(args, sizes, "blocks_plucking")
+    sizes, budget = P.budgeted(args, sizes, "blocks_plucking", parser=p)
     if args.dry_run:
         return P.dry_run(args, sizes)
     out = ensure_out_dir(args.out)

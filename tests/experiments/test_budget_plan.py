@@ -89,8 +89,10 @@ def test_plan_is_kept_and_reused_and_scales_the_sizes(tmp_path):
 
     key = {"experiment": "x", "seeds": [0, 1]}
     rec = budget_plan(tmp_path, key, 50.5 / 60, probe, margin=0.0, log=lambda m: None)
-    again = budget_plan(tmp_path, key, 50.5 / 60, probe, margin=0.0, log=lambda m: None)
+    again = budget_plan(tmp_path, key, 50.5 / 60, probe, margin=0.0, log=lambda m: None, started=0.0)
     assert len(calls) == 1 and again["plan"] == rec["plan"]            # a resumed run gets the same lengths
+    full = budget_plan(tmp_path, key, 61.0 / 60, probe, margin=0.0, log=lambda m: None)
+    assert len(calls) == 1 and full["plan"]["fraction"] == pytest.approx(1.0)   # new budget, kept rates
     budget_plan(tmp_path, {**key, "seeds": [0]}, 50.5 / 60, probe, margin=0.0, log=lambda m: None)
     assert len(calls) == 2                                             # another configuration: measured again
     sizes = scaled_sizes(SIZES["smoke"], rec["plan"])

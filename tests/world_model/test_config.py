@@ -28,3 +28,21 @@ def test_paper_preset_per_task():
     assert (train_preset("paper").seq_len, train_preset("paper").steps) == (32, 100_000)
     with pytest.raises(ValueError, match="task"):
         task_preset("paper", "jenga")
+
+
+def test_paper_presets_train_in_bf16_on_gpu_only(monkeypatch):
+    """paper / blocks: bfloat16 mixed precision when JAX's backend is a GPU, float32 on CPU; other
+    presets float32 everywhere; an explicit compute_dtype wins."""
+    import jax
+
+    import unisafe_jax.world_model as wm
+    from unisafe_jax.world_model.config import default_compute_dtype
+
+    spec = (("image", (128, 128, 3), "uint8"),)
+    assert wm.world_model_preset("paper", spec, 3).compute_dtype == "float32"       # this CPU
+    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
+    assert wm.world_model_preset("paper", spec, 3).compute_dtype == "bfloat16"
+    assert wm.world_model_preset("blocks", spec, 7).compute_dtype == "bfloat16"
+    assert wm.world_model_preset("quick", (("image", (32, 32, 3), "uint8"),), 3).compute_dtype == "float32"
+    assert wm.world_model_preset("paper", spec, 3, compute_dtype="float32").compute_dtype == "float32"
+    assert default_compute_dtype("paper", "tpu") == "float32" and default_compute_dtype("smoke", "gpu") == "float32"

@@ -231,10 +231,32 @@ def task_preset(name: str, task: str) -> str:
     return "blocks" if (task == "blocks" and name == "paper") else name
 
 
+# Presets whose compute dtype follows the backend (unless overridden): bfloat16 mixed precision on a GPU
+# (tensor cores; parameters, optimiser state, LayerNorms, statistics and losses stay float32 -- see
+# WorldModelConfig.compute_dtype), float32 on CPU / TPU. The config then records the concrete dtype, so a
+# GPU-trained stage and a CPU-trained one never share a cache key.
+BACKEND_DTYPE_PRESETS = ("paper", "blocks")
+
+
+def default_compute_dtype(name: str, backend: str | None = None) -> str:
+    """The compute dtype preset ``name`` gets on ``backend`` (default: JAX's default backend):
+    ``bfloat16`` for :data:`BACKEND_DTYPE_PRESETS` on a GPU, ``float32`` otherwise."""
+    if name not in BACKEND_DTYPE_PRESETS:
+        return "float32"
+    if backend is None:
+        import jax
+
+        backend = jax.default_backend()
+    return "bfloat16" if backend == "gpu" else "float32"
+
+
 def world_model_preset(name: str, obs_spec: ObsSpec, action_dim: int, **overrides) -> WorldModelConfig:
     """Architecture preset ``smoke`` | ``quick`` | ``paper`` (Dubins table) | ``blocks`` (manipulation
-    table: 32 x 32 categorical latents) for the given observations/actions."""
+    table: 32 x 32 categorical latents) for the given observations/actions. ``paper`` and ``blocks``
+    train in bfloat16 mixed precision on a GPU and in float32 elsewhere (:func:`default_compute_dtype`;
+    ``compute_dtype=`` overrides)."""
     arch = dict(select_preset(_ARCH, name, "world-model preset"))
+    arch["compute_dtype"] = default_compute_dtype(name)
     arch.update(overrides)
     return WorldModelConfig(obs_spec=tuple(obs_spec), action_dim=int(action_dim), **arch)
 
