@@ -4,8 +4,11 @@
 times a few training steps of each trainable stage on random data of the right shapes (compilation
 measured separately), and extrapolates to the planned step counts: world model (the seeds
 together when there are several), uncertainty ensembles, DDQN per variant, plus the data and
-evaluation work at rates measured on small batches. Every Dubins experiment prints this table
-before it starts; ``--dry-run`` prints it and stops. Estimates, not promises: a stage that shares
+evaluation work at rates measured on small batches (with the ground truth at hand, i.e. under
+``--time-budget``: ``data_rate`` -- trajectories collected and rendered per second -- and
+``frame_rate`` -- frames rendered and encoded per second, the unit of the evaluation grid, the
+closed loops, the rendered start pools and the uncertainty stages' dataset encoding). ``--dry-run``
+prints the table and stops; ``--time-budget`` turns it into a plan (``experiments._plan``). Estimates, not promises: a stage that shares
 the device with another, or whose data shape differs from the probe's, will run at another rate.
 """
 
@@ -128,6 +131,9 @@ def ddqn_rate(sizes, seeds: int) -> dict:
             "seconds": max(0.0, first - per) + sc.num_updates * per / chunk, "quantum": sc.chunk_updates}
 
 
+MAX_LEN = 100   # Dubins trajectories' length cap (make_dubins_dataset's max_len)
+
+
 def frame_rate(sizes, failure: str = "obstacle", n: int = 256) -> dict:
     """Seconds per rendered and encoded frame (the unit of the evaluation grid, the closed loops and
     the rendered start pools): ``encode_states`` of ``n`` states (two frames each) through a random
@@ -215,11 +221,14 @@ def estimate(sizes, seeds: int, variants: int = 2, methods: int = 1, *, vmapped:
         loop = (sizes.rollouts_total + (sizes.rollouts_challenging if challenging else 0)) if rollouts else 0
         frames_eval = 2 * grid + loop * (2 + sizes.rollout_steps)
         frames_pool = 2 * sizes.render_starts * n_reach * (1 if not vm else seeds)
-        compiles = 1 + (1 + challenging if rollouts else 0) + 1        # grid, closed loops, start pool
-        sec = compiles * fr["compile_s"] + (evaluations * frames_eval + frames_pool) * fr["frame_s"]
+        # every uncertainty stage encodes its dataset (<= 100 frames a trajectory) through the world model
+        frames_uq = seeds * methods * int(np.mean(datasets)) * MAX_LEN
+        compiles = 1 + (1 + challenging if rollouts else 0) + 2        # grid, closed loops, start pool, encoding
+        frames = evaluations * frames_eval + frames_pool + frames_uq
+        sec = compiles * fr["compile_s"] + frames * fr["frame_s"]
         rows["evaluation"] = {"trains": False, "fixed_s": sec, "seconds": sec,
-                              "note": f"{evaluations} evaluation(s) of {frames_eval} frames + start pools "
-                                      f"{frames_pool} frames, x {1e3 * fr['frame_s']:.2f} ms per frame"}
+                              "note": f"{evaluations} evaluation(s) of {frames_eval} frames, start pools {frames_pool}, "
+                                      f"dataset encoding {frames_uq}: {frames} frames x {1e3 * fr['frame_s']:.2f} ms"}
     rows["total_training" if "data" not in rows else "total"] = {"seconds": sum(r["seconds"] for r in rows.values())}
     return {"device": str(jax.devices()[0]), "rows": rows, "probe_seconds": time.perf_counter() - t0}
 

@@ -50,3 +50,14 @@ def test_budget_too_small_is_refused_naming_the_fixed_work(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "data 10.0 min" in err and "evaluation 10.0 min" in err
     assert not any((tmp_path / "stages").glob("dataset*"))
+
+
+def test_time_budget_must_be_positive():
+    from unisafe_jax.cli import base_parser
+
+    p = base_parser("t")
+    P.add_budget_args(p)
+    for bad in ("0", "-3", "nan"):
+        with pytest.raises(ValueError, match="--time-budget must be a positive"):
+            P.sizes_from_args(p.parse_args(["--preset", "smoke", "--out", "unused", "--time-budget", bad]))
+    assert P.sizes_from_args(p.parse_args(["--preset", "smoke", "--out", "u", "--time-budget", "5"])) == P.SIZES["smoke"]
