@@ -20,6 +20,7 @@ import numpy as np
 from unisafe_jax.cli import select_preset
 
 ObsSpec = tuple[tuple[str, tuple[int, ...], str], ...]
+CONV_IMPLS = ("auto", "xla", "patches")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -73,6 +74,10 @@ class WorldModelConfig:
                                       # parameters, optimiser state, LayerNorms, statistics, KL, losses float32
     scan_unroll: int = 1              # time steps per iteration of the observe scan (lax.scan unroll):
                                       # fewer, larger GPU kernels per sequence; same results
+    conv_impl: str = "auto"           # 4x4 convs: "xla" (lax conv; cuDNN) | "patches" (im2col + one matmul per
+                                      # layer; networks.conv_patches) | "auto": patches where the training step
+                                      # is vmapped over seeds (XLA lowers per-seed convs to grouped convs,
+                                      # slow on cuDNN), xla elsewhere. Same parameters and numbers
 
     def __post_init__(self):
         if self.action_dim < 1:
@@ -91,6 +96,8 @@ class WorldModelConfig:
         if self.open_loop < 0 or not self.open_loop_scale >= 0:
             raise ValueError(f"open_loop must be >= 0 and open_loop_scale >= 0, got {self.open_loop}, "
                              f"{self.open_loop_scale}")
+        if self.conv_impl not in CONV_IMPLS:
+            raise ValueError(f"conv_impl must be one of {CONV_IMPLS}, got {self.conv_impl!r}")
         if self.scan_unroll < 1:
             raise ValueError(f"scan_unroll must be >= 1, got {self.scan_unroll}")
         if self.discrete < 0 or self.stoch < 1 or self.deter < 1 or self.ensemble_heads < 0:
@@ -135,6 +142,14 @@ class WorldModelConfig:
             if k == key:
                 return tuple(shape)
         raise KeyError(f"observation {key!r} is not in obs_spec {[k for k, _, _ in self.obs_spec]}")
+
+
+def conv_impl(config: WorldModelConfig, vmapped_seeds: bool = False) -> str:
+    """The convolution path ``config.conv_impl`` resolves to: ``"auto"`` is ``"patches"`` when the
+    computation is vmapped over seeds (``vmapped_seeds``) and ``"xla"`` otherwise."""
+    if config.conv_impl != "auto":
+        return config.conv_impl
+    return "patches" if vmapped_seeds else "xla"
 
 
 def stoch_dim(config: WorldModelConfig) -> int:
@@ -241,10 +256,32 @@ def task_preset(name: str, task: str) -> str:
     return "blocks" if (task == "blocks" and name == "paper") else name
 
 
+# Presets whose compute dtype follows the backend (unless overridden): bfloat16 mixed precision on a GPU
+# (tensor cores; parameters, optimiser state, LayerNorms, statistics and losses stay float32 -- see
+# WorldModelConfig.compute_dtype), float32 on CPU / TPU. The config then records the concrete dtype, so a
+# GPU-trained stage and a CPU-trained one never share a cache key.
+BACKEND_DTYPE_PRESETS = ("paper", "blocks")
+
+
+def default_compute_dtype(name: str, backend: str | None = None) -> str:
+    """The compute dtype preset ``name`` gets on ``backend`` (default: JAX's default backend):
+    ``bfloat16`` for :data:`BACKEND_DTYPE_PRESETS` on a GPU, ``float32`` otherwise."""
+    if name not in BACKEND_DTYPE_PRESETS:
+        return "float32"
+    if backend is None:
+        import jax
+
+        backend = jax.default_backend()
+    return "bfloat16" if backend == "gpu" else "float32"
+
+
 def world_model_preset(name: str, obs_spec: ObsSpec, action_dim: int, **overrides) -> WorldModelConfig:
     """Architecture preset ``smoke`` | ``quick`` | ``paper`` (Dubins table) | ``blocks`` (manipulation
-    table: 32 x 32 categorical latents) for the given observations/actions."""
+    table: 32 x 32 categorical latents) for the given observations/actions. ``paper`` and ``blocks``
+    train in bfloat16 mixed precision on a GPU and in float32 elsewhere (:func:`default_compute_dtype`;
+    ``compute_dtype=`` overrides)."""
     arch = dict(select_preset(_ARCH, name, "world-model preset"))
+    arch["compute_dtype"] = default_compute_dtype(name)
     arch.update(overrides)
     return WorldModelConfig(obs_spec=tuple(obs_spec), action_dim=int(action_dim), **arch)
 
