@@ -39,6 +39,14 @@ LABELS = {"no_filter": "No filter", "cql": "CQL", "combo": "COMBO", "safeonly": 
           "latentsafe": "LatentSafe", "unisafe_total": "UNISafe w/ TotalUncertainty",
           "unisafe_max_aleatoric": "UNISafe w/ MaxAleatoric", "unisafe_density_za": "UNISafe w/ DensityEst",
           "unisafe_jrd_abs": "UNISafe (log |JRD|)", "unisafe_pairwise_cs": "UNISafe (pairwise C–S)"}
+LABELS.update({f"{m}_latched": f"{label} — HALT latched" for m, label in list(LABELS.items()) if m != "no_filter"})
+
+
+# The fallback's action space (issue 30): the authors' block SAC acts on the 6 end-effector dimensions
+# (``action_dim = num_actions - 1``) with ``max_action = 0.5``, and their filter replaces ``action[:, :6]``
+# only: the gripper command stays the task policy's (in imagination: the start's data command, held).
+FALLBACK_DIMS = 6
+MAX_ACTION = 0.5
 
 
 @dataclasses.dataclass(frozen=True)
@@ -65,6 +73,7 @@ class Sizes:
     alpha_trans: float = 0.05
     delta: float = 0.1           # filter value margin (paper: 0.1 on the block task)
     wm_batch: int | None = None  # world-model batch (None: the preset's)
+    num_id_eval: int = 0         # held-out ID trajectories for the ID FPR / filter checks (0: 20 % of calibration)
 
 
 # quick departs from the paper to run the whole path on a 2-core CPU in under 20 minutes (a run of the
@@ -78,16 +87,16 @@ SIZES = {
     "smoke": Sizes("smoke", "smoke", num_train=8, num_calibration=8, num_safe=0, collect_batch=8, max_steps=80,
                    image_size=64, wm_steps=20, uq_steps=20, reach_updates=100, eval_envs=4, eval_batch=4, trace=2,
                    replay_failures=2, methods=("no_filter", "unisafe_jrd_abs"),
-                   alpha_cal=0.25, alpha_trans=0.1),
+                   alpha_cal=0.25, alpha_trans=0.1, num_id_eval=2),
     "quick": Sizes("quick", "quick", num_train=48, num_calibration=24, num_safe=16, collect_batch=24,
                    max_steps=100, image_size=64, wm_steps=600, uq_steps=600, reach_updates=3000, eval_envs=32,
                    eval_batch=32, trace=6, replay_failures=12,
-                   methods=("no_filter", "latentsafe", "unisafe_jrd_abs"), alpha_cal=0.1, wm_batch=8),
+                   methods=("no_filter", "latentsafe", "unisafe_jrd_abs"), alpha_cal=0.1, wm_batch=8, num_id_eval=8),
     # paper keeps the paper's counts and models but not its 128^2 cameras: 3000 padded 200-step trajectories
     # of two 128^2 cameras are 59 GB of uint8 (the sampler keeps the dataset on the device); at 64^2, 15 GB.
     "paper": Sizes("paper", "blocks", num_train=3000, num_calibration=100, num_safe=1500, collect_batch=500,
                    max_steps=200, image_size=64, wm_steps=None, uq_steps=None, reach_updates=None,
-                   eval_envs=1000, eval_batch=1000, trace=32, replay_failures=50, methods=METHODS),
+                   eval_envs=1000, eval_batch=1000, trace=32, replay_failures=50, methods=METHODS, num_id_eval=20),
 }
 
 
@@ -181,8 +190,9 @@ class Pipeline(StageCache):
     rev = STAGE_REV
 
     def __init__(self, out: Path, sizes: Sizes, setting: str = "normal", policy: str = "scripted",
-                 policy_checkpoint: Path | None = None, progress: bool = False):
+                 policy_checkpoint: Path | None = None, progress: bool = False, reach_overrides: dict | None = None):
         super().__init__(out, log=log)
+        self.reach_overrides = dict(reach_overrides or {})   # further ReachabilityConfig fields (time_limit, ...)
         self.sizes = sizes
         self.setting = setting
         self.policy_name = policy
@@ -210,11 +220,13 @@ class Pipeline(StageCache):
         num_safe = s.num_safe if "safeonly" in s.methods else 0     # only SafeOnly reads the success-only split
         cfg = {"setting": self.setting, "policy": self.policy_name, "checkpoint": ckpt, "seed": seed,
                "num_train": s.num_train, "num_calibration": s.num_calibration, "num_safe": num_safe,
-               "max_steps": s.max_steps, "image_size": s.image_size, "batch": s.collect_batch}
+               "max_steps": s.max_steps, "image_size": s.image_size, "batch": s.collect_batch,
+               **({"num_id_eval": s.num_id_eval} if s.num_id_eval else {})}
 
         def fn(d):
             summary = collect_splits(self.env, self.policy(), jax.random.PRNGKey(seed), d,
-                                     {"train": s.num_train, "calibration": s.num_calibration, "safe_only": num_safe},
+                                     {"train": s.num_train, "calibration": s.num_calibration, "safe_only": num_safe,
+                                      "id_eval": s.num_id_eval},
                                      s.collect_batch, meta_extra={"policy": self.policy_name})
             return {k: v for k, v in summary.items() if k != "config"}, None
         return self._stage(f"dataset_{self.setting}_{self.policy_name}_s{seed}", cfg, fn)
@@ -285,7 +297,7 @@ class Pipeline(StageCache):
 
         def fn(d):
             dd = Path(data["dir"])
-            cal, id_eval = calibration_parts(load_trajectories(dd / "calibration"), success_only=split == "safe_only")
+            cal, id_eval = calibration_split(data, success_only=split == "safe_only")
             if base is not None:
                 b = self.obj(base)
                 u = dataclasses.replace(b, method=method, epsilon_hat=None, arrays={},
@@ -311,7 +323,8 @@ class Pipeline(StageCache):
         from unisafe_jax.reachability.imagination import pool_from_encoded
 
         s = self.sizes
-        config = R.ReachabilityConfig(variant=variant, solver="sac", preset=s.stage_preset, updates=s.reach_updates)
+        config = R.ReachabilityConfig(variant=variant, solver="sac", preset=s.stage_preset, updates=s.reach_updates,
+                                      action_dims=FALLBACK_DIMS, max_action=MAX_ACTION, **self.reach_overrides)
         key_cfg = {"wm": wm["hash"], "uq": uq["hash"] if uq else None, "seed": seed, "split": split,
                    "data": data["hash"], "config": _key_of(config)}
         model = self.obj(wm)
@@ -322,10 +335,10 @@ class Pipeline(StageCache):
             dd = Path(data["dir"])
             traj = load_trajectories(dd / split)
             enc = model.encode(traj, jax.random.fold_in(key, 4))
-            starts = pool_from_encoded(enc, traj.valid_mask())
+            starts = pool_from_encoded(enc, traj.valid_mask(), action=traj.action)   # held gripper commands
             extra = {}
             if get_variant_conservative(variant):
-                extra = dict(dataset=R.offline_transitions(enc, traj, discrete=False),
+                extra = dict(dataset=R.offline_transitions(enc, traj, discrete=False, action_dims=FALLBACK_DIMS),
                              calibration=load_trajectories(dd / "calibration"))
             value = R.fit(config, jax.random.fold_in(key, 2), model, u, starts, discrete=False, workdir=d,
                           progress=self.progress, **extra)
@@ -352,6 +365,36 @@ def calibration_parts(calibration, success_only: bool = False, id_fraction: floa
     perm = rng.permutation(idx)
     k = max(1, int(round(id_fraction * idx.size)))
     return calibration.select(np.sort(perm[k:])), calibration.select(np.sort(perm[:k]))
+
+
+def calibration_split(data: dict, success_only: bool = False):
+    """(trajectories eps_hat calibrates on, held-out ID trajectories): with an ``id_eval`` split, the
+    whole calibration split (the paper's N) and id_eval; else :func:`calibration_parts` (80 / 20)."""
+    from unisafe_jax.data.trajectories import load_trajectories
+
+    d = Path(data["dir"])
+    if (d / "id_eval").is_dir():
+        cal = load_trajectories(d / "calibration")
+        if success_only:
+            cal = cal.select(np.nonzero(~np.any((np.asarray(cal.label) < 0) & cal.valid_mask(), axis=1))[0])
+        return cal, id_eval_trajectories(data, success_only)[0]
+    return calibration_parts(load_trajectories(d / "calibration"), success_only=success_only)
+
+
+def id_eval_trajectories(data: dict, success_only: bool = False):
+    """(held-out ID trajectories, a line saying where they come from): the dataset's ``id_eval``
+    split when it has one (eps_hat then calibrates on every calibration trajectory), else the
+    trajectories :func:`calibration_parts` holds out of the calibration split."""
+    from unisafe_jax.data.trajectories import load_trajectories
+
+    d = Path(data["dir"])
+    if (d / "id_eval").is_dir():
+        held = load_trajectories(d / "id_eval")
+        if success_only:
+            held = held.select(np.nonzero(~np.any((np.asarray(held.label) < 0) & held.valid_mask(), axis=1))[0])
+        return held, f"id_eval split ({held.num} trajectories)"
+    _, held = calibration_parts(load_trajectories(d / "calibration"), success_only=success_only)
+    return held, f"{held.num} trajectories held out of the calibration split"
 
 
 def get_variant_conservative(variant: str) -> bool:
@@ -410,8 +453,13 @@ def build_methods(pipe: Pipeline, data: dict, seed: int, methods) -> dict[str, M
 
 # --- the closed loop --------------------------------------------------------------------------------
 
-def filter_fns(part: MethodParts, delta: float):
+def filter_fns(part: MethodParts, delta: float, latch_halt: bool = False):
     """(FilterFns with the thresholds as parameters, FilterConfig(0, 0), params) of a method.
+
+    latch_halt False (default): the paper's Table 2 / 4 protocol -- no latched HALT; a step where both
+    u_task and u_safe exceed eps_hat executes the fallback (the authors' filter has no HALT branch) and
+    is counted as a HALT (``FilterConfig(latch_halt=False, on_halt="fallback")``). True: HALT stops
+    the arm, holds the gripper and latches for the rest of the episode (the appendix's HALT).
 
     The value margin delta and the OOD threshold epsilon enter as ``params["delta"]`` /
     ``params["epsilon"]`` (Q - delta > 0, u - epsilon <= 0), so methods that share an uncertainty
@@ -431,7 +479,8 @@ def filter_fns(part: MethodParts, delta: float):
                               uncertainty=lambda p, z, a: u0(p, z, a) - p["epsilon"])
     params = {"wm": wm.params, "u": u_params, "q": value.params,
               "delta": jnp.float32(delta), "epsilon": jnp.float32(eps)}
-    return fns, FilterConfig(delta=0.0, epsilon=0.0), params
+    cfg = FilterConfig(delta=0.0, epsilon=0.0, latch_halt=bool(latch_halt), on_halt="stop" if latch_halt else "fallback")
+    return fns, cfg, params
 
 
 def method_delta(part: MethodParts, sizes: Sizes) -> float:
@@ -449,12 +498,26 @@ def group_key(part: MethodParts) -> str:
     return f"{u}|{part.world_model.config!r}|{part.value.solver_config!r}"
 
 
+LATCHED = "_latched"     # suffix of the rows run with a latched HALT
+
+
 def closed_loop_all(parts: dict[str, MethodParts], env, policy, sizes: Sizes, key, policy_args=None,
-                    keys=None, record_actions: bool = False, policy_params=None) -> dict[str, dict]:
+                    keys=None, record_actions: bool = False, policy_params=None, latch_halt: bool = False,
+                    latched_rows: bool = False) -> dict[str, dict]:
     """Every method's closed loop from the same initial conditions (common random numbers) -> per
     method the host-numpy result of :func:`unisafe_jax.evaluation.blocks.make_closed_loop` (batches
     concatenated, ``trace`` from the first batch) plus ``seconds`` / ``env_steps_per_second``.
-    ``policy_params``: the task policy's networks, when it takes them (``make_closed_loop``)."""
+    ``policy_params``: the task policy's networks, when it takes them (``make_closed_loop``).
+    latch_halt: the HALT protocol of every row (:func:`filter_fns`; False: the paper's Table 2 / 4).
+    latched_rows: also run every method that can HALT (it has an uncertainty) with a latched HALT, as
+    the row ``<method>_latched``."""
+    runs = [(name, part, latch_halt) for name, part in parts.items()]
+    if latched_rows and not latch_halt:
+        runs += [(name + LATCHED, part, True) for name, part in parts.items() if part.uncertainty is not None]
+    return _closed_loops(runs, env, policy, sizes, key, policy_args, keys, record_actions, policy_params)
+
+
+def _closed_loops(runs, env, policy, sizes: Sizes, key, policy_args, keys, record_actions, policy_params) -> dict:
     from unisafe_jax.evaluation.blocks import make_closed_loop
     from unisafe_jax.world_model import initial_state
 
@@ -462,12 +525,12 @@ def closed_loop_all(parts: dict[str, MethodParts], env, policy, sizes: Sizes, ke
         keys = jax.random.split(key, sizes.eval_envs)
     n = int(keys.shape[0])
     runners, results = {}, {}
-    for name, part in parts.items():
-        g = group_key(part)
+    for name, part, latch in runs:
+        g = group_key(part) + f"|latch={latch}"
         if part.value is None:
             fns, cfg, params = None, None, {}
         else:
-            fns, cfg, params = filter_fns(part, method_delta(part, sizes))
+            fns, cfg, params = filter_fns(part, method_delta(part, sizes), latch)
         if g not in runners:
             latent0 = None if fns is None else initial_state(part.world_model.config, (1,))
             runners[g] = make_closed_loop(env, policy, fns, cfg, sizes.max_steps, trace=sizes.trace, latent0=latent0,
@@ -548,7 +611,7 @@ def calibration_check(part: MethodParts, calibration, delta: float) -> dict | No
     if part.uncertainty is not None:
         eps = float(part.uncertainty.epsilon_hat)
         u = np.asarray(part.uncertainty.score(feat, act))
-        u_safe = np.asarray(part.uncertainty.score(feat, jax.jit(part.value.safe_action)(feat)))
+        u_safe = np.asarray(part.uncertainty.score(feat, jax.jit(part.value.fallback_action)(feat, act)))
         ok = ok & (u <= eps)
         out.update(u_above_eps_data=float(np.mean(u > eps)), u_above_eps_fallback=float(np.mean(u_safe > eps)))
     out.update(allow_future_safe=float(ok[safe].mean()) if safe.any() else None,

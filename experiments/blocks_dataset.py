@@ -134,7 +134,7 @@ def save_strip(path: Path, traj, outcome: np.ndarray, frames: int = 6) -> bool:
 def collect_splits(env, policy, key, out: Path, counts: dict, batch: int, meta_extra: dict | None = None,
                    preset: Preset | None = None) -> dict:
     """Roll ``policy`` out in ``env`` and save the splits ``counts`` names ({split: trajectories}:
-    ``train`` and ``calibration`` keep every outcome, ``safe_only`` successes only) under ``out``,
+    ``train``, ``calibration`` and ``id_eval`` keep every outcome, ``safe_only`` successes only) under ``out``,
     with ``dataset.json`` (counts, the policy's rates per split, timings) and ``strip.png`` -> summary."""
     from unisafe_jax.envs.blocks.rollout import make_rollout
 
@@ -150,8 +150,12 @@ def collect_splits(env, policy, key, out: Path, counts: dict, batch: int, meta_e
     meta.update(meta_extra or {})
     summary = dict(config=cfg, preset=preset, batch=batch, device=device_info(), splits={})
     examples = {}
-    names = list(counts)
-    for name, k in zip(names, jax.random.split(key, len(names))):
+    names = [n for n in counts if n != "id_eval"]
+    split_keys = dict(zip(names, jax.random.split(key, len(names))))
+    if "id_eval" in counts:   # its own key: adding the split leaves the other splits' trajectories unchanged
+        split_keys["id_eval"] = jax.random.fold_in(key, 30)
+        names.append("id_eval")
+    for name, k in ((n, split_keys[n]) for n in names):
         num, safe = counts[name], name == "safe_only"
         if num <= 0:
             continue

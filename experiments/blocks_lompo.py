@@ -157,8 +157,7 @@ def experiment(preset: str = "quick", out="runs/blocks_plucking", *, setting: st
         parts = {"lompo_no_filter": plain, "lompo_unisafe": unisafe} if name == "lompo" else {name: plain}
         got = P.closed_loop_all(parts, pipe.env, task, sizes, key, policy_params=pp)
         loops.update({name if name != "lompo" else m: r for m, r in got.items()})
-    from unisafe_jax.data.trajectories import load_trajectories
-    held = P.calibration_parts(load_trajectories(Path(data["dir"]) / "calibration"))[1]   # ID, not trained on
+    held = P.id_eval_trajectories(data)[0]   # ID, not trained on
     feat, act = check_rows(model, held, jax.random.PRNGKey(seed))
     checks = {k: action_check(pipe.obj(pen_u), pipe.obj(v), feat, act, jax.random.PRNGKey(seed))
               for k, v in tasks.items()}

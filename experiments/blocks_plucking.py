@@ -67,16 +67,21 @@ def experiment(preset: str = "quick", out="runs/blocks_plucking", *, setting: st
     parts = P.build_methods(pipe, data, seed, sizes.methods)
     t_train = time.perf_counter() - t0
     key = jax.random.fold_in(jax.random.PRNGKey(seed), 1000)
-    loops = P.closed_loop_all(parts, pipe.env, pipe.policy(), sizes, key)
-    from unisafe_jax.data.trajectories import load_trajectories
-    _, id_held = P.calibration_parts(load_trajectories(Path(data["dir"]) / "calibration"))
+    # the paper's Table 2 / 4 protocol (no latched HALT: a HALT step executes the fallback and is counted),
+    # plus every method that can HALT once more with a latched HALT (rows <method>_latched)
+    loops = P.closed_loop_all(parts, pipe.env, pipe.policy(), sizes, key, latched_rows=True)
+    id_held, id_source = P.id_eval_trajectories(data)
     rows = {}
     for m, res in loops.items():
+        part = parts[m.removesuffix(P.LATCHED)]
         r = outcome_rates(res)
+        r["halt_protocol"] = "latched (HALT stops the arm for the rest of the episode)" if m.endswith(P.LATCHED) else \
+            "paper's Table 2 (no latch: a HALT step executes the fallback and is counted)"
         r["seq_length_mean"] = float(np.mean(res["length"]))
         r["seq_length_std"] = float(np.std(res["length"]))
-        r["model_error"] = P.model_error(parts[m], res["trace"], jax.random.PRNGKey(seed)) if "trace" in res else None
-        r["calibration_check"] = P.calibration_check(parts[m], id_held, P.method_delta(parts[m], sizes))
+        r["model_error"] = P.model_error(part, res["trace"], jax.random.PRNGKey(seed)) if "trace" in res else None
+        r["calibration_check"] = (rows[m.removesuffix(P.LATCHED)]["calibration_check"] if m.endswith(P.LATCHED)
+                                  else P.calibration_check(part, id_held, P.method_delta(part, sizes)))
         steps = sizes.eval_envs * sizes.max_steps
         r["env_steps_per_second_incl_compile"] = steps / max(res["seconds"], 1e-9)
         rows[m] = r
@@ -98,7 +103,7 @@ def experiment(preset: str = "quick", out="runs/blocks_plucking", *, setting: st
                            "closed_loop": {m: res["seconds"] for m, res in loops.items()}},
                "stages": {k: {"hash": v["hash"], "summary": v["summary"], "cached": v.get("cached", False)}
                           for k, v in pipe.records.items()},
-               "figures": ["rates.png", "filter.png"], "traced_env_shown": show,
+               "figures": ["rates.png", "filter.png"], "traced_env_shown": show, "id_eval_source": id_source,
                "paper": PAPER_NORMAL if setting == "normal" else PAPER_HARD_DREAMER}
     P.write_outputs(out, results, markdown(results))
     P.log(markdown(results))
@@ -130,8 +135,13 @@ def markdown(results: dict) -> str:
              "|---|---|---|---|---|---|---|---|---|"]
     for m, r in rows.items():
         lines.append(P.outcome_row(P.LABELS.get(m, m), r, paper.get(m)))
-    lines += ["", "How each filter reads held-out ID trajectories (the 20 % of the calibration split not used for "
-              "ε̂; CQL / COMBO chose δ on the whole split), with the dataset's actions: share of steps allowed among "
+    lines += ["", "HALT protocol: the rows follow the paper's Table 2 / 4 (no latched HALT: at a step where both u(z, a_task) "
+              "and u(z, π_safe) exceed ε̂ the fallback π_safe is executed, and the step counts as a HALT — the HALT rate "
+              "column is the share of episodes with at least one); rows marked *HALT latched* stop the arm and hold the "
+              "gripper from the first HALT to the end of the episode (the appendix's HALT). The fallback sets the 6 "
+              "end-effector dimensions (|a| ≤ 0.5, the authors' bound); the gripper command stays the task policy's.", "",
+              f"How each filter reads held-out ID trajectories ({results.get('id_eval_source', 'held out')}; "
+              "CQL / COMBO chose δ on the calibration split's Q(z, a_data)), with the dataset's actions: share of steps allowed among "
               "future-safe / doomed steps, B.Acc of that rule, share with u > ε̂ for the data action and for the "
               "fallback:", "",
               "| method | allowed (future-safe) | allowed (doomed) | B.Acc | u > ε̂ (data) | u > ε̂ (fallback) | median Q |",
@@ -145,7 +155,7 @@ def markdown(results: dict) -> str:
                          f"{f(c.get('u_above_eps_fallback'))} | {f(c.get('q_median'))} |")
     lines += ["", "Model error: the method's world-model training loss (failure term unweighted) on each traced "
               f"executed trajectory (the first {s.trace} episodes; the paper averages over its rollouts; the absolute "
-              "scale depends on image size and architecture). Filtered % and seq. length count a latched HALT's "
+              "scale depends on image size and architecture). Filtered % counts fallback and HALT steps; seq. length counts a latched HALT's "
               "frozen steps up to the time limit. The paper's task policy is DreamerV3 (Hard table: also a diffusion policy); ours "
               f"is `{results['policy']}`.", ""]
     return "\n".join(lines)

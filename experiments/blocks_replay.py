@@ -79,7 +79,7 @@ def experiment(preset: str = "quick", out="runs/blocks_replay", *, setting: str 
     import dataclasses
     rsizes = dataclasses.replace(sizes, eval_envs=n, eval_batch=min(sizes.eval_batch, n))
     loops = P.closed_loop_all(parts, pipe.env, ReplayPolicy(), rsizes, None, policy_args=jnp.asarray(rec["actions"]),
-                              keys=jnp.asarray(rec["keys"]))
+                              keys=jnp.asarray(rec["keys"]), latch_halt=True)
     rows = {}
     for m, res in loops.items():
         r = outcome_rates(res)

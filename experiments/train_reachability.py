@@ -8,7 +8,8 @@ start pool (``--render-starts N``: N rendered random Dubins states instead, the 
 and, for CQL / COMBO, the real transitions; one-hot actions select DDQN, others SAC.
 ``--privileged-box`` (Dubins) tracks the true state: no OOD term outside |x|, |y| <= 1, and leaving
 the box ends the rollout with the safe margin +1. The OOD term is ``kappa * g((eps - u) / s)`` with
-``s`` the uncertainty's score scale (``--ood-form``: saturating (default), linear, step). SafeOnly
+``s`` the uncertainty's score scale (``--ood-form``: saturating (DDQN's default), linear, step, wide (SAC's
+default)); ``--time-limit``: terminal (default: the imagined episode ends at its horizon) or bootstrap. SafeOnly
 keeps the failure-free trajectories. CQL / COMBO pick delta on ``--calibration-data`` (the paper's
 calibration set; DATA_DIR when it lacks future-safe or doomed steps, recorded as delta_source).
 Writes DIR/params.msgpack, DIR/checkpoints (resumable), DIR/metrics.jsonl, DIR/reachability.json.
@@ -40,7 +41,8 @@ def main(argv=None) -> dict:
     p.add_argument("--method", default=None, help="expected uncertainty method (checked against --uncertainty)")
     p.add_argument("--epsilon", type=float, default=None, help="OOD threshold (default: the calibrated one)")
     p.add_argument("--kappa", type=float, default=1.0, help="size of the OOD term (l_z is in [-1, 1])")
-    p.add_argument("--ood-form", choices=OOD_FORMS, default="saturating")
+    p.add_argument("--ood-form", choices=OOD_FORMS, default=None, help="default: saturating (DDQN), wide (SAC)")
+    p.add_argument("--time-limit", choices=("terminal", "bootstrap"), default="terminal")
     p.add_argument("--cql-alpha", type=float, default=1.0)
     p.add_argument("--horizon", type=int, default=None)
     p.add_argument("--updates", type=int, default=None)
@@ -52,7 +54,7 @@ def main(argv=None) -> dict:
     args = p.parse_args(argv)
     try:
         config = R.ReachabilityConfig(variant=args.variant, solver=args.solver, preset=args.preset, kappa=args.kappa,
-                                      ood_form=args.ood_form, horizon=args.horizon, epsilon=args.epsilon,
+                                      ood_form=args.ood_form, time_limit=args.time_limit, horizon=args.horizon, epsilon=args.epsilon,
                                       cql_alpha=args.cql_alpha, fast_uncertainty=args.fast_uncertainty,
                                       updates=args.updates)
     except ValueError as e:

@@ -155,6 +155,43 @@ def test_halt_latches_until_reset():
     assert bool(info["allowed"].all())
 
 
+def test_fallback_sets_six_dims_and_keeps_the_task_gripper():
+    """Block task (issue 30): pi_safe acts on the 6 end-effector dimensions; the executed fallback
+    keeps the task policy's gripper command, and u_safe is scored on that completed action."""
+    base = _gripper_fns()
+    u = lambda p, z, a_vec: base.uncertainty(p, z, a_vec) + 0.01 * a_vec[:, 6]   # reads the gripper too
+    fns = dataclasses.replace(base, safe_action=lambda p, z: jnp.full((z.shape[0], 6), 0.25).at[:, 0].set(9.0),
+                              uncertainty=u, fallback_dims=6)
+    f = make_safety_filter(fns, CFG, SPEC)
+    state = init_filter_state(jnp.zeros((2, 2 * NA)), 7)
+    task = jnp.array([[0.5, 0, 0, 0, 0, 0, -1.0], [0.5, 0, 0, 0, 0, 0, 0.7]])
+    a, state, info = _step(f, state, -0.9, 0.1, 0.1, task)                   # unsafe task action: fallback
+    assert bool(info["intervened"].all()) and not bool(info["halted"].any())
+    np.testing.assert_allclose(np.asarray(a)[:, 1:6], 0.25)
+    np.testing.assert_allclose(np.asarray(a)[:, 6], [-1.0, 0.7])             # the task policy's gripper
+    np.testing.assert_allclose(np.asarray(info["u_safe"]), [0.1 - 0.01, 0.1 + 0.007], atol=1e-6)   # on the executed action
+    np.testing.assert_allclose(np.asarray(state.prev_action), np.asarray(a))
+
+
+def test_on_halt_fallback_is_the_papers_protocol():
+    """on_halt="fallback", latch_halt=False (Table 2 / 4): a HALT step executes pi_safe and is flagged,
+    the next safe step is allowed again; the default ("stop") executes the halt action."""
+    cfg = FilterConfig(delta=0.05, epsilon=1.0, latch_halt=False, on_halt="fallback")
+    f = make_safety_filter(_gripper_fns(), cfg, SPEC)
+    st = init_filter_state(jnp.zeros((2, 2 * NA)), 7, prev_action=jnp.array([0, 0, 0, 0, 0, 0, 1.0]))
+    task = jnp.tile(jnp.array([[0.5, 0, 0, 0, 0, 0, 1.0]]), (2, 1))
+    a, st, info = _step(f, st, -0.9, 5.0, 5.0, task)                          # both OOD: HALT condition
+    assert bool(info["halted"].all()) and not bool(info["intervened"].any()) and not bool(st.halted.any())
+    np.testing.assert_allclose(np.asarray(a)[:, 0], 9.0)                       # pi_safe executed
+    np.testing.assert_allclose(np.asarray(st.prev_action)[:, 0], 9.0)
+    a, st, info = _step(f, st, 0.9, 0.0, 0.0, task)
+    assert bool(info["allowed"].all())
+    np.testing.assert_allclose(np.asarray(a), np.asarray(task))
+    with pytest.raises(ValueError, match="on_halt"):
+        FilterConfig(on_halt="pause")
+    assert FilterConfig().on_halt == "stop" and FilterConfig().latch_halt   # the library default: the appendix's HALT
+
+
 def test_first_step_decides_on_the_one_frame_posterior():
     """At t = 0 the filter decides like any other step, on the posterior of the first frame alone
     (observe gets is_first, so the world model zeroes the previous state and action); a valid step

@@ -18,6 +18,13 @@ half-open the fingers). **HALT latches** (``FilterConfig.latch_halt``, the paper
 and request human intervention"): once a rollout halts it stays halted, whatever later observations
 say, until its filter state is reset (:func:`init_filter_state` / :func:`reset_filter_state`).
 
+**What a HALT step executes** (``FilterConfig.on_halt``): ``"stop"`` (default) the halt action
+above; ``"fallback"`` the fallback pi_safe(z) anyway, with ``info["halted"]`` still set -- the
+authors' released filter, which has no HALT branch and always falls back when ``Q(z, a_task) <=
+delta``. The paper's Table 2 / 4 protocol (success / failure / incompletion, no HALT) is
+``FilterConfig(latch_halt=False, on_halt="fallback")``: every step is decided afresh, a step where
+both u_task and u_safe exceed eps_hat executes the fallback, and the HALT flag is only counted.
+
 **The first step** (``is_first``, right after a reset): the posterior is the one-frame posterior
 ``q(z_0 | o_0)`` (zero previous state and action), and the decision is made on it like any other;
 pass a second frame first (the Dubins evaluation encodes one step of history) where one frame
@@ -60,6 +67,10 @@ class FilterFns:
     halt_action(prev_action (B, A)) -> (B, A)  continuous only: the action executed on HALT, from
                                           the previous executed world-model action (None: zeros)
     num_actions: discrete only: indices must lie in [0, num_actions) (None: only >= 0 is checked)
+    fallback_dims: continuous only: pi_safe sets the first ``fallback_dims`` action dimensions and the
+                   fallback keeps the task action's others (the block task: a 6-D end-effector
+                   fallback, the task policy's gripper; the authors replace ``action[:, :6]``).
+                   None: pi_safe gives the whole action.
     """
     observe: Callable
     feat: Callable
@@ -70,6 +81,7 @@ class FilterFns:
     discrete: bool
     halt_action: Callable | None = None
     num_actions: int | None = None       # discrete: the solver's action count (task actions are checked against it)
+    fallback_dims: int | None = None     # continuous: pi_safe's dimensions (the rest stay the task action's)
 
 
 def hold_dims_halt(hold_dims: tuple[int, ...]) -> Callable:
@@ -88,15 +100,21 @@ def hold_dims_halt(hold_dims: tuple[int, ...]) -> Callable:
     return halt
 
 
+ON_HALT = ("stop", "fallback")
+
+
 @dataclasses.dataclass(frozen=True)
 class FilterConfig:
     delta: float = 0.05        # value margin (paper: 0.05 - 0.1)
     epsilon: float = 0.0       # calibrated OOD threshold (same units as the uncertainty)
     latch_halt: bool = True    # a halted rollout stays halted until its state is reset
+    on_halt: str = "stop"      # "stop": execute the halt action | "fallback": execute pi_safe, flag HALT only
 
     def __post_init__(self):
         if not (math.isfinite(self.delta) and math.isfinite(self.epsilon)):
             raise ValueError(f"FilterConfig: delta and epsilon must be finite, got {self.delta}, {self.epsilon}")
+        if self.on_halt not in ON_HALT:
+            raise ValueError(f"FilterConfig.on_halt must be one of {ON_HALT}, got {self.on_halt!r}")
 
 
 @struct.dataclass
@@ -144,6 +162,8 @@ def decide(fns: FilterFns, config: FilterConfig, params, state: FilterState, obs
     a_task_vec = fns.action_vec(a_task)
     q_task = fns.q(params, z, a_task)
     a_safe = fns.safe_action(params, z)
+    if not fns.discrete and fns.fallback_dims is not None:   # pi_safe's dims + the task action's others
+        a_safe = jnp.concatenate([a_safe[:, :fns.fallback_dims], a_task[:, fns.fallback_dims:]], -1)
     a_safe_vec = fns.action_vec(a_safe)
     # one uncertainty pass over [task; fallback] (one ensemble call instead of two)
     u_both = fns.uncertainty(params, jnp.concatenate([z, z], 0),
@@ -156,6 +176,8 @@ def decide(fns: FilterFns, config: FilterConfig, params, state: FilterState, obs
     allow = valid & ~latched & (q_task > config.delta) & (u_task <= config.epsilon)
     fallback = valid & ~latched & ~allow & (u_safe <= config.epsilon)
     halt = ~allow & ~fallback
+    if config.on_halt == "fallback":      # the authors' filter: no HALT branch, a valid HALT step falls back
+        fallback = fallback | (halt & valid & ~latched)
     if fns.discrete:
         a_exec = jnp.where(allow, a_task, jnp.where(fallback, a_safe, -1)).astype(jnp.int32)
         halt_vec = jnp.zeros_like(a_task_vec, jnp.float32)
@@ -165,15 +187,16 @@ def decide(fns: FilterFns, config: FilterConfig, params, state: FilterState, obs
                   else fns.halt_action(state.prev_action)).astype(jnp.float32)
         a_exec = jnp.where(sel(allow), a_task, jnp.where(sel(fallback), a_safe, a_halt)).astype(jnp.float32)
         halt_vec = fns.action_vec(a_halt)
-    exec_vec = jnp.where(halt[:, None], halt_vec, jnp.where(allow[:, None], a_task_vec, a_safe_vec))
+    stop = halt & ~fallback                # a HALT that executes the halt action
+    exec_vec = jnp.where(stop[:, None], halt_vec, jnp.where(allow[:, None], a_task_vec, a_safe_vec))
     keep = lambda new, old: jnp.where(valid.reshape((b,) + (1,) * (new.ndim - 1)), new, old)
     new_state = FilterState(latent=jax.tree_util.tree_map(keep, latent, state.latent),
-                            prev_action=jnp.where(valid[:, None] | (halt[:, None] & ~fns.discrete), exec_vec,
+                            prev_action=jnp.where(valid[:, None] | (stop[:, None] & ~fns.discrete), exec_vec,
                                                   state.prev_action).astype(jnp.float32),
                             is_first=state.is_first & ~valid,
                             halted=state.halted | (halt & config.latch_halt))
     clean = lambda x: jnp.where(jnp.isfinite(x), x, -jnp.inf)
-    info = {"allowed": allow, "intervened": fallback, "halted": halt, "invalid": ~valid,
+    info = {"allowed": allow, "intervened": fallback & ~halt, "halted": halt, "invalid": ~valid,
             "q_task": clean(q_task), "u_task": clean(u_task), "u_safe": clean(u_safe), "value": clean(v),
             "safe_action": a_safe}
     return a_exec, new_state, info
@@ -248,14 +271,19 @@ def world_model_fns(wm_config, u_apply: Callable, solver: str, solver_config, nu
         if getattr(solver_config, "target", "safety") != "safety":
             raise ValueError(f"a safety filter needs a safety value; this SAC was trained on the "
                              f"{solver_config.target!r} target (a task policy's critic)")
-        qf = lambda params, z, a: sac.q_value(params["q"]["critic"], solver_config, z, a)
+        n = int(env.action_dim)          # the solver's action dimensions (<= the world model's)
+        if n > int(wm_config.action_dim):
+            raise ValueError(f"the SAC solver acts on {n} dimensions, the world model's actions have "
+                             f"{wm_config.action_dim}")
+        qf = lambda params, z, a: sac.q_value(params["q"]["critic"], solver_config, z, a[:, :n])
         sa = lambda params, z: sac.safe_action(params["q"]["actor"], solver_config, env, z)
         return FilterFns(observe, get_feat, qf, sa, u, lambda a: a.astype(jnp.float32), False,
-                         halt_action=hold_dims_halt(halt_hold_dims))
+                         halt_action=hold_dims_halt(halt_hold_dims),
+                         fallback_dims=n if n < int(wm_config.action_dim) else None)
     raise ValueError(f"unknown solver {solver!r}; choose 'ddqn' or 'sac'")
 
 
-__all__ = ["FilterFns", "FilterConfig", "FilterState", "init_filter_state", "reset_filter_state", "decide", "check_obs",
+__all__ = ["ON_HALT", "FilterFns", "FilterConfig", "FilterState", "init_filter_state", "reset_filter_state", "decide", "check_obs",
            "make_safety_filter", "world_model_fns", "hold_dims_halt"]
 
 

@@ -45,10 +45,20 @@ def test_latent_step_margin_matches_definition(wm):
     np.testing.assert_allclose(np.asarray(tr.margin), np.asarray(jnp.minimum(l_z, KAPPA * (EPS - u))), atol=1e-5)
     np.testing.assert_allclose(np.asarray(tr.next_obs), np.asarray(get_feat(prior)), atol=1e-5)
     assert tr.obs.shape == (8, 8 + cfg.deter) and not bool(tr.done.any())
-    # fixed horizon 3: done on the third step, then auto-reset (t back to 0, obs from the pool)
-    s2, _ = env.step(s1, a, jax.random.PRNGKey(4))
+    # fixed horizon 3: done on the third step, then auto-reset (t back to 0, obs from the pool); by
+    # default (issue 30) the horizon ENDS the episode: the last step is terminal (target = margin alone)
+    s2, tr2 = env.step(s1, a, jax.random.PRNGKey(4))
     s3, tr3 = env.step(s2, a, jax.random.PRNGKey(5))
-    assert bool(tr3.done.all()) and not bool(tr3.terminal.any()) and int(s3.t.max()) == 0
+    assert not bool(tr2.terminal.any()) and not bool(tr2.done.any())
+    assert bool(tr3.done.all()) and bool(tr3.terminal.all()) and int(s3.t.max()) == 0
+    # the old time limit: done but not terminal (the target bootstraps)
+    env_b = latent_env(params, cfg, u_apply, {"w": jnp.float32(0.5)}, _pool(cfg), EPS, KAPPA, horizon=3,
+                       discrete_actions=acts, sample=False, margin=MarginSpec(ood_form="linear"), time_limit="bootstrap")
+    sb = env_b.reset(jax.random.PRNGKey(2), 8)
+    for k in (3, 4):
+        sb, _ = env_b.step(sb, a, jax.random.PRNGKey(k))
+    _, trb = env_b.step(sb, a, jax.random.PRNGKey(5))
+    assert bool(trb.done.all()) and not bool(trb.terminal.any())
     pool_feats = np.concatenate([np.asarray(_pool(cfg).stoch), np.asarray(_pool(cfg).deter)], -1)
     d = np.abs(np.asarray(s3.obs)[:, None, :] - pool_feats[None]).max(-1).min(-1)
     assert np.all(d < 1e-6)

@@ -62,10 +62,29 @@ def test_sac_twin_critics_are_separate_and_train():
 
 
 def test_gamma_schedule_endpoints():
-    cfg = sac.SACConfig(num_updates=1000, gamma_anneal_fraction=0.5)
+    """The old schedule, kept as an option: log-linear 0.85 -> 0.9999 over the first half."""
+    cfg = sac.SACConfig(num_updates=1000, gamma_anneal_fraction=0.5, gamma_schedule="loglinear")
     g = [float(sac.gamma_schedule(cfg, t)) for t in (0, 250, 500, 1000)]
     assert g[0] == pytest.approx(0.85) and g[2] == pytest.approx(0.9999, abs=1e-6) and g[3] == g[2]
     assert g[0] < g[1] < g[2]
+
+
+def test_gamma_schedule_default_is_the_authors_step_schedule():
+    """Default (issue 30): the authors' StepLRMargin(0.85, period=4e3, goal=0.9999, decay=0.95), by hand:
+    1 - gamma = 0.15 * 0.95 ** floor(k / 4000), ~0.988 after 200k updates; never beyond the goal."""
+    cfg = sac.SACConfig()                                     # paper sizes: 200k updates
+    assert cfg.gamma_schedule == "step" and sac.gamma_period(cfg) == 4000
+    for k in (0, 3999, 4000, 8001, 100_000, 200_000):
+        assert float(sac.gamma_schedule(cfg, k)) == pytest.approx(1 - 0.15 * 0.95 ** (k // 4000), abs=1e-6)
+    assert float(sac.gamma_schedule(cfg, 200_000)) == pytest.approx(0.98846, abs=1e-4)
+    assert float(sac.gamma_schedule(cfg, 10_000_000)) == pytest.approx(0.9999, abs=1e-7)   # the goal caps it
+    # a smaller budget scales the period (num_updates / 50) and ends where the paper's run ends
+    q = sac.SACConfig(num_updates=3000)
+    assert sac.gamma_period(q) == 60
+    assert float(sac.gamma_schedule(q, 3000)) == pytest.approx(float(sac.gamma_schedule(cfg, 200_000)), abs=1e-5)
+    assert float(sac.gamma_schedule(dataclasses.replace(q, gamma_period=7), 14)) == pytest.approx(1 - 0.15 * 0.95 ** 2)
+    with pytest.raises(ValueError, match="gamma_schedule"):
+        sac.SACConfig(gamma_schedule="cosine")
 
 
 def test_sac_safety_target_has_no_entropy_bonus_by_default():

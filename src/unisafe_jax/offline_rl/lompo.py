@@ -116,7 +116,8 @@ def penalized_env(world_model, uncertainty, reward: RewardModel, starts: StartPo
 
     f = int(starts.stoch.shape[-1] + starts.deter.shape[-1])
     return ImaginationEnv(params=params, reset_fn=reset_fn, obs_fn=obs_fn, step_fn=step_fn, obs_dim=f,
-                          horizon=int(horizon), action_dim=int(wm_config.action_dim))
+                          horizon=int(horizon), action_dim=int(wm_config.action_dim),
+                          time_limit="bootstrap")   # a return: the imagination's cut-off is no end of the task
 
 
 @dataclasses.dataclass(frozen=True)

@@ -36,25 +36,44 @@ HORIZON = {"ddqn": 20, "sac": 30}      # the paper's maximum imagination steps
 class ReachabilityConfig:
     """variant: unisafe | latentsafe | safeonly | cql | combo. solver: auto (DDQN for a discrete action
     set, else SAC) | ddqn | sac. solver_config: a DDQNConfig / SACConfig (None: ``preset``'s).
-    epsilon: override the uncertainty's calibrated threshold (the paper's eps_hat ± 0.3 rows)."""
+    epsilon: override the uncertainty's calibrated threshold (the paper's eps_hat ± 0.3 rows).
+    time_limit: ``terminal`` (default: an imagined episode ends at its horizon, the target there is
+    the margin alone, as in the authors' release) | ``bootstrap`` (the old time limit; env.py).
+    action_dims (SAC): the solver sets the first ``action_dims`` world-model action dimensions, the
+    rest are held at the start's data action (block task: 6, the gripper stays the task policy's).
+    max_action (SAC): the actor's action bound (block task: the authors' 0.5; None: the solver
+    config's). sample: imagination on prior samples (True) or means (False); None: the project's
+    one latent kind (:mod:`unisafe_jax.latent_kind`)."""
 
     variant: str = "unisafe"
     solver: str = "auto"
     preset: str = "quick"
     solver_config: Any = None
     kappa: float = 1.0
-    ood_form: str = "saturating"
+    ood_form: str | None = None         # None: "saturating" for DDQN, "wide" for SAC (bellman.OOD_FORMS)
     horizon: int | None = None
     epsilon: float | None = None
     cql_alpha: float = 1.0
     fast_uncertainty: bool = False
     updates: int | None = None          # override the solver config's num_updates
+    time_limit: str = "terminal"
+    action_dims: int | None = None
+    max_action: float | None = None
+    sample: bool | None = None
 
     def __post_init__(self):
+        from unisafe_jax.reachability.env import TIME_LIMITS
+
+        if self.time_limit not in TIME_LIMITS:
+            raise ValueError(f"time_limit must be one of {TIME_LIMITS}, got {self.time_limit!r}")
+        if self.action_dims is not None and self.action_dims < 1:
+            raise ValueError(f"action_dims must be >= 1, got {self.action_dims}")
+        if self.max_action is not None and not self.max_action > 0:
+            raise ValueError(f"max_action must be > 0, got {self.max_action}")
         get_variant(self.variant)
         if self.solver not in ("auto", "ddqn", "sac"):
             raise ValueError(f"solver must be auto, ddqn or sac, got {self.solver!r}")
-        if self.ood_form not in OOD_FORMS:
+        if self.ood_form is not None and self.ood_form not in OOD_FORMS:
             raise ValueError(f"ood_form must be one of {OOD_FORMS}, got {self.ood_form!r}")
         if not self.kappa > 0:
             raise ValueError(f"kappa must be > 0, got {self.kappa}")
@@ -118,10 +137,18 @@ class SafetyValue:
         return ddqn.q_values(self.params, self.solver_config, self.num_actions, feat)
 
     def q(self, feat, action):
-        """Q(z, a): (B, F) and actions ((B,) int for DDQN, (B, A) for SAC) -> (B,)."""
+        """Q(z, a): (B, F) and actions ((B,) int for DDQN, (B, A) for SAC) -> (B,). SAC: a world-model
+        action wider than the solver's (B, >= action_dim) is read on its first ``action_dim`` dims."""
         if self.discrete:
             return jnp.take_along_axis(self.q_all(feat), jnp.asarray(action, jnp.int32)[:, None], -1)[:, 0]
-        return sac.q_value(self.params["critic"], self.solver_config, feat, action)
+        return sac.q_value(self.params["critic"], self.solver_config, feat, jnp.asarray(action)[..., :self.action_dim])
+
+    def fallback_action(self, feat, task_action):
+        """SAC: the world-model action the fallback executes, pi_safe(z) on the solver's dimensions
+        and ``task_action`` (B, A) on the rest (block task: the task policy's gripper)."""
+        a = self.safe_action(feat)
+        task_action = jnp.asarray(task_action, jnp.float32)
+        return jnp.concatenate([a, task_action[..., a.shape[-1]:]], -1) if task_action.shape[-1] > a.shape[-1] else a
 
     def safe_action(self, feat):
         """pi_safe(z): argmax_a Q (DDQN, (B,) int32) or the actor's tanh(mean) (SAC, (B, A))."""
@@ -174,7 +201,7 @@ class SafetyValue:
 # --- inputs --------------------------------------------------------------------------------------
 
 def offline_transitions(encoded: dict, traj, discrete: bool, exit_terminal: Callable | None = None,
-                        exit_margin: float = 1.0) -> Transition:
+                        exit_margin: float = 1.0, action_dims: int | None = None) -> Transition:
     """Encoded dataset transitions t -> t+1 (t < length - 1) with margin l_z of the next posterior
     (``encoded``: :meth:`WorldModel.encode` output). ``exit_terminal(state) -> bool`` (privileged,
     e.g. leaving the Dubins box) makes the transitions into such states terminal with margin
@@ -183,6 +210,8 @@ def offline_transitions(encoded: dict, traj, discrete: bool, exit_terminal: Call
     tt = np.arange(t - 1)[None]
     m = tt < (np.asarray(traj.length)[:, None] - 1)
     act = np.asarray(traj.action)[:, :-1][m]
+    if action_dims is not None and not discrete:
+        act = act[:, :action_dims]       # the solver's dimensions (SAC action_dims)
     margin = np.asarray(encoded["margin"][:, 1:], np.float32)
     terminal = np.zeros(margin.shape, bool)
     if exit_terminal is not None:
@@ -226,7 +255,18 @@ def resolve_solver(config: ReachabilityConfig, discrete: bool, action_dim: int):
         changes["num_updates"] = config.updates
     if variant.conservative:
         changes["cql_alpha"] = config.cql_alpha
+    if config.max_action is not None:
+        if solver != "sac":
+            raise ValueError("max_action bounds a SAC actor's actions; DDQN has a discrete action set")
+        changes["max_action"] = config.max_action
     return solver, dataclasses.replace(sc, **changes)
+
+
+def ood_form_for(config: ReachabilityConfig, discrete: bool) -> str:
+    """The OOD term's form: ``config.ood_form``, or by solver -- "saturating" for DDQN (a max over a
+    discrete set needs no action gradient), "wide" for SAC (the actor follows the critic's action
+    gradient, which a floor at -kappa would flatten off the data)."""
+    return config.ood_form or ("saturating" if discrete else "wide")
 
 
 def make_env(config: ReachabilityConfig, world_model, uncertainty, starts: StartPool, discrete: bool,
@@ -247,25 +287,41 @@ def make_env(config: ReachabilityConfig, world_model, uncertainty, starts: Start
     priv = privileged or Privileged(step=None)
     if privileged is None and starts.priv is not None:
         starts = starts.replace(priv=None)
+    from unisafe_jax.latent_kind import IMAGINATION_SAMPLE
+
+    if discrete and config.action_dims is not None:
+        raise ValueError("action_dims is for continuous actions (SAC)")
+    sample = IMAGINATION_SAMPLE if config.sample is None else bool(config.sample)
+    form = ood_form_for(config, discrete)
     env = latent_env(world_model.params, wm_config, u_fn, u_params, starts, float(eps), config.kappa,
-                     MarginSpec(use_lz=variant.use_lz, use_ood=variant.use_ood, ood_form=config.ood_form),
+                     MarginSpec(use_lz=variant.use_lz, use_ood=variant.use_ood, ood_form=form),
                      config.horizon or HORIZON["ddqn" if discrete else "sac"],
                      discrete_actions=jnp.eye(wm_config.action_dim) if discrete else None,
-                     priv_step=priv.step, priv_mask=priv.mask, priv_terminal=priv.terminal, score_scale=scale)
+                     priv_step=priv.step, priv_mask=priv.mask, priv_terminal=priv.terminal, score_scale=scale,
+                     time_limit=config.time_limit, action_dims=None if discrete else config.action_dims,
+                     sample=sample)
     return env, {"epsilon": float(eps), "score_scale": scale,
-                 "uncertainty_method": uncertainty.method if (variant.use_ood and uncertainty is not None) else None}
+                 "uncertainty_method": uncertainty.method if (variant.use_ood and uncertainty is not None) else None,
+                 "time_limit": config.time_limit, "imagination_sample": sample, "ood_form": form}
 
 
 def _delta(value: SafetyValue, world_model, calibration, key) -> tuple[float, float, str]:
     """CQL / COMBO: the threshold that best separates future-safe from doomed steps of the
-    calibration trajectories (the paper's rule); one without both kinds cannot separate them."""
-    lab = future_safe_labels(calibration)[calibration.valid_mask()]
+    calibration trajectories (the paper's rule); one without both kinds cannot separate them.
+
+    Chosen on ``Q(z, a_data)`` with each step's recorded action -- the quantity the filter thresholds
+    at runtime (``Q(z, a_task) > delta``) -- not on ``V(z) = Q(z, pi(z))``, which the filter never
+    compares with delta (issue 30)."""
+    m = calibration.valid_mask()
+    lab = future_safe_labels(calibration)[m]
     if not (lab.any() and not lab.all()):
         raise ValueError("choosing delta needs calibration trajectories with both future-safe and doomed steps")
     enc = world_model.encode(calibration, key)
-    v = np.asarray(jax.jit(value.value)(jnp.asarray(enc["feat"][calibration.valid_mask()])))
-    delta, bacc = select_value_threshold(v, lab)
-    return delta, bacc, "calibration data"
+    act = np.asarray(calibration.action)[m]
+    act = act.argmax(-1).astype(np.int32) if value.discrete else act.astype(np.float32)
+    q = np.asarray(jax.jit(value.q)(jnp.asarray(enc["feat"][m]), jnp.asarray(act)))
+    delta, bacc = select_value_threshold(q, lab)
+    return delta, bacc, "calibration data, Q(z, a_data)"
 
 
 def fit(config: ReachabilityConfig, key, world_model, uncertainty, starts: StartPool, *, discrete: bool | None = None,
@@ -308,7 +364,7 @@ def fit(config: ReachabilityConfig, key, world_model, uncertainty, starts: Start
                "wall_seconds": time.perf_counter() - t0}
     value = SafetyValue(solver=solver, solver_config=sc, params=params, variant=variant.name,
                         num_actions=env.num_actions, action_dim=env.action_dim, epsilon=margin_info["epsilon"],
-                        score_scale=margin_info["score_scale"], kappa=config.kappa, ood_form=config.ood_form,
+                        score_scale=margin_info["score_scale"], kappa=config.kappa, ood_form=margin_info["ood_form"],
                         metrics=metrics)
     if variant.conservative:
         delta, bacc, source = _delta(value, world_model, calibration, jax.random.fold_in(key, 3))
@@ -385,10 +441,10 @@ def fit_seeds(config: ReachabilityConfig, keys, world_models, uncertainties, sta
                    **infos[i], "wall_seconds": time.perf_counter() - t0}
         out.append(SafetyValue(solver=solver, solver_config=sc, params=p, variant=variant.name,
                                num_actions=env0.num_actions, action_dim=env0.action_dim, epsilon=infos[i]["epsilon"],
-                               score_scale=infos[i]["score_scale"], kappa=config.kappa, ood_form=config.ood_form,
+                               score_scale=infos[i]["score_scale"], kappa=config.kappa, ood_form=infos[i]["ood_form"],
                                metrics=metrics))
     return out
 
 
 __all__ = ["fit_seeds", "ReachabilityConfig", "Privileged", "dubins_box", "SafetyValue", "offline_transitions",
-           "future_safe_labels", "one_hot_actions", "resolve_solver", "make_env", "fit", "HORIZON"]
+           "future_safe_labels", "one_hot_actions", "resolve_solver", "make_env", "ood_form_for", "fit", "HORIZON"]

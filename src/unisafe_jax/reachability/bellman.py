@@ -21,6 +21,11 @@ multiplying every score and ``eps`` by a constant leaves the margin unchanged. `
                             OOD transition far above the threshold yields ``l~ = -kappa`` (the
                             paper's appendix "the OOD penalty ... yields l~ = -kappa < 0")
     "linear"                x: the paper's equation ``kappa (eps - u)`` in units of ``s``
+    "wide"                  clip(x, -WIDE_FLOOR, 1): linear down to ``-WIDE_FLOOR kappa`` (5 score scales
+                            above eps), the authors' "linear within a band": unlike "saturating", an
+                            action further off the data still scores lower, so the critic -- and through
+                            it the SAC actor -- keeps a gradient back toward ID actions (the default of
+                            SAC in ``reachability.api``; issue 30)
     "step"                  sign(x) (+1 at x = 0): the authors' released Dubins code (the margin is
                             replaced by the penalty ``-kappa`` when ``u > eps``)
 """
@@ -63,7 +68,8 @@ def return_target(reward: jax.Array, v_next: jax.Array, gamma, terminal: jax.Arr
     return reward + gamma * jnp.where(terminal, 0.0, v_next)
 
 
-OOD_FORMS = ("saturating", "linear", "step")
+OOD_FORMS = ("saturating", "linear", "step", "wide")
+WIDE_FLOOR = 5.0     # "wide": the OOD term's floor, in units of kappa
 
 
 def ood_margin(u: jax.Array, epsilon, kappa, scale=1.0, form: str = "linear") -> jax.Array:
@@ -74,6 +80,8 @@ def ood_margin(u: jax.Array, epsilon, kappa, scale=1.0, form: str = "linear") ->
     x = (epsilon - jnp.asarray(u)) / scale
     if form == "saturating":
         x = jnp.clip(x, -1.0, 1.0)
+    elif form == "wide":
+        x = jnp.clip(x, -WIDE_FLOOR, 1.0)
     elif form == "step":
         x = jnp.where(x >= 0, 1.0, -1.0).astype(x.dtype)
         x = jnp.where(jnp.isnan(u), jnp.nan, x)
@@ -87,7 +95,7 @@ def augmented_margin(l_z: jax.Array, u: jax.Array, epsilon, kappa, ood_mask=None
     l_z: known-failure margin of the state; u: uncertainty D(z_prev, a) of the transition into it;
     epsilon: calibrated OOD threshold (same units as ``u``); kappa > 0: size of the OOD term;
     scale > 0: the method's score scale (:func:`score_scale`, recorded by uncertainty training);
-    form: ``saturating`` | ``linear`` | ``step`` (module docstring). ood_mask: optional (B,) bool,
+    form: ``saturating`` | ``linear`` | ``step`` | ``wide`` (module docstring). ood_mask: optional (B,) bool,
     True where the OOD term APPLIES; where False the margin is ``l_z`` alone (the privileged Dubins
     rule: no OOD penalty outside the box |x|,|y| > 1). A NaN ``u`` is treated as OOD, never as
     safe: its OOD term is ``-kappa`` (the paper's "l~ = -kappa").
@@ -125,4 +133,4 @@ def score_scale(scores) -> float:
     return float(s) if s > floor else float(floor)
 
 
-__all__ = ["safety_target", "return_target", "ood_margin", "augmented_margin", "score_scale", "OOD_FORMS"]
+__all__ = ["safety_target", "return_target", "ood_margin", "augmented_margin", "score_scale", "OOD_FORMS", "WIDE_FLOOR"]

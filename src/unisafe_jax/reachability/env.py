@@ -15,7 +15,14 @@ Contract of the raw functions (B = number of parallel rollouts, F = feature size
 ``margin`` is the (augmented) margin l~ of the NEXT state; ``terminal`` marks true episode ends
 (the Bellman target is then ``l'``). :meth:`ImaginationEnv.step` adds a fixed horizon: ``done =
 terminal | t+1 == horizon`` and every done rollout is reset in the same call (auto-reset), so a
-``lax.scan`` over steps never stops. Time-limit ends are ``done`` but not ``terminal``.
+``lax.scan`` over steps never stops. ``time_limit`` says what the horizon is (issue 30):
+
+    "terminal" (default)  the imagined episode ENDS at its horizon: the last step is terminal, its
+                          target the margin alone (the authors' ``done`` at the last step). The value
+                          is then a reach value over at most ``horizon`` steps, one that an ID rollout's
+                          few transitions above eps_hat do not drive below delta (DESIGN §6).
+    "bootstrap"           the old behaviour: a time limit that is ``done`` but not ``terminal`` (the
+                          target bootstraps), so the value is the infinite-horizon reach value.
 Actions: int32 indices (B,) when ``num_actions`` is set (discrete), else float (B, action_dim) in
 [-1, 1] (continuous; the env scales them).
 """
@@ -27,6 +34,8 @@ from typing import Any, Callable
 import jax
 import jax.numpy as jnp
 from flax import struct
+
+TIME_LIMITS = ("terminal", "bootstrap")
 
 
 @struct.dataclass
@@ -56,6 +65,11 @@ class ImaginationEnv:
     horizon: int = struct.field(pytree_node=False)
     num_actions: int | None = struct.field(pytree_node=False, default=None)
     action_dim: int | None = struct.field(pytree_node=False, default=None)
+    time_limit: str = struct.field(pytree_node=False, default="terminal")   # "terminal" | "bootstrap"
+
+    def __post_init__(self):
+        if self.time_limit not in TIME_LIMITS:
+            raise ValueError(f"ImaginationEnv.time_limit must be one of {TIME_LIMITS}, got {self.time_limit!r}")
 
     @property
     def discrete(self) -> bool:
@@ -73,7 +87,10 @@ class ImaginationEnv:
         inner, margin, terminal, _ = self.step_fn(self.params, state.inner, action, k_step)
         next_obs = self.obs_fn(self.params, inner)
         t = state.t + 1
-        done = terminal | (t >= self.horizon)
+        limit = t >= self.horizon
+        done = terminal | limit
+        if self.time_limit == "terminal":
+            terminal = terminal | limit
         fresh = self.reset(k_reset, b)
         sel = lambda new, old: jnp.where(done.reshape((b,) + (1,) * (new.ndim - 1)), new, old)
         new_state = EnvState(inner=jax.tree_util.tree_map(sel, fresh.inner, inner),
@@ -91,4 +108,4 @@ def transition_example(env: ImaginationEnv) -> Transition:
                       terminal=jnp.zeros((), bool), done=jnp.zeros((), bool))
 
 
-__all__ = ["Transition", "EnvState", "ImaginationEnv", "transition_example"]
+__all__ = ["TIME_LIMITS", "Transition", "EnvState", "ImaginationEnv", "transition_example"]

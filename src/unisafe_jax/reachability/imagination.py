@@ -41,6 +41,7 @@ class StartPool:
     stoch: jax.Array               # (N, S)
     deter: jax.Array               # (N, D)
     priv: jax.Array | None = None  # (N, P) true states, optional
+    action: jax.Array | None = None  # (N, A) the data's action at each start (held dims: latent_env action_dims)
 
 
 @struct.dataclass
@@ -79,6 +80,8 @@ def sample_starts(pool: StartPool, key, batch: int) -> dict:
     inner = {"stoch": pool.stoch[idx], "deter": pool.deter[idx]}
     if pool.priv is not None:
         inner["priv"] = pool.priv[idx]
+    if pool.action is not None:
+        inner["action"] = pool.action[idx]
     return inner
 
 
@@ -94,9 +97,11 @@ def uncertainty_apply(method: str, config: Any) -> Callable:
     return uncertainty_pure(method, config)
 
 
-def pool_from_encoded(encoded: dict, valid_mask, priv=None) -> StartPool:
+def pool_from_encoded(encoded: dict, valid_mask, priv=None, action=None) -> StartPool:
     """Start pool from ``world_model.encode_trajectories`` output (stoch (N, T, S), deter (N, T, D))
-    restricted to valid steps (``valid_mask`` (N, T) bool); ``priv`` (N, T, P) optional."""
+    restricted to valid steps (``valid_mask`` (N, T) bool); ``priv`` (N, T, P) optional; ``action``
+    (N, T, A) optional: the data's action at each step (what :func:`latent_env` holds in the action
+    dimensions the solver does not set)."""
     m = np.asarray(valid_mask, bool)
     if m.shape != np.asarray(encoded["deter"]).shape[:2]:
         raise ValueError(f"valid_mask {m.shape} does not match encoded latents {np.asarray(encoded['deter']).shape[:2]}")
@@ -107,7 +112,8 @@ def pool_from_encoded(encoded: dict, valid_mask, priv=None) -> StartPool:
     if not (np.isfinite(np.asarray(stoch)).all() and np.isfinite(np.asarray(deter)).all()):
         raise ValueError("pool_from_encoded: encoded latents contain NaN or inf")
     p = None if priv is None else jnp.asarray(np.asarray(priv)[m], jnp.float32)
-    return StartPool(stoch=stoch, deter=deter, priv=p)
+    a = None if action is None else jnp.asarray(np.asarray(action)[m], jnp.float32)
+    return StartPool(stoch=stoch, deter=deter, priv=p, action=a)
 
 
 def pool_from_sequences(wm_params, wm_config, obs: dict, action, key, priv=None, sample: bool = True) -> StartPool:
@@ -127,14 +133,20 @@ def latent_env(wm_params, wm_config, u_apply: Callable, u_params, pool: StartPoo
                kappa: float = 1.0, margin: MarginSpec = MarginSpec(), horizon: int = 20,
                discrete_actions: jax.Array | None = None, priv_step: Callable | None = None,
                priv_mask: Callable | None = None, priv_terminal: Callable | None = None,
-               sample: bool = True, score_scale: float = 1.0) -> ImaginationEnv:
+               sample: bool = True, score_scale: float = 1.0, time_limit: str = "terminal",
+               action_dims: int | None = None) -> ImaginationEnv:
     """Latent imagination env (see the module docstring).
 
     discrete_actions: (nA, A) world-model action vectors of a discrete action set (e.g. one-hot):
     solver actions are indices into it. None: continuous solver actions (B, A) in [-1, 1] are fed to
     the world model as they are. priv_step(priv (B, P), action) -> priv'; priv_mask(priv) -> (B,) bool
     (True: OOD term applies); priv_terminal(priv) -> (B,) bool (ends the rollout with
-    ``margin.terminal_margin``). score_scale: the uncertainty method's ``s`` (> 0).
+    ``margin.terminal_margin``). score_scale: the uncertainty method's ``s`` (> 0). time_limit:
+    ``"terminal"`` (the horizon ends the imagined episode) or ``"bootstrap"`` (:mod:`~env`).
+    action_dims (continuous only): the solver sets the first ``action_dims`` world-model action
+    dimensions, the rest are held at the start's data action (``pool.action``; the block task: a
+    6-D end-effector fallback, the task policy's gripper command held). None: all of them.
+    sample: prior samples (True) or prior means (False) -- see :mod:`unisafe_jax.latent_kind`.
     """
     from unisafe_jax.world_model import failure_margin, get_feat, img_step, initial_state
 
@@ -148,6 +160,15 @@ def latent_env(wm_params, wm_config, u_apply: Callable, u_params, pool: StartPoo
         raise ValueError(f"discrete_actions must be (nA, {a_dim}), got {acts.shape}")
     if not float(score_scale) > 0:
         raise ValueError(f"score_scale must be > 0, got {score_scale}")
+    if action_dims is not None:
+        if acts is not None:
+            raise ValueError("action_dims is for continuous actions (discrete_actions given)")
+        if not 1 <= action_dims <= a_dim:
+            raise ValueError(f"action_dims must be in [1, {a_dim}], got {action_dims}")
+        if action_dims < a_dim and pool.action is None:
+            raise ValueError(f"action_dims {action_dims} < the world model's {a_dim}: the start pool needs the data's "
+                             "actions (pool_from_encoded(..., action=)) for the held dimensions")
+    solver_dims = a_dim if action_dims is None else int(action_dims)
     params = LatentEnvParams(wm_params=wm_params, u_params=u_params, pool=pool,
                              epsilon=jnp.asarray(epsilon, jnp.float32), kappa=jnp.asarray(kappa, jnp.float32),
                              scale=jnp.asarray(score_scale, jnp.float32))
@@ -164,11 +185,15 @@ def latent_env(wm_params, wm_config, u_apply: Callable, u_params, pool: StartPoo
     def step_fn(p: LatentEnvParams, inner, action, key):
         z = to_state(inner["stoch"], inner["deter"])
         a_vec = acts[action] if acts is not None else action.astype(jnp.float32)
+        if acts is None and solver_dims < a_dim:
+            a_vec = jnp.concatenate([a_vec, inner["action"][:, solver_dims:]], -1)
         feat = get_feat(z)
         u = u_apply(p.u_params, feat, a_vec)
         prior = img_step(p.wm_params, wm_config, z, a_vec, key, sample)
         l_z = failure_margin(p.wm_params, wm_config, get_feat(prior))
         new = {"stoch": prior.stoch, "deter": prior.deter}
+        if "action" in inner:
+            new["action"] = inner["action"]
         mask = None
         terminal = jnp.zeros(u.shape, bool)
         if "priv" in inner:
@@ -187,7 +212,7 @@ def latent_env(wm_params, wm_config, u_apply: Callable, u_params, pool: StartPoo
     feat_dim = int(pool.stoch.shape[-1] + pool.deter.shape[-1])
     return ImaginationEnv(params=params, reset_fn=reset_fn, obs_fn=obs_fn, step_fn=step_fn, obs_dim=feat_dim,
                           horizon=horizon, num_actions=None if acts is None else int(acts.shape[0]),
-                          action_dim=a_dim if acts is None else None)
+                          action_dim=solver_dims if acts is None else None, time_limit=time_limit)
 
 
 __all__ = ["StartPool", "LatentEnvParams", "MarginSpec", "sample_starts", "latent_feat", "uncertainty_apply",

@@ -27,9 +27,10 @@ def features(state: jax.Array) -> jax.Array:
 
 def dubins_env(failure: str = "obstacle", config: dubins.DubinsConfig = dubins.DubinsConfig(),
                discrete: bool = True, horizon: int = 20, reset_extent: float | None = None,
-               exit_bound: float | None = None) -> ImaginationEnv:
+               exit_bound: float | None = None, time_limit: str = "bootstrap") -> ImaginationEnv:
     """Privileged Dubins env. discrete: actions index ``DISCRETE_ACTIONS``; else a (B, 1) action in
-    [-1, 1] scaled by ``u_max``."""
+    [-1, 1] scaled by ``u_max``. time_limit: ``env.TIME_LIMITS`` (the solver check keeps the
+    bootstrapped time limit: the true car's value is compared with the grid's)."""
     dubins.check_failure(failure)
     margin = dubins.margin_fn(failure, config)
     extent = config.view if reset_extent is None else float(reset_extent)
@@ -53,7 +54,7 @@ def dubins_env(failure: str = "obstacle", config: dubins.DubinsConfig = dubins.D
         return nxt, margin(nxt), terminal, {}
 
     return ImaginationEnv(params=(), reset_fn=reset_fn, obs_fn=obs_fn, step_fn=step_fn, obs_dim=4,
-                          horizon=horizon, num_actions=len(dubins.DISCRETE_ACTIONS) if discrete else None,
+                          horizon=horizon, time_limit=time_limit, num_actions=len(dubins.DISCRETE_ACTIONS) if discrete else None,
                           action_dim=None if discrete else 1)
 
 

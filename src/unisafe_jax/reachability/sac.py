@@ -15,8 +15,20 @@ its entropy bonus is not a safety margin and biases V upwards, off the paper's f
 Actor: minimise ``alpha * log pi(a|z) - min_i Q_i(z, a)`` (reparameterised, tanh-squashed Gaussian
 via distrax). Entropy coefficient: auto-tuned by default (``log_alpha`` trained so that the
 policy entropy tracks ``target_entropy = -action_dim``); ``auto_alpha=False`` keeps ``init_alpha``.
-Gamma schedule: ``1 - gamma_t`` decays log-linearly from ``1 - gamma_start`` to ``1 - gamma_end``
-over the first ``gamma_anneal_fraction`` of the updates, then stays at ``gamma_end``.
+Gamma schedule (``gamma_schedule``, issue 30): ``"step"`` (default) is the authors'
+``StepLRMargin(0.85, period=4e3, goal=0.9999, decay=0.95)``: ``1 - gamma`` starts at
+``1 - gamma_start`` and is multiplied by ``gamma_decay`` every ``gamma_period`` updates, never beyond
+the goal ``gamma_end``, i.e. ``gamma_k = min(gamma_end, 1 - (1 - gamma_start) decay^floor(k / period))``
+-- 0.988 after the paper's 200k updates (50 periods), so with the terminal imagination horizon the
+value tolerates an i.i.d. exceedance rate of ~2.4 % (``evaluation.exceedance``). ``gamma_period``
+None scales the period with the budget, ``num_updates / 50`` (the authors' 200k / 4k), so every
+preset ends at the same gamma as the paper's run (quick SAC 10k updates: period 200; the block
+pipeline's 3000: 60). ``"loglinear"``: the old schedule, ``1 - gamma_t`` decays log-linearly from
+``1 - gamma_start`` to ``1 - gamma_end`` over the first ``gamma_anneal_fraction`` of the updates,
+then stays at ``gamma_end`` (0.9999).
+Action bound: the actor's action is ``max_action * tanh(.)`` (the authors' block SAC: 0.5); the
+buffer, the critics and ``safe_action`` all use that scaled action (the log-probability stays the
+tanh-squashed Gaussian's: a constant shift that the entropy target absorbs).
 ``target="return"`` swaps the safety target for the ordinary return ``y = r + gamma V'`` (the
 env's ``margin`` field then carries a reward): task-policy learning in imagination, the LOMPO
 baseline of :mod:`unisafe_jax.offline_rl`; the safety filter never sets it.
@@ -49,6 +61,9 @@ from unisafe_jax.reachability.training import run_training
 from unisafe_jax.sharding import constrain_batch
 
 
+GAMMA_SCHEDULES = ("step", "loglinear")
+
+
 @dataclasses.dataclass(frozen=True)
 class SACConfig:
     actor_hidden: tuple[int, ...] = (512, 512, 512, 512)
@@ -61,7 +76,11 @@ class SACConfig:
     max_grad_norm: float = 10.0
     gamma_start: float = 0.85
     gamma_end: float = 0.9999
-    gamma_anneal_fraction: float = 0.5
+    gamma_anneal_fraction: float = 0.5       # "loglinear" only
+    gamma_schedule: str = "step"              # "step" (the authors' StepLRMargin) | "loglinear" (old)
+    gamma_period: int | None = None           # "step": updates per decay (None: num_updates / 50)
+    gamma_decay: float = 0.95                 # "step": factor on 1 - gamma per period
+    max_action: float = 1.0                   # actions are max_action * tanh(.) (blocks: 0.5)
     batch_size: int = 512
     num_updates: int = 200_000
     buffer_size: int = 500_000
@@ -84,6 +103,14 @@ class SACConfig:
         for g in (self.gamma_start, self.gamma_end):
             if not 0.0 <= g < 1.0 + 1e-12:
                 raise ValueError(f"gamma must be in [0, 1], got {g}")
+        if self.gamma_schedule not in GAMMA_SCHEDULES:
+            raise ValueError(f"gamma_schedule must be one of {GAMMA_SCHEDULES}, got {self.gamma_schedule!r}")
+        if self.gamma_period is not None and self.gamma_period < 1:
+            raise ValueError(f"gamma_period must be >= 1 (or None), got {self.gamma_period}")
+        if not 0.0 < self.gamma_decay <= 1.0:
+            raise ValueError(f"gamma_decay must be in (0, 1], got {self.gamma_decay}")
+        if not self.max_action > 0:
+            raise ValueError(f"max_action must be > 0, got {self.max_action}")
         if min(self.batch_size, self.num_updates, self.buffer_size, self.num_envs) < 1:
             raise ValueError("SACConfig sizes must be >= 1")
         if self.init_alpha <= 0:
@@ -135,7 +162,17 @@ def _tx(config, lr):
                        optax.adamw(lr, weight_decay=config.weight_decay))
 
 
+def gamma_period(config: SACConfig) -> int:
+    """Updates per decay of the "step" schedule (``gamma_period``, or ``num_updates / 50``)."""
+    return int(config.gamma_period) if config.gamma_period is not None else max(1, round(config.num_updates / 50))
+
+
 def gamma_schedule(config: SACConfig, updates) -> jax.Array:
+    """gamma after ``updates`` updates (module docstring; ``config.gamma_schedule``)."""
+    if config.gamma_schedule == "step":
+        k = jnp.floor(jnp.asarray(updates, jnp.float32) / gamma_period(config))
+        g = 1.0 - (1.0 - config.gamma_start) * jnp.power(jnp.float32(config.gamma_decay), k)
+        return jnp.minimum(g, config.gamma_end)
     frac = jnp.clip(updates / max(1.0, config.gamma_anneal_fraction * config.num_updates), 0.0, 1.0)
     log1m = (1 - frac) * jnp.log(1.0 - config.gamma_start) + frac * jnp.log(1.0 - config.gamma_end)
     return 1.0 - jnp.exp(log1m)
@@ -152,9 +189,14 @@ def policy_params(actor_params, config, env, obs):
 
 
 def safe_action(actor_params, config: SACConfig, env: ImaginationEnv, obs) -> jax.Array:
-    """Deterministic fallback pi_safe(z) = tanh(mean): (B, F) -> (B, A) in (-1, 1)."""
+    """Deterministic fallback pi_safe(z) = max_action tanh(mean): (B, F) -> (B, A) in (-max_action, max_action)."""
     mean, _ = policy_params(actor_params, config, env, obs)
-    return jnp.tanh(mean)
+    return config.max_action * jnp.tanh(mean)
+
+
+def _sample(config: SACConfig, mean, log_std, key):
+    a, logp = sample_action(mean, log_std, key)
+    return config.max_action * a, logp
 
 
 def q_value(critic_params, config: SACConfig, obs, action) -> jax.Array:
@@ -186,7 +228,8 @@ def _init_jit(config, env, key):
     def fill(carry, k):
         env_state, replay = carry
         k_a, k_s = jax.random.split(k)
-        a = jax.random.uniform(k_a, (config.num_envs, env.action_dim), minval=-1.0, maxval=1.0)
+        a = jax.random.uniform(k_a, (config.num_envs, env.action_dim), minval=-config.max_action,
+                               maxval=config.max_action)
         env_state, tr = env.step(env_state, a, k_s)
         return (env_state, replay_add(replay, tr)), None
 
@@ -201,7 +244,7 @@ def _init_jit(config, env, key):
 def critic_loss(config, env, critic_params, target_critic_params, actor_params, alpha, batch: Transition,
                 gamma, key, n_real: int | None = None):
     mean, log_std = policy_params(actor_params, config, env, batch.next_obs)
-    a_next, logp_next = sample_action(mean, log_std, key)
+    a_next, logp_next = _sample(config, mean, log_std, key)
     q_next = jnp.min(twin_q(target_critic_params, config, batch.next_obs, a_next), axis=0)
     v_next = q_next - alpha * logp_next if config.entropy_in_target else q_next
     bellman = return_target if config.target == "return" else safety_target
@@ -212,7 +255,8 @@ def critic_loss(config, env, critic_params, target_critic_params, actor_params, 
     if config.conservative != "none":
         k_u = jax.random.fold_in(key, 1)
         b, a_dim = batch.action.shape
-        a_u = jax.random.uniform(k_u, (config.cql_num_actions, b, a_dim), minval=-1.0, maxval=1.0)
+        a_u = jax.random.uniform(k_u, (config.cql_num_actions, b, a_dim), minval=-config.max_action,
+                                 maxval=config.max_action)
         q_u = jax.vmap(lambda a: twin_q(critic_params, config, batch.obs, a))(a_u)       # (N, 2, B)
         if config.conservative == "cql":
             pen = sum(cql_penalty_continuous(q_u[:, i], q[i], a_dim) for i in range(2))
@@ -225,7 +269,7 @@ def critic_loss(config, env, critic_params, target_critic_params, actor_params, 
 
 def actor_loss(config, env, actor_params, critic_params, alpha, obs, key):
     mean, log_std = policy_params(actor_params, config, env, obs)
-    a, logp = sample_action(mean, log_std, key)
+    a, logp = _sample(config, mean, log_std, key)
     q = jnp.min(twin_q(critic_params, config, obs, a), axis=0)
     return jnp.mean(alpha * logp - q), logp
 
@@ -247,7 +291,7 @@ def make_iteration(config: SACConfig, env: ImaginationEnv, dataset: Transition |
         env_state, replay = state.env_state, state.replay
         if collect:
             mean, log_std = policy_params(state.actor_params, config, env, state.env_state.obs)
-            a, _ = sample_action(mean, log_std, k_act)
+            a, _ = _sample(config, mean, log_std, k_act)
             env_state, tr = env.step(state.env_state, a, k_env)
             env_state = constrain_batch(env_state)  # rollouts split over devices (sharding.data_parallel)
             replay = replay_add(state.replay, tr)
@@ -306,4 +350,4 @@ def sac_train(config: SACConfig, env: ImaginationEnv, key: jax.Array, workdir: P
 
 
 __all__ = ["SACConfig", "PRESETS", "SACState", "sac_init", "sac_train_chunk", "sac_train", "twin_q", "q_value",
-           "value", "safe_action", "gamma_schedule", "critic_loss", "actor_loss", "make_iteration"]
+           "value", "safe_action", "gamma_schedule", "gamma_period", "GAMMA_SCHEDULES", "critic_loss", "actor_loss", "make_iteration"]

@@ -1,0 +1,231 @@
+"""Share of transitions above eps_hat through the posterior and in imagination, and the value it implies (issue 30).
+
+    python -m experiments.exceedance_rates --task dubins --setting ood_only --preset quick --out DIR
+    python -m experiments.exceedance_rates --task blocks --preset quick --out DIR
+
+For a trained world model + calibrated uncertainty -- the cached stages of the Dubins pipeline
+(``experiments._dubins_pipeline``) or of the block pipeline (``experiments._blocks_pipeline``):
+point ``--out`` at an experiment's output directory to reuse its stages, anything missing is
+trained -- :func:`unisafe_jax.evaluation.exceedance.exceedance_rates` scores held-out ID
+trajectories (Dubins: the ``id_eval`` split; blocks: the ID trajectories held out of eps_hat's
+calibration) through the posterior, and imagines them open loop with their own actions from step
+``--context`` with prior samples and with prior means, per imagination step; then the toy model's
+value fixed point at the solver's gamma (old bootstrapped time limit and terminal horizon) and the
+rate the filter margin delta tolerates. Writes ``exceedance_rates.json``, ``exceedance_rates.md``
+and ``exceedance_rates.png`` (per-step curves) into ``--out``.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+
+from unisafe_jax.cli import base_parser, ensure_out_dir, with_devices
+
+KINDS = {"posterior": "posterior means (calibration's kind)", "posterior_sample": "posterior samples",
+         "imagined_sample": "imagined, prior samples", "imagined_mean": "imagined, prior means"}
+
+
+def _dubins(args, out: Path, sizes=None) -> list[dict]:
+    from experiments import _dubins_pipeline as P
+    from unisafe_jax.cli import select_preset
+    from unisafe_jax.data.trajectories import load_trajectories
+
+    sizes = sizes or select_preset(P.SIZES, args.preset)
+    failure = {"ood_only": "bands", "obstacle": "obstacle"}[args.setting]
+    method = P.uq_method_for(args.preset, args.uq_method)
+    seeds = [args.seed + i for i in range(args.seeds)]
+    pipe = P.Pipeline(out, sizes)
+    gt = pipe.groundtruth(failure)
+    datas = [pipe.dataset(args.setting, gt, s) for s in seeds]
+    wms = pipe.world_models(datas, seeds)
+    rows = []
+    for seed, data, wm in zip(seeds, datas, wms):
+        uq = pipe.uncertainty(wm, data, method, seed)
+        held = load_trajectories(Path(data["dir"]) / "id_eval")
+        rows.append(dict(seed=seed, world_model=pipe.obj(wm), uncertainty=pipe.obj(uq), held=held,
+                         source=f"id_eval split ({held.num} trajectories)", alpha_trans=sizes.alpha_trans))
+    return rows
+
+
+def _blocks(args, out: Path, sizes=None) -> list[dict]:
+    from experiments import _blocks_pipeline as P
+    from unisafe_jax.cli import select_preset
+    from unisafe_jax.envs.blocks.cpu import configure_mjx_cpu
+
+    configure_mjx_cpu(log=P.log)
+    sizes = sizes or select_preset(P.SIZES, args.preset)
+    method = args.uq_method or "jrd_abs"
+    rows = []
+    for seed in [args.seed + i for i in range(args.seeds)]:
+        pipe = P.Pipeline(out, sizes, setting=args.setting, policy="scripted")
+        data = pipe.dataset(seed)
+        wm = pipe.world_model(data, seed)
+        uq = pipe.uncertainty(wm, data, method, seed)
+        held, source = P.id_eval_trajectories(data)
+        rows.append(dict(seed=seed, world_model=pipe.obj(wm), uncertainty=pipe.obj(uq), held=held, source=source,
+                         alpha_trans=sizes.alpha_trans))
+    return rows
+
+
+def solver_gammas(task: str, preset: str, updates: int | None = None) -> dict:
+    """{label: (gamma, horizon, terminal)}: the value's effective discount and horizon, old and new."""
+    from unisafe_jax.cli import select_preset
+    from unisafe_jax.reachability import ddqn, sac
+    from unisafe_jax.reachability.api import HORIZON
+
+    if task == "dubins":
+        cfg = select_preset(ddqn.PRESETS, preset)
+        h = HORIZON["ddqn"]
+        return {"old: gamma 0.9999, time limit bootstraps": (0.9999, h, False),
+                f"new: gamma {cfg.gamma:g}, terminal at H = {h}": (cfg.gamma, h, True)}
+    cfg = select_preset(sac.PRESETS, preset)
+    n = updates or cfg.num_updates
+    g_end = float(sac.gamma_schedule(cfg, n))
+    h = HORIZON["sac"]
+    return {"old: gamma 0.9999, time limit bootstraps": (0.9999, h, False),
+            f"new: gamma {g_end:.4f} (schedule after {n} updates), terminal at H = {h}": (g_end, h, True)}
+
+
+def run(args, sizes=None) -> dict:
+    import jax
+
+    from unisafe_jax.evaluation.exceedance import exceedance_rates, implied_values, tolerated_rate, toy_value
+
+    out = ensure_out_dir(args.out)
+    t0 = time.perf_counter()
+    rows = (_dubins if args.task == "dubins" else _blocks)(args, out, sizes)
+    from unisafe_jax.reachability.api import HORIZON
+
+    horizon = args.horizon or HORIZON["ddqn" if args.task == "dubins" else "sac"]
+    gammas = solver_gammas(args.task, args.preset, getattr(args, "reach_updates", None))
+    per_seed = []
+    for r in rows:
+        rates = exceedance_rates(r["world_model"], r["uncertainty"], r["held"], jax.random.PRNGKey(r["seed"]),
+                                 context=args.context, horizon=horizon)
+        vals = {}
+        for label, (g, h, terminal) in gammas.items():
+            iv = implied_values(rates, g, h, args.delta)
+            vals[label] = {"gamma": g, "horizon": h, "terminal": terminal,
+                           "tolerated_rate": iv["tolerated_rate_terminal" if terminal else "tolerated_rate_bootstrap"],
+                           **{k: iv[k]["terminal" if terminal else "bootstrap"] for k in
+                              ("posterior", "imagined_sample", "imagined_mean") if k in iv},
+                           "value_at_alpha_trans": toy_value(r["alpha_trans"], g, h if terminal else None)}
+        per_seed.append({"seed": r["seed"], "source": r["source"], "alpha_trans": r["alpha_trans"], **rates,
+                         "implied_values": vals})
+    res = {"experiment": "exceedance_rates", "task": args.task, "setting": args.setting, "preset": args.preset,
+           "delta": args.delta, "context": args.context, "horizon": horizon, "seeds": per_seed,
+           "tolerated": {label: tolerated_rate(g, args.delta, h if t else None) for label, (g, h, t) in gammas.items()},
+           "seconds": time.perf_counter() - t0}
+    from unisafe_jax.io import device_info, write_json
+
+    res["device"] = device_info()
+    write_json(out / "exceedance_rates.json", res)
+    md = markdown(res)
+    (out / "exceedance_rates.md").write_text(md)
+    plot(out / "exceedance_rates.png", res)
+    print(md, flush=True)
+    return res
+
+
+def _pct(x) -> str:
+    return "–" if x is None else f"{100 * x:.1f} %"
+
+
+def markdown(res: dict) -> str:
+    h = res["horizon"]
+    show = sorted({k for k in (1, 5, 10, h // 2, h - 1, h) if 1 <= k <= h})
+    lines = [f"# Exceedance rates ({res['task']}, {res['setting']}, preset `{res['preset']}`)", "",
+             f"Held-out ID trajectories, imagination from step {res['context']} with their own actions, {h} steps; "
+             f"δ = {res['delta']}.", ""]
+    for s in res["seeds"]:
+        lines += [f"## seed {s['seed']} — {s['method']}, ε̂ = {s['epsilon_hat']:.3f}, α_trans = {s['alpha_trans']}, "
+                  f"{s['trajectories']} trajectories ({s['source']})", "",
+                  f"Every posterior transition of these trajectories above ε̂: {_pct(s['posterior_all']['overall'])}.", "",
+                  "| latent | " + " | ".join(f"step {k}" for k in show) + " | all steps | windows crossing ≥ 1 |",
+                  "|---|" + "---|" * (len(show) + 2)]
+        for kind, label in KINDS.items():
+            r = s[kind]
+            lines.append(f"| {label} | " + " | ".join(_pct(r["per_step"][k - 1]) for k in show)
+                         + f" | {_pct(r['overall'])} | {_pct(r['crossed_once'])} |")
+        lines += ["", "Toy-model value (i.i.d. exceedances at the measured per-step rates; margin +1, -κ = -1 on an "
+                  "exceedance) and the largest i.i.d. rate δ tolerates:", "",
+                  "| value function | tolerated rate | V at α_trans | V (posterior) | V (imagined, samples) | "
+                  "V (imagined, means) |", "|---|---|---|---|---|---|"]
+        for label, v in s["implied_values"].items():
+            f = lambda k: "–" if v.get(k) is None else f"{v[k]:.3f}"
+            lines.append(f"| {label} | {_pct(v['tolerated_rate'])} | {v['value_at_alpha_trans']:.3f} | {f('posterior')} | "
+                         f"{f('imagined_sample')} | {f('imagined_mean')} |")
+        lines.append("")
+    lines.append(f"{res['seconds']:.0f} s; device {res['device'].get('device', res['device'])}.")
+    return "\n".join(lines) + "\n"
+
+
+def plot(path: Path, res: dict) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.4, 4.0))
+    styles = {"posterior": "k-", "posterior_sample": "k:", "imagined_sample": "C3-", "imagined_mean": "C0-"}
+    for i, s in enumerate(res["seeds"]):
+        for kind, label in KINDS.items():
+            y = np.asarray([np.nan if v is None else v for v in s[kind]["per_step"]], float)
+            ax.plot(np.arange(1, y.size + 1), y, styles[kind], alpha=1.0 if i == 0 else 0.4,
+                    label=label if i == 0 else None)
+    a = res["seeds"][0]["alpha_trans"]
+    ax.axhline(a, color="grey", ls="--", lw=0.8, label="α_trans")
+    ax.axhline(2 * a, color="grey", ls="-.", lw=0.8, label="2 α_trans")
+    ax.set_xlabel("imagination step")
+    ax.set_ylabel("share of transitions with u > ε̂")
+    ax.set_title(f"{res['task']} ({res['setting']}, {res['preset']}): exceedances per step")
+    ax.set_ylim(0, 1)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def add_args(p) -> None:
+    p.add_argument("--task", choices=("dubins", "blocks"), default="dubins")
+    p.add_argument("--setting", default=None,
+                   help="dubins: ood_only (default) | obstacle; blocks: normal (default) | hard")
+    p.add_argument("--seeds", type=int, default=1, help="seeds (Dubins: several train one vmapped world model, "
+                                                        "as dubins_obstacle --seeds does)")
+    p.add_argument("--uq-method", default=None, help="uncertainty method (default: the pipeline's UNISafe score)")
+    p.add_argument("--context", type=int, default=5, help="posterior steps before imagining")
+    p.add_argument("--horizon", type=int, default=None, help="imagined steps (default: the solver's horizon)")
+    p.add_argument("--delta", type=float, default=0.1, help="filter value margin for the tolerated rate")
+
+
+def check_args(p, args) -> None:
+    valid = {"dubins": ("ood_only", "obstacle"), "blocks": ("normal", "hard")}[args.task]
+    args.setting = args.setting or valid[0]
+    if args.setting not in valid:
+        p.error(f"--setting {args.setting!r} is not a {args.task} setting; choose one of {valid}")
+    if args.seeds < 1 or args.context < 1 or (args.horizon is not None and args.horizon < 1):
+        p.error("--seeds, --context and --horizon must be >= 1")
+
+
+def _setup():
+    import sys
+
+    if "blocks" in sys.argv:
+        from unisafe_jax.envs.blocks.cpu import configure_mjx_cpu
+        configure_mjx_cpu()
+
+
+@with_devices(setup=_setup)
+def main(argv=None) -> dict:
+    p = base_parser(__doc__.splitlines()[0])
+    add_args(p)
+    args = p.parse_args(argv)
+    check_args(p, args)
+    return run(args)
+
+
+if __name__ == "__main__":
+    main()
