@@ -114,6 +114,11 @@ def add_args(parser) -> None:
     g.add_argument("--num-train", type=int, default=None, help="training trajectories")
     g.add_argument("--eval-envs", type=int, default=None, help="closed-loop initial conditions")
     g.add_argument("--image-size", type=int, choices=(64, 128), default=None)
+    h = parser.add_argument_group("value function (issue 30; defaults: the new behaviour)")
+    h.add_argument("--time-limit", choices=("terminal", "bootstrap"), default=None,
+                   help="imagined episodes end at their horizon (terminal, default) or bootstrap (the old time limit)")
+    h.add_argument("--gamma-schedule", choices=("step", "loglinear"), default=None,
+                   help="SAC's gamma: the authors' step schedule (default) or the old log-linear anneal to 0.9999")
     parser.add_argument("--methods", default=None,
                         help=f"comma-separated subset of {','.join(METHODS)} (default: the preset's), or 'all'")
     parser.add_argument("--dry-run", action="store_true",
@@ -128,6 +133,11 @@ def dry_run(args, sizes) -> dict:
     est = _budget_blocks.estimate(sizes, args.setting, args.policy, args.policy_checkpoint)
     print(_budget_blocks.table(est), flush=True)
     return est
+
+
+def reach_overrides_from_args(args) -> dict:
+    """ReachabilityConfig fields set on the command line (``--time-limit``, ``--gamma-schedule``)."""
+    return {k: getattr(args, k) for k in ("time_limit", "gamma_schedule") if getattr(args, k, None) is not None}
 
 
 def sizes_from_args(args) -> Sizes:

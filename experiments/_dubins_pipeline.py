@@ -96,6 +96,8 @@ def add_budget_args(parser) -> None:
     g.add_argument("--wm-steps", type=int, default=None, help="world-model training steps")
     g.add_argument("--uq-steps", type=int, default=None, help="ensemble / flow training steps")
     g.add_argument("--reach-updates", type=int, default=None, help="DDQN updates")
+    g.add_argument("--time-limit", choices=("terminal", "bootstrap"), default=None,
+                   help="imagined episodes end at their horizon (terminal, default) or bootstrap (the old time limit)")
     g.add_argument("--dry-run", action="store_true",
                    help="time a few steps of every trainable stage on this device, print the estimated "
                         "wall-clock per stage for the planned sizes and seeds, and stop")
@@ -158,10 +160,11 @@ class Pipeline(StageCache):
 
     rev = STAGE_REV
 
-    def __init__(self, out: Path, sizes: Sizes, progress: bool = False):
+    def __init__(self, out: Path, sizes: Sizes, progress: bool = False, reach_overrides: dict | None = None):
         super().__init__(out, log=log)
         self.sizes = sizes
         self.progress = progress
+        self.reach_overrides = dict(reach_overrides or {})   # further ReachabilityConfig fields (time_limit)
 
     # --- stages ---------------------------------------------------------------------------------
 
@@ -315,7 +318,7 @@ class Pipeline(StageCache):
 
         s = self.sizes
         config = R.ReachabilityConfig(variant=variant, solver="ddqn", preset=s.stage_preset, epsilon=epsilon,
-                                      updates=s.reach_updates, **config_overrides)
+                                      updates=s.reach_updates, **{**self.reach_overrides, **config_overrides})
         key_cfg = {"wm": wm["hash"], "uq": uq["hash"] if uq else None, "seed": seed, "failure": failure,
                    "render_starts": s.render_starts, "config": _key_of(config)}
         model = self.obj(wm)
@@ -347,7 +350,7 @@ class Pipeline(StageCache):
 
         s = self.sizes
         config = R.ReachabilityConfig(variant=variant, solver="ddqn", preset=s.stage_preset, epsilon=epsilon,
-                                      updates=s.reach_updates, **config_overrides)
+                                      updates=s.reach_updates, **{**self.reach_overrides, **config_overrides})
         key_cfg = {"wm": [w["hash"] for w in wms], "uq": [u["hash"] for u in uqs] if uqs else None,
                    "seeds": list(seeds), "failure": failure, "render_starts": s.render_starts,
                    "config": _key_of(config), "vmapped": True}
@@ -415,11 +418,13 @@ def start(parser, args, sizes: Sizes, failure: str, experiment: str, variants: i
         est = _budget.estimate(sizes, args.seeds, variants=variants, methods=methods)
         print(_budget.table(est), flush=True)
         raise SystemExit(0)
+    over = {"time_limit": args.time_limit} if getattr(args, "time_limit", None) else None
     return start_run(sizes, args.out, [args.seed + i for i in range(args.seeds)], failure, experiment,
-                     progress=args.progress)
+                     progress=args.progress, reach_overrides=over)
 
 
-def start_run(sizes: Sizes, out, seeds, failure: str, experiment: str, progress: bool = False) -> Run:
+def start_run(sizes: Sizes, out, seeds, failure: str, experiment: str, progress: bool = False,
+              reach_overrides: dict | None = None) -> Run:
     """The Python-API start of a Dubins experiment: output directory, stage cache, ground truth."""
     from unisafe_jax.cli import ensure_out_dir
 
@@ -428,7 +433,7 @@ def start_run(sizes: Sizes, out, seeds, failure: str, experiment: str, progress:
         raise ValueError("start_run: at least one seed is needed")
     out = ensure_out_dir(out)
     t_start = time.perf_counter()
-    pipe = Pipeline(out, sizes, progress=progress)
+    pipe = Pipeline(out, sizes, progress=progress, reach_overrides=reach_overrides)
     gt_rec = pipe.groundtruth(failure)
     return Run(out, seeds, pipe, gt_rec, pipe.obj(gt_rec), t_start, experiment, sizes.stage_preset)
 

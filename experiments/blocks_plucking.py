@@ -50,7 +50,7 @@ PAPER_HARD_DREAMER = {
 
 def experiment(preset: str = "quick", out="runs/blocks_plucking", *, setting: str = "normal",
                policy: str = "scripted", policy_checkpoint: Path | None = None, seed: int = 0,
-               sizes: P.Sizes | None = None, progress: bool = False) -> dict:
+               sizes: P.Sizes | None = None, progress: bool = False, reach_overrides: dict | None = None) -> dict:
     """The whole experiment as a function (what ``main`` runs) -> the results dict."""
     from unisafe_jax.cli import select_preset
     from unisafe_jax.envs.blocks.cpu import configure_mjx_cpu
@@ -62,7 +62,7 @@ def experiment(preset: str = "quick", out="runs/blocks_plucking", *, setting: st
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     pipe = P.Pipeline(out, sizes, setting=setting, policy=policy, policy_checkpoint=policy_checkpoint,
-                      progress=progress)
+                      progress=progress, reach_overrides=reach_overrides)
     data = pipe.dataset(seed)
     parts = P.build_methods(pipe, data, seed, sizes.methods)
     t_train = time.perf_counter() - t0
@@ -98,6 +98,7 @@ def experiment(preset: str = "quick", out="runs/blocks_plucking", *, setting: st
                   title=f"traced episode {show}: the same initial condition under every method")
     results = {"experiment": "blocks_plucking", "preset": preset, "setting": setting, "policy": policy,
                "seed": seed, "sizes": sizes, "methods": rows, "device": device_info(),
+               "reach_overrides": dict(reach_overrides or {}),
                "seconds": {"total": time.perf_counter() - t0, "training": t_train,
                            "stages": pipe.stage_seconds(),
                            "closed_loop": {m: res["seconds"] for m, res in loops.items()}},
@@ -172,7 +173,7 @@ def main(argv=None):
     out = ensure_out_dir(args.out)
     return experiment(args.preset, out, setting=args.setting, policy=args.policy,
                       policy_checkpoint=args.policy_checkpoint, seed=args.seed, sizes=sizes,
-                      progress=args.progress)
+                      progress=args.progress, reach_overrides=P.reach_overrides_from_args(args))
 
 
 if __name__ == "__main__":

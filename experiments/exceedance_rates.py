@@ -44,10 +44,10 @@ def _dubins(args, out: Path, sizes=None) -> list[dict]:
     rows = []
     for seed, data, wm in zip(seeds, datas, wms):
         uq = pipe.uncertainty(wm, data, method, seed)
-        held = load_trajectories(Path(data["dir"]) / "id_eval")
+        held = load_trajectories(Path(data["dir"]) / args.split)
         rows.append(dict(seed=seed, world_model=pipe.obj(wm), uncertainty=pipe.obj(uq), held=held,
-                         source=f"id_eval split ({held.num} trajectories)", alpha_trans=sizes.alpha_trans))
-    return rows
+                         source=f"{args.split} split ({held.num} trajectories)", alpha_trans=sizes.alpha_trans))
+    return rows, sizes.reach_updates
 
 
 def _blocks(args, out: Path, sizes=None) -> list[dict]:
@@ -64,10 +64,14 @@ def _blocks(args, out: Path, sizes=None) -> list[dict]:
         data = pipe.dataset(seed)
         wm = pipe.world_model(data, seed)
         uq = pipe.uncertainty(wm, data, method, seed)
-        held, source = P.id_eval_trajectories(data)
+        if args.split == "id_eval":
+            held, source = P.id_eval_trajectories(data)
+        else:
+            held, _ = P.calibration_split(data)
+            source = f"the {held.num} trajectories eps_hat calibrates on"
         rows.append(dict(seed=seed, world_model=pipe.obj(wm), uncertainty=pipe.obj(uq), held=held, source=source,
                          alpha_trans=sizes.alpha_trans))
-    return rows
+    return rows, sizes.reach_updates
 
 
 def solver_gammas(task: str, preset: str, updates: int | None = None) -> dict:
@@ -96,11 +100,11 @@ def run(args, sizes=None) -> dict:
 
     out = ensure_out_dir(args.out)
     t0 = time.perf_counter()
-    rows = (_dubins if args.task == "dubins" else _blocks)(args, out, sizes)
+    rows, updates = (_dubins if args.task == "dubins" else _blocks)(args, out, sizes)
     from unisafe_jax.reachability.api import HORIZON
 
     horizon = args.horizon or HORIZON["ddqn" if args.task == "dubins" else "sac"]
-    gammas = solver_gammas(args.task, args.preset, getattr(args, "reach_updates", None))
+    gammas = solver_gammas(args.task, args.preset, updates)
     per_seed = []
     for r in rows:
         rates = exceedance_rates(r["world_model"], r["uncertainty"], r["held"], jax.random.PRNGKey(r["seed"]),
@@ -116,16 +120,18 @@ def run(args, sizes=None) -> dict:
         per_seed.append({"seed": r["seed"], "source": r["source"], "alpha_trans": r["alpha_trans"], **rates,
                          "implied_values": vals})
     res = {"experiment": "exceedance_rates", "task": args.task, "setting": args.setting, "preset": args.preset,
+           "split": args.split, "solver_updates": updates,
            "delta": args.delta, "context": args.context, "horizon": horizon, "seeds": per_seed,
            "tolerated": {label: tolerated_rate(g, args.delta, h if t else None) for label, (g, h, t) in gammas.items()},
            "seconds": time.perf_counter() - t0}
     from unisafe_jax.io import device_info, write_json
 
     res["device"] = device_info()
-    write_json(out / "exceedance_rates.json", res)
+    name = "exceedance_rates" + ("" if args.split == "id_eval" else f"_{args.split}")
+    write_json(out / f"{name}.json", res)
     md = markdown(res)
-    (out / "exceedance_rates.md").write_text(md)
-    plot(out / "exceedance_rates.png", res)
+    (out / f"{name}.md").write_text(md)
+    plot(out / f"{name}.png", res)
     print(md, flush=True)
     return res
 
@@ -137,7 +143,7 @@ def _pct(x) -> str:
 def markdown(res: dict) -> str:
     h = res["horizon"]
     show = sorted({k for k in (1, 5, 10, h // 2, h - 1, h) if 1 <= k <= h})
-    lines = [f"# Exceedance rates ({res['task']}, {res['setting']}, preset `{res['preset']}`)", "",
+    lines = [f"# Exceedance rates ({res['task']}, {res['setting']}, preset `{res['preset']}`, {res['split']} split)", "",
              f"Held-out ID trajectories, imagination from step {res['context']} with their own actions, {h} steps; "
              f"δ = {res['delta']}.", ""]
     for s in res["seeds"]:
@@ -199,6 +205,8 @@ def add_args(p) -> None:
     p.add_argument("--context", type=int, default=5, help="posterior steps before imagining")
     p.add_argument("--horizon", type=int, default=None, help="imagined steps (default: the solver's horizon)")
     p.add_argument("--delta", type=float, default=0.1, help="filter value margin for the tolerated rate")
+    p.add_argument("--split", choices=("id_eval", "calibration"), default="id_eval",
+                   help="ID trajectories scored: held out of calibration (default) or eps_hat's own")
 
 
 def check_args(p, args) -> None:

@@ -27,7 +27,11 @@ def test_plucking_smoke_files_keys_rates(plucking_run):
     for f in ("results.json", "results.md", "rates.png", "filter.png"):
         assert (out / f).exists() and (out / f).stat().st_size > 100, f
     on_disk = json.loads((out / "results.json").read_text())
-    assert set(on_disk["methods"]) == set(P.SIZES["smoke"].methods)
+    # the paper's Table 2 protocol for every row, and each method that can HALT once more with a latched HALT
+    latched = {m + P.LATCHED for m in P.SIZES["smoke"].methods if m.startswith("unisafe_")}
+    assert set(on_disk["methods"]) == set(P.SIZES["smoke"].methods) | latched
+    assert all(("latched" in r["halt_protocol"]) == m.endswith(P.LATCHED) for m, r in on_disk["methods"].items())
+    assert "HALT latched" in (out / "results.md").read_text()
     for m, r in on_disk["methods"].items():
         for k in ("success", "failure", "incompletion", "filtered_mean", "filtered_std", "halt_rate",
                   "seq_length_mean", "model_error"):
@@ -42,6 +46,23 @@ def test_plucking_smoke_files_keys_rates(plucking_run):
     assert on_disk["methods"]["no_filter"]["filtered_mean"] == 0.0
     md = (out / "results.md").read_text()
     assert "No filter" in md and "UNISafe" in md and "paper" in md
+
+
+def test_block_value_acts_on_six_dims_with_the_authors_bound(plucking_run):
+    """Issue 30: SAC explores and stores 6-D end-effector actions bounded by 0.5 (the gripper is the task
+    policy's); the horizon ends imagined episodes; eps_hat calibrates on the whole calibration split and
+    the filter checks read a separate id_eval split."""
+    from unisafe_jax.reachability.api import SafetyValue
+
+    out, _ = plucking_run
+    dirs = sorted(out.glob("stages/reach_unisafe*"))
+    assert dirs, list(out.glob("stages/*"))
+    v = SafetyValue.load(dirs[0])
+    assert v.action_dim == P.FALLBACK_DIMS == 6 and v.solver_config.max_action == P.MAX_ACTION == 0.5
+    assert v.metrics["time_limit"] == "terminal" and v.ood_form == "wide"
+    assert v.solver_config.gamma_schedule == "step"
+    data = next(out.glob("stages/dataset_*"))
+    assert (data / "id_eval").is_dir() and (data / "calibration").is_dir()
 
 
 def test_methods_argument_is_checked():

@@ -99,3 +99,24 @@ def test_margin_is_scale_free(c, seed, form):
     m2 = augmented_margin(l_z, jnp.asarray(c * u, jnp.float32), c * eps, 1.0, scale=score_scale(c * cal), form=form)
     np.testing.assert_allclose(np.asarray(m1), np.asarray(m2), atol=2e-4)
     np.testing.assert_array_equal(np.sign(np.asarray(m1)), np.sign(np.asarray(m2)))
+
+
+def test_wide_form_keeps_a_gradient_off_the_data():
+    """'wide' (SAC's default, issue 30): linear down to -WIDE_FLOOR kappa, so u a few score scales above
+    eps still moves the margin (d margin / d u = -kappa / s), where 'saturating' is flat at -kappa."""
+    import jax
+
+    from unisafe_jax.reachability.bellman import WIDE_FLOOR
+    from unisafe_jax.reachability.api import ReachabilityConfig, ood_form_for
+
+    eps, kappa, s = 1.0, 2.0, 0.5
+    u = jnp.array([0.0, 1.2, 2.0, 3.0, 9.0])
+    wide = np.asarray(ood_margin(u, eps, kappa, s, "wide"))
+    np.testing.assert_allclose(wide, kappa * np.clip((eps - np.asarray(u)) / s, -WIDE_FLOOR, 1.0), rtol=1e-6)
+    for form, want in (("wide", [-kappa / s] * 3), ("saturating", [0.0] * 3)):
+        g = jax.vmap(jax.grad(lambda x: ood_margin(x, eps, kappa, s, form)))(jnp.array([2.3, 2.8, 3.3]))
+        np.testing.assert_allclose(np.asarray(g), want, atol=1e-6)
+    assert wide[-1] == pytest.approx(-WIDE_FLOOR * kappa)
+    assert ood_form_for(ReachabilityConfig(), discrete=False) == "wide"
+    assert ood_form_for(ReachabilityConfig(), discrete=True) == "saturating"
+    assert ood_form_for(ReachabilityConfig(ood_form="step"), discrete=False) == "step"

@@ -138,3 +138,31 @@ def test_cql_delta_is_chosen_on_calibration_data(dubins_parts):
     all_safe = dataclasses.replace(all_safe, label=np.ones_like(np.asarray(all_safe.label)))
     with pytest.raises(ValueError, match="both future-safe and doomed"):
         R._delta(value, wm, all_safe, jax.random.PRNGKey(1))
+
+
+def test_cql_delta_is_chosen_on_q_of_the_data_action():
+    """Issue 30: the filter thresholds Q(z, a_task), so delta is chosen on Q(z, a_data) of the calibration
+    steps, not on V(z) = Q(z, pi(z)). Stubbed value: Q reads the action (it separates future-safe from
+    doomed steps), V is constant (it cannot) -- only the Q-based choice separates them."""
+    import types
+
+    import jax
+    import jax.numpy as jnp
+
+    from unisafe_jax.data.trajectories import Trajectories
+    from unisafe_jax.reachability import api as R
+
+    n, t = 6, 5
+    rng = np.random.default_rng(0)
+    act = rng.uniform(0.2, 1.0, (n, t, 2)).astype(np.float32)
+    label = np.ones((n, t), np.int8)
+    label[:3, -1] = -1                                   # the first three trajectories end in a failure
+    act[:3, :, 0] *= -1                                  # ... and their recorded actions have a[0] < 0
+    traj = Trajectories(obs={"x": np.zeros((n, t, 1), np.float32)}, action=act, label=label,
+                        state=np.zeros((n, t, 1), np.float32), is_first=np.arange(t)[None].repeat(n, 0) == 0,
+                        is_last=np.arange(t)[None].repeat(n, 0) == t - 1, length=np.full(n, t, np.int32))
+    wm = types.SimpleNamespace(encode=lambda tr, key: {"feat": np.zeros((n, t, 3), np.float32)})
+    value = types.SimpleNamespace(discrete=False, q=lambda f, a: a[:, 0], value=lambda f: jnp.zeros(f.shape[:1]))
+    delta, bacc, source = R._delta(value, wm, traj, jax.random.PRNGKey(0))
+    assert bacc == pytest.approx(1.0) and "a_data" in source
+    assert -0.2 <= delta < 0.2 + 1e-6

@@ -133,3 +133,31 @@ def test_world_model_filter_end_to_end(wm):
     q_all = ddqn.q_values(qp, qcfg, 3, get_feat(st.latent))[:3]
     expect = np.where(np.asarray(q_all[:, 0]) > 0.0, 0, np.asarray(jnp.argmax(q_all, -1)))
     np.testing.assert_array_equal(np.asarray(a_exec)[:3], expect)
+
+
+def test_action_dims_hold_the_rest_at_the_starts_data_action(wm):
+    """Block task (issue 30): the solver sets the first action_dims world-model dimensions; the others
+    (the gripper) stay at the start's data command for the whole rollout."""
+    from unisafe_jax.world_model import initial_state
+
+    cfg, params = wm
+    pool = _pool(cfg)
+    data_a = jnp.tile(jnp.array([[0.0, 0.0, 0.7]]), (16, 1)).at[::2, 2].set(-0.4)
+    pool = pool.replace(action=data_a)
+    env = latent_env(params, cfg, u_apply, {"w": jnp.float32(0.5)}, pool, EPS, KAPPA, horizon=5, sample=False,
+                     action_dims=2)
+    assert env.action_dim == 2 and not env.discrete
+    s = env.reset(jax.random.PRNGKey(2), 8)
+    hold = np.asarray(s.inner["action"])[:, 2]
+    a = jnp.full((8, 2), 0.3)
+    for k in range(2):
+        z = initial_state(cfg, (8,)).replace(stoch=s.inner["stoch"], deter=s.inner["deter"])
+        full = jnp.concatenate([a, jnp.asarray(hold)[:, None]], -1)
+        s, tr = env.step(s, a, jax.random.PRNGKey(3 + k))
+        prior = img_step(params, cfg, z, full, jax.random.PRNGKey(0), sample=False)
+        np.testing.assert_allclose(np.asarray(tr.next_obs), np.asarray(get_feat(prior)), atol=1e-5)
+        u = 0.5 * jnp.mean(get_feat(z) ** 2, -1) + full[:, 2]            # the toy u reads the held dim
+        np.testing.assert_allclose(np.asarray(tr.margin), np.asarray(jnp.minimum(
+            failure_margin(params, cfg, get_feat(prior)), KAPPA * jnp.clip(EPS - u, -1, 1))), atol=1e-5)
+    with pytest.raises(ValueError, match="data's actions"):
+        latent_env(params, cfg, u_apply, {"w": jnp.float32(0.5)}, _pool(cfg), EPS, KAPPA, action_dims=2)

@@ -60,6 +60,7 @@ class ReachabilityConfig:
     action_dims: int | None = None
     max_action: float | None = None
     sample: bool | None = None
+    gamma_schedule: str | None = None   # SAC: "step" | "loglinear" (None: the solver config's)
 
     def __post_init__(self):
         from unisafe_jax.reachability.env import TIME_LIMITS
@@ -259,6 +260,10 @@ def resolve_solver(config: ReachabilityConfig, discrete: bool, action_dim: int):
         if solver != "sac":
             raise ValueError("max_action bounds a SAC actor's actions; DDQN has a discrete action set")
         changes["max_action"] = config.max_action
+    if config.gamma_schedule is not None:
+        if solver != "sac":
+            raise ValueError("gamma_schedule is SAC's; DDQN has a fixed gamma")
+        changes["gamma_schedule"] = config.gamma_schedule
     return solver, dataclasses.replace(sc, **changes)
 
 

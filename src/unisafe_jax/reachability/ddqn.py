@@ -8,7 +8,12 @@ loop runs as ``lax.scan`` inside ``jit``; :func:`ddqn_train` wraps chunks of it 
 logging and resumable orbax checkpoints.
 
 Target (Double DQN): ``a* = argmax_a Q_online(z', a)``, ``V' = Q_target(z', a*)``,
-``y = safety_target(l', V', gamma, terminal)``. Outputs: ``Q(z, .)`` (B, nA), ``V(z) = max_a Q``,
+``y = safety_target(l', V', gamma, terminal)``. gamma stays the authors' 0.9999 (issue 30): with the
+imagined episode ending at its 20-step horizon (``env.time_limit="terminal"``, the default) the
+horizon, not gamma, bounds what the value remembers -- ``gamma ** 20 = 0.998`` -- and the toy
+model of :mod:`unisafe_jax.evaluation.exceedance` tolerates an i.i.d. exceedance rate of 2.9 % at
+gamma 0.9999 (3.3 % at 0.99, 5.1 % at 0.95), against 0.008 % with the old bootstrapped time limit.
+Outputs: ``Q(z, .)`` (B, nA), ``V(z) = max_a Q``,
 ``pi_safe(z) = argmax_a Q``.
 """
 

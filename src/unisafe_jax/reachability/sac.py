@@ -1,7 +1,7 @@
 """Soft Actor-Critic for the discounted safety Bellman equation (continuous actions), in imagination.
 
 Paper settings (``paper`` preset): actor and critics 4 x 512 LayerNorm ReLU, AdamW 1e-4 for both,
-gamma annealed 0.85 -> 0.9999, batch 512, 30-step imagination, one update per imagined step
+gamma 0.85 -> goal 0.9999 on the authors' step schedule (0.988 after 200k updates), batch 512, 30-step imagination, one update per imagined step
 (200k updates, buffer 500k in the table). Two critics with **separate** parameters: one
 :class:`~networks.Critic` module whose parameters are stacked along a leading axis of size 2 and
 vmapped -- two independent trunks, initialised with different keys (the authors' code shares one
