@@ -114,6 +114,8 @@ def add_args(parser) -> None:
     g.add_argument("--num-train", type=int, default=None, help="training trajectories")
     g.add_argument("--eval-envs", type=int, default=None, help="closed-loop initial conditions")
     g.add_argument("--image-size", type=int, choices=(64, 128), default=None)
+    g.add_argument("--num-id-eval", type=int, default=None,
+                   help="held-out ID trajectories collected as their own split (0: hold 20 %% of calibration out)")
     h = parser.add_argument_group("value function (issue 30; defaults: the new behaviour)")
     h.add_argument("--time-limit", choices=("terminal", "bootstrap"), default=None,
                    help="imagined episodes end at their horizon (terminal, default) or bootstrap (the old time limit)")
@@ -145,9 +147,9 @@ def sizes_from_args(args) -> Sizes:
 
     sizes = select_preset(SIZES, args.preset)
     over = {k: getattr(args, k) for k in ("wm_steps", "uq_steps", "reach_updates", "num_train", "eval_envs",
-                                         "image_size") if getattr(args, k, None) is not None}
+                                         "image_size", "num_id_eval") if getattr(args, k, None) is not None}
     for k, v in over.items():
-        if v < 1:
+        if v < (0 if k == "num_id_eval" else 1):
             raise ValueError(f"--{k.replace('_', '-')} must be >= 1, got {v}")
     if "eval_envs" in over:
         over["eval_batch"] = min(sizes.eval_batch, over["eval_envs"])

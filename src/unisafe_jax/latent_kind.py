@@ -7,20 +7,41 @@ minimum over time, so one exceedance in an imagined rollout makes a state unsafe
 scores ``u`` or learns from it must see the same kind of latent, or the imagined exceedance rate
 must be shown (``python -m experiments.exceedance_rates``) to stay within 2 alpha_trans.
 
-Stage                                     latent                         where
-----------------------------------------  -----------------------------  -------------------------------------------
-ensemble training (input normalisation)   posterior MEANS                ``UncertaintyConfig.sample_posterior=False``
-eps_hat calibration, ID FPR               posterior MEANS                ``uncertainty.api.fit`` (always means)
-imagination (value training, critic in)   prior, :data:`IMAGINATION_SAMPLE` ``ReachabilityConfig.sample`` (None: this)
-imagination start pools                   posterior MEANS                ``pool_from_encoded`` / ``rendered_start_pool``
-runtime filter                            posterior MEANS                ``filter.world_model_fns`` (``sample=False``)
+**The choice: means everywhere.** Every stage sees the mean of its distribution over latents:
 
-``IMAGINATION_SAMPLE``: see the value below and its comment for the measurement that chose it.
+==========================================  ==============================  ==============================================
+stage                                       latent                          where
+==========================================  ==============================  ==============================================
+ensemble training (its input normalisation) posterior means                 ``UncertaintyConfig.sample_posterior=False``
+eps_hat calibration, ID false-positive rate posterior means                 ``uncertainty.api.fit`` (always means)
+imagination start pools                     posterior means                 ``pool_from_encoded`` / ``rendered_start_pool``
+imagination (u, l_z, the critic's inputs)   prior means (:data:`IMAGINATION_SAMPLE`)  ``ReachabilityConfig.sample`` (None: this)
+LOMPO's imagination (reward head, penalty)  prior means (:data:`IMAGINATION_SAMPLE`)  ``offline_rl.lompo`` ``sample`` (None: this)
+runtime filter                              posterior means                 ``filter.world_model_fns`` (``sample=False``)
+==========================================  ==============================  ==============================================
+
+Imagination can only be the prior, so "one kind" means the prior's mean where the data stages use
+the posterior's mean: deterministic latents of the same construction (``stoch`` = the Gaussian's
+mean, or the categorical's mode) that the ensemble was trained on, eps_hat calibrated on, and the
+filter queries the critic on. Prior *samples* (the old default, ``sample=True``) add the prior's
+noise (``min_std`` 0.1 per stochastic dimension) to every imagined step: inputs the ensemble never
+saw, scored against a threshold calibrated without that noise.
+
+The measurement (``experiments.exceedance_rates``, quick presets, 2026-12-18, 2-core CPU): on the
+block task's quick model (log |JRD|, eps_hat 2.39, held-out ID trajectories, 30 imagined steps from
+step 5) 2.0 % of posterior transitions exceed eps_hat, 2.7 % of imagined ones with prior samples
+(20 % of the windows cross at least once) and 0.0 % with prior means (no window crosses): means stay
+within 2 alpha_trans, samples reach it. On the Dubins OOD-only quick model the issue measured 7 %
+(means) / 22 % (samples) at imagination step 10 and 48 % / 63 % at step 19: means are closer to the
+calibration kind there too, but neither stays within 2 alpha_trans past ~10 steps -- that part is
+the world model's drift (issue 29), which a latent kind cannot fix; the terminal horizon and gamma
+(:mod:`unisafe_jax.reachability.env`, :mod:`unisafe_jax.reachability.sac`) bound how much of it the
+value remembers. ``sample=True`` stays available as an option (``ReachabilityConfig(sample=True)``).
 """
 
 from __future__ import annotations
 
-# Imagination on prior means (False) or prior samples (True). Placeholder: decided by measurement.
-IMAGINATION_SAMPLE = True
+# Imagination on prior means (False) or prior samples (True): means (the module docstring says why).
+IMAGINATION_SAMPLE = False
 
 __all__ = ["IMAGINATION_SAMPLE"]

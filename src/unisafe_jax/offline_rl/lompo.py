@@ -78,10 +78,15 @@ class PenalizedEnvParams:
 
 
 def penalized_env(world_model, uncertainty, reward: RewardModel, starts: StartPool, penalty: float,
-                  horizon: int = 30, sample: bool = True) -> ImaginationEnv:
+                  horizon: int = 30, sample: bool | None = None) -> ImaginationEnv:
     """Imagination env whose transition "margin" is the penalised reward ``r_hat(z, a) - penalty u(z, a) / s``
     of the transition from ``z`` under ``a`` (solver actions (B, A) in [-1, 1], fed to the world
-    model as they are). ``uncertainty`` None: no penalty (``penalty`` must then be 0)."""
+    model as they are). ``uncertainty`` None: no penalty (``penalty`` must then be 0). sample: prior
+    samples or means (None: :data:`unisafe_jax.latent_kind.IMAGINATION_SAMPLE`, the kind the reward
+    head and the ensemble were fit on)."""
+    from unisafe_jax.latent_kind import IMAGINATION_SAMPLE
+
+    sample = IMAGINATION_SAMPLE if sample is None else bool(sample)
     from unisafe_jax.world_model import get_feat, img_step, initial_state
 
     wm_config = world_model.config
