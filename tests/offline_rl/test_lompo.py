@@ -35,7 +35,7 @@ def _const_env(reward_fn, terminal: bool, horizon: int):
     def step(p, inner, action, key):
         return inner, reward_fn(action), jnp.full(action.shape[:1], terminal), {}
     return ImaginationEnv(params={}, reset_fn=reset, obs_fn=lambda p, s: s, step_fn=step, obs_dim=1,
-                          horizon=horizon, action_dim=1)
+                          horizon=horizon, action_dim=1, time_limit="bootstrap")   # a truncation, as lompo's env
 
 
 SMALL = dataclasses.replace(sac.PRESETS["smoke"], target="return", num_updates=2000, chunk_updates=1000,

@@ -161,3 +161,26 @@ def test_action_dims_hold_the_rest_at_the_starts_data_action(wm):
             failure_margin(params, cfg, get_feat(prior)), KAPPA * jnp.clip(EPS - u, -1, 1))), atol=1e-5)
     with pytest.raises(ValueError, match="data's actions"):
         latent_env(params, cfg, u_apply, {"w": jnp.float32(0.5)}, _pool(cfg), EPS, KAPPA, action_dims=2)
+
+
+def test_default_imagination_is_the_prior_mean(wm):
+    """Issue 30 (latent_kind): by default the value trains on prior MEANS, the kind eps_hat is calibrated
+    on (posterior means) -- two different step keys give the same imagined latent; sample=True differs."""
+    import types
+
+    from unisafe_jax.latent_kind import IMAGINATION_SAMPLE
+    from unisafe_jax.reachability import api as R
+
+    cfg, params = wm
+    model = types.SimpleNamespace(config=cfg, params=params)
+    assert IMAGINATION_SAMPLE is False
+    outs = {}
+    for sample in (None, True):
+        env, info = R.make_env(R.ReachabilityConfig(variant="latentsafe", sample=sample), model, None, _pool(cfg),
+                               discrete=True)
+        s = env.reset(jax.random.PRNGKey(2), 8)
+        a = jnp.zeros((8,), jnp.int32)
+        outs[sample] = [np.asarray(env.step(s, a, jax.random.PRNGKey(k))[1].next_obs) for k in (3, 4)]
+        assert info["imagination_sample"] is bool(sample)
+    np.testing.assert_allclose(outs[None][0], outs[None][1])
+    assert np.abs(outs[True][0] - outs[True][1]).max() > 1e-3
