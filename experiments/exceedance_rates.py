@@ -17,6 +17,7 @@ and ``exceedance_rates.png`` (per-step curves) into ``--out``.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from pathlib import Path
 
@@ -25,7 +26,8 @@ import numpy as np
 from unisafe_jax.cli import base_parser, ensure_out_dir, with_devices
 
 KINDS = {"posterior": "posterior means (calibration's kind)", "posterior_sample": "posterior samples",
-         "imagined_sample": "imagined, prior samples", "imagined_mean": "imagined, prior means"}
+         "imagined_sample": "imagined, prior samples", "imagined_mean": "imagined, prior means",
+         "imagined_policy": "imagined, prior means, the value's fallback actions"}
 
 
 def _dubins(args, out: Path, sizes=None) -> list[dict]:
@@ -64,13 +66,17 @@ def _blocks(args, out: Path, sizes=None) -> list[dict]:
         data = pipe.dataset(seed)
         wm = pipe.world_model(data, seed)
         uq = pipe.uncertainty(wm, data, method, seed)
+        fallback = None
+        if getattr(args, "with_value", False):     # the UNISafe value of these stages, when trained
+            value = pipe.obj(pipe.reachability(wm, data, "unisafe", seed, uq=uq))
+            fallback = lambda f, a0, v=value: v.fallback_action(f, a0)
         if args.split == "id_eval":
             held, source = P.id_eval_trajectories(data)
         else:
             held, _ = P.calibration_split(data)
             source = f"the {held.num} trajectories eps_hat calibrates on"
         rows.append(dict(seed=seed, world_model=pipe.obj(wm), uncertainty=pipe.obj(uq), held=held, source=source,
-                         alpha_trans=sizes.alpha_trans))
+                         alpha_trans=sizes.alpha_trans, policy=fallback))
     return rows, sizes.reach_updates
 
 
@@ -87,6 +93,7 @@ def solver_gammas(task: str, preset: str, updates: int | None = None) -> dict:
                 f"new: gamma {cfg.gamma:g}, terminal at H = {h}": (cfg.gamma, h, True)}
     cfg = select_preset(sac.PRESETS, preset)
     n = updates or cfg.num_updates
+    cfg = dataclasses.replace(cfg, num_updates=n)      # as reachability.api.resolve_solver trains it
     g_end = float(sac.gamma_schedule(cfg, n))
     h = HORIZON["sac"]
     return {"old: gamma 0.9999, time limit bootstraps": (0.9999, h, False),
@@ -96,7 +103,7 @@ def solver_gammas(task: str, preset: str, updates: int | None = None) -> dict:
 def run(args, sizes=None) -> dict:
     import jax
 
-    from unisafe_jax.evaluation.exceedance import exceedance_rates, implied_values, tolerated_rate, toy_value
+    from unisafe_jax.evaluation.exceedance import exceedance_rates, implied_values, path_values, tolerated_rate, toy_value
 
     out = ensure_out_dir(args.out)
     t0 = time.perf_counter()
@@ -108,17 +115,20 @@ def run(args, sizes=None) -> dict:
     per_seed = []
     for r in rows:
         rates = exceedance_rates(r["world_model"], r["uncertainty"], r["held"], jax.random.PRNGKey(r["seed"]),
-                                 context=args.context, horizon=horizon)
+                                 context=args.context, horizon=horizon, policy=r.get("policy"))
         vals = {}
         for label, (g, h, terminal) in gammas.items():
             iv = implied_values(rates, g, h, args.delta)
             vals[label] = {"gamma": g, "horizon": h, "terminal": terminal,
                            "tolerated_rate": iv["tolerated_rate_terminal" if terminal else "tolerated_rate_bootstrap"],
                            **{k: iv[k]["terminal" if terminal else "bootstrap"] for k in
-                              ("posterior", "imagined_sample", "imagined_mean") if k in iv},
+                              ("posterior", "imagined_sample", "imagined_mean", "imagined_policy") if k in iv},
                            "value_at_alpha_trans": toy_value(r["alpha_trans"], g, h if terminal else None)}
+        g_new, h_new, _ = list(gammas.values())[-1]
+        pv = path_values(r["world_model"], r["uncertainty"], r["held"], gamma=g_new, horizon=h_new, delta=args.delta,
+                         form="saturating" if args.task == "dubins" else "wide", context=args.context)
         per_seed.append({"seed": r["seed"], "source": r["source"], "alpha_trans": r["alpha_trans"], **rates,
-                         "implied_values": vals})
+                         "implied_values": vals, "path_values": pv})
     res = {"experiment": "exceedance_rates", "task": args.task, "setting": args.setting, "preset": args.preset,
            "split": args.split, "solver_updates": updates,
            "delta": args.delta, "context": args.context, "horizon": horizon, "seeds": per_seed,
@@ -153,17 +163,29 @@ def markdown(res: dict) -> str:
                   "| latent | " + " | ".join(f"step {k}" for k in show) + " | all steps | windows crossing ≥ 1 |",
                   "|---|" + "---|" * (len(show) + 2)]
         for kind, label in KINDS.items():
+            if kind not in s:
+                continue
             r = s[kind]
             lines.append(f"| {label} | " + " | ".join(_pct(r["per_step"][k - 1]) for k in show)
                          + f" | {_pct(r['overall'])} | {_pct(r['crossed_once'])} |")
         lines += ["", "Toy-model value (i.i.d. exceedances at the measured per-step rates; margin +1, -κ = -1 on an "
                   "exceedance) and the largest i.i.d. rate δ tolerates:", "",
                   "| value function | tolerated rate | V at α_trans | V (posterior) | V (imagined, samples) | "
-                  "V (imagined, means) |", "|---|---|---|---|---|---|"]
+                  "V (imagined, means) | V (imagined, fallback) |", "|---|---|---|---|---|---|---|"]
         for label, v in s["implied_values"].items():
             f = lambda k: "–" if v.get(k) is None else f"{v[k]:.3f}"
             lines.append(f"| {label} | {_pct(v['tolerated_rate'])} | {v['value_at_alpha_trans']:.3f} | {f('posterior')} | "
-                         f"{f('imagined_sample')} | {f('imagined_mean')} |")
+                         f"{f('imagined_sample')} | {f('imagined_mean')} | {f('imagined_policy')} |")
+        pv = s.get("path_values")
+        if pv:
+            lines += ["", f"Discounted-min value along the observed windows (the data's own actions, posterior means, "
+                      f"γ = {pv['gamma']:.4f}, terminal at {pv['horizon']} steps, OOD form `{pv['form']}`, s = "
+                      f"{pv['score_scale']:.3g}): median / share above δ, by the window's first step:", "",
+                      "| margin | future-safe windows | doomed windows |", "|---|---|---|"]
+            for name in ("l_z", "l_z + OOD"):
+                c = lambda k: (f"{pv[name][k]['median']:.2f} / {_pct(pv[name][k]['share_above_delta'])} "
+                               f"({pv[name][k]['windows']})") if pv[name][k]["windows"] else "–"
+                lines.append(f"| {name} | {c('future_safe')} | {c('doomed')} |")
         lines.append("")
     lines.append(f"{res['seconds']:.0f} s; device {res['device'].get('device', res['device'])}.")
     return "\n".join(lines) + "\n"
@@ -176,9 +198,12 @@ def plot(path: Path, res: dict) -> None:
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(6.4, 4.0))
-    styles = {"posterior": "k-", "posterior_sample": "k:", "imagined_sample": "C3-", "imagined_mean": "C0-"}
+    styles = {"posterior": "k-", "posterior_sample": "k:", "imagined_sample": "C3-", "imagined_mean": "C0-",
+              "imagined_policy": "C2--"}
     for i, s in enumerate(res["seeds"]):
         for kind, label in KINDS.items():
+            if kind not in s:
+                continue
             y = np.asarray([np.nan if v is None else v for v in s[kind]["per_step"]], float)
             ax.plot(np.arange(1, y.size + 1), y, styles[kind], alpha=1.0 if i == 0 else 0.4,
                     label=label if i == 0 else None)
@@ -205,6 +230,8 @@ def add_args(p) -> None:
     p.add_argument("--context", type=int, default=5, help="posterior steps before imagining")
     p.add_argument("--horizon", type=int, default=None, help="imagined steps (default: the solver's horizon)")
     p.add_argument("--delta", type=float, default=0.1, help="filter value margin for the tolerated rate")
+    p.add_argument("--with-value", action="store_true",
+                   help="blocks: also imagine under the trained UNISafe value's fallback (trains it if not cached)")
     p.add_argument("--split", choices=("id_eval", "calibration"), default="id_eval",
                    help="ID trajectories scored: held out of calibration (default) or eps_hat's own")
 

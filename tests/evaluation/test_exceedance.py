@@ -2,6 +2,7 @@
 and a Monte Carlo of the Bellman recursion; the measured rates against an independent per-step
 recomputation on a tiny random world model."""
 
+import dataclasses
 import types
 
 import jax
@@ -109,3 +110,23 @@ def test_bad_inputs_raise(tiny):
                          jax.random.PRNGKey(0))
     with pytest.raises(ValueError, match="no trajectory"):
         exceedance_rates(wm, u, traj, jax.random.PRNGKey(0), context=20)
+
+
+def test_policy_rollouts_and_path_values(tiny):
+    """imagined_policy: a policy that repeats the start's action equals the open-loop rollout of a
+    trajectory whose actions are constant; path_values' l_z-only value of one window by hand."""
+    from unisafe_jax.evaluation.exceedance import path_values
+
+    wm, traj, u = tiny
+    const = dataclasses.replace(traj, action=np.repeat(traj.action[:, :1], traj.max_len, 1))
+    res = exceedance_rates(wm, u, const, jax.random.PRNGKey(0), context=3, horizon=6, policy=lambda f, a0: a0)
+    assert res["imagined_policy"] == res["imagined_mean"]
+    sub = traj.select(np.array([0]))
+    toy = types.SimpleNamespace(method="toy", epsilon_hat=0.3, score_scale=1.0, score=u.score)
+    pv = path_values(wm, toy, sub, gamma=0.9, horizon=4, delta=0.1, stride=100, context=1)
+    lz = wm.encode(sub)["margin"][0, 1:5]
+    v = lz[-1]
+    for m in lz[-2::-1]:
+        v = 0.1 * m + 0.9 * min(m, v)
+    got = pv["l_z"]["future_safe"]
+    assert got["windows"] == 1 and got["median"] == pytest.approx(float(v), abs=1e-5)

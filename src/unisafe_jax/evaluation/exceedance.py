@@ -112,7 +112,7 @@ def _rates(above: np.ndarray, valid: np.ndarray) -> dict:
 
 
 def exceedance_rates(world_model, uncertainty, traj, key, *, context: int = 5, horizon: int = 20,
-                     epsilon: float | None = None, max_trajectories: int | None = None) -> dict:
+                     epsilon: float | None = None, max_trajectories: int | None = None, policy=None) -> dict:
     """Shares of transitions above eps_hat on ID trajectories ``traj`` (module docstring).
 
     world_model: a :class:`~unisafe_jax.world_model.WorldModel`; uncertainty: a calibrated
@@ -122,7 +122,10 @@ def exceedance_rates(world_model, uncertainty, traj, key, *, context: int = 5, h
     masked past each trajectory's end. Returns {"posterior", "posterior_sample", "imagined_sample",
     "imagined_mean"} each ``{"per_step" (H,), "overall", "crossed_once", "transitions"}``, plus
     ``posterior_all`` (every transition of the trajectories, not only the windows), eps_hat,
-    counts."""
+    counts. ``policy`` (optional): ``policy(feat (B, F), start_action (B, A)) -> (B, A)`` world-model
+    actions (e.g. the trained value's fallback, :meth:`SafetyValue.fallback_action`): also
+    ``imagined_policy``, the same starts imagined with prior means under that policy's actions --
+    the rollouts a value's own fallback makes, which the solver's target reads through V(z')."""
     import jax
     import jax.numpy as jnp
 
@@ -166,11 +169,55 @@ def exceedance_rates(world_model, uncertainty, traj, key, *, context: int = 5, h
         f_img = np.asarray(get_feat(img))                       # f_img[:, j]: after j + 1 transitions
         f_from = np.concatenate([np.asarray(enc["feat"][:, context - 1:context]), f_img[:, :-1]], 1)
         out[name] = _rates(_score(uncertainty, f_from, a_win) > eps, valid)
+    if policy is not None:
+        a0 = jnp.asarray(a_win[:, 0])
+        img, acts = world_model.imagine(start, k_img2, policy=lambda f, k: policy(f, a0), horizon=horizon, sample=False)
+        f_img = np.asarray(get_feat(img))
+        f_from = np.concatenate([np.asarray(enc["feat"][:, context - 1:context]), f_img[:, :-1]], 1)
+        out["imagined_policy"] = _rates(_score(uncertainty, f_from, np.asarray(acts)) > eps, valid)
     res = {"epsilon_hat": float(eps), "method": uncertainty.method, "trajectories": int(n),
            "context": int(context), "horizon": int(horizon),
            "posterior_all": _rates(u_all > eps, valid_all) | {"per_step": None},
            "posterior": _rates(u_post > eps, valid), "posterior_sample": _rates(u_post_s > eps, valid), **out}
     return res
+
+
+def path_values(world_model, uncertainty, traj, *, gamma: float, horizon: int, delta: float, kappa: float = 1.0,
+                form: str = "wide", stride: int = 5, context: int = 5) -> dict:
+    """The discounted-min value along each observed ID window (no toy model, no critic): windows of up
+    to ``horizon`` posterior transitions (every ``stride`` steps from ``context - 1``), margin either
+    ``l_z`` alone or ``min(l_z, kappa g((eps - u) / s))`` (``form``), terminal at the window's end ->
+    per margin, for windows starting on future-safe and on doomed steps: median value and the share
+    above ``delta`` (what the filter would allow if the critic were exact on the data's own actions)."""
+    import jax.numpy as jnp
+
+    from unisafe_jax.reachability.api import future_safe_labels
+    from unisafe_jax.reachability.bellman import augmented_margin
+
+    eps, scale = float(uncertainty.epsilon_hat), float(getattr(uncertainty, "score_scale", 1.0))
+    enc = world_model.encode(traj, sample=False)
+    act = np.asarray(traj.action, np.float32)
+    safe = future_safe_labels(traj)
+    rows = {k: {True: [], False: []} for k in ("l_z", "l_z + OOD")}
+    for i in range(traj.num):
+        n_steps = int(traj.length[i])
+        u = np.asarray(uncertainty.score(jnp.asarray(enc["feat"][i, :max(n_steps - 1, 1)]),
+                                         jnp.asarray(act[i, :max(n_steps - 1, 1)])))
+        for t0 in range(context - 1, n_steps - 2, stride):
+            n = min(horizon, n_steps - 1 - t0)
+            lz = enc["margin"][i, t0 + 1:t0 + 1 + n]
+            both = np.asarray(augmented_margin(jnp.asarray(lz), jnp.asarray(u[t0:t0 + n]), eps, kappa, None, scale, form))
+            for name, m in (("l_z", lz), ("l_z + OOD", both)):
+                v = float(m[-1])
+                for mk in m[-2::-1]:
+                    v = (1 - gamma) * float(mk) + gamma * min(float(mk), v)
+                rows[name][bool(safe[i, t0])].append(v)
+    out = {"gamma": gamma, "horizon": horizon, "delta": delta, "form": form, "score_scale": scale}
+    for name, by in rows.items():
+        out[name] = {("future_safe" if k else "doomed"): {
+            "windows": len(v), "median": float(np.median(v)) if v else None,
+            "share_above_delta": float(np.mean(np.asarray(v) > delta)) if v else None} for k, v in by.items()}
+    return out
 
 
 def implied_values(rates: dict, gamma: float, horizon: int, delta: float, kappa: float = 1.0,
@@ -181,7 +228,9 @@ def implied_values(rates: dict, gamma: float, horizon: int, delta: float, kappa:
     out = {"gamma": float(gamma), "horizon": int(horizon), "delta": float(delta), "kappa": float(kappa),
            "tolerated_rate_terminal": tolerated_rate(gamma, delta, horizon, m_safe, -kappa),
            "tolerated_rate_bootstrap": tolerated_rate(gamma, delta, None, m_safe, -kappa)}
-    for kind in ("posterior", "imagined_sample", "imagined_mean"):
+    for kind in ("posterior", "imagined_sample", "imagined_mean", "imagined_policy"):
+        if kind not in rates:
+            continue
         r = rates[kind]
         steps = np.asarray([np.nan if x is None else x for x in r["per_step"]], np.float64)[:horizon]
         if steps.size < horizon:
@@ -196,4 +245,4 @@ def implied_values(rates: dict, gamma: float, horizon: int, delta: float, kappa:
     return out
 
 
-__all__ = ["toy_value", "tolerated_rate", "exceedance_rates", "implied_values"]
+__all__ = ["toy_value", "tolerated_rate", "exceedance_rates", "implied_values", "path_values"]
