@@ -98,6 +98,8 @@ def add_budget_args(parser) -> None:
     g.add_argument("--wm-steps", type=int, default=None, help="world-model training steps")
     g.add_argument("--uq-steps", type=int, default=None, help="ensemble / flow training steps")
     g.add_argument("--reach-updates", type=int, default=None, help="DDQN updates")
+    g.add_argument("--time-limit", choices=("terminal", "bootstrap"), default=None,
+                   help="imagined episodes end at their horizon (terminal, default) or bootstrap (the old time limit)")
     g.add_argument("--dry-run", action="store_true",
                    help="time a few steps of every trainable stage on this device, print the estimated "
                         "wall-clock per stage for the planned sizes and seeds, and stop (with --time-budget: "
@@ -238,10 +240,11 @@ class Pipeline(StageCache):
 
     rev = STAGE_REV
 
-    def __init__(self, out: Path, sizes: Sizes, progress: bool = False):
+    def __init__(self, out: Path, sizes: Sizes, progress: bool = False, reach_overrides: dict | None = None):
         super().__init__(out, log=log)
         self.sizes = sizes
         self.progress = progress
+        self.reach_overrides = dict(reach_overrides or {})   # further ReachabilityConfig fields (time_limit)
 
     # --- stages ---------------------------------------------------------------------------------
 
@@ -387,7 +390,7 @@ class Pipeline(StageCache):
 
         s = self.sizes
         config = R.ReachabilityConfig(variant=variant, solver="ddqn", preset=s.stage_preset, epsilon=epsilon,
-                                      updates=s.reach_updates, **config_overrides)
+                                      updates=s.reach_updates, **{**self.reach_overrides, **config_overrides})
         key_cfg = {"wm": wm["hash"], "uq": uq["hash"] if uq else None, "seed": seed, "failure": failure,
                    "render_starts": s.render_starts, "config": _key_of(config)}
         model = self.obj(wm)
@@ -419,7 +422,7 @@ class Pipeline(StageCache):
 
         s = self.sizes
         config = R.ReachabilityConfig(variant=variant, solver="ddqn", preset=s.stage_preset, epsilon=epsilon,
-                                      updates=s.reach_updates, **config_overrides)
+                                      updates=s.reach_updates, **{**self.reach_overrides, **config_overrides})
         key_cfg = {"wm": [w["hash"] for w in wms], "uq": [u["hash"] for u in uqs] if uqs else None,
                    "seeds": list(seeds), "failure": failure, "render_starts": s.render_starts,
                    "config": _key_of(config), "vmapped": True}
@@ -494,11 +497,12 @@ def start(parser, args, sizes: Sizes, failure: str, experiment: str, variants: i
     :func:`experiments._budget.estimate`) whose training lengths the pipeline then trains."""
     if args.seeds < 1:
         parser.error("--seeds must be >= 1")
+    over = {"time_limit": args.time_limit} if getattr(args, "time_limit", None) else None
     if getattr(args, "time_budget", None) is not None:
         from experiments._plan import BudgetError
 
         try:
-            return _start_budgeted(args, sizes, failure, experiment, variants, methods, estimate_kw)
+            return _start_budgeted(args, sizes, failure, experiment, variants, methods, estimate_kw, over)
         except BudgetError as e:
             parser.error(str(e))
     if getattr(args, "dry_run", False):
@@ -508,7 +512,7 @@ def start(parser, args, sizes: Sizes, failure: str, experiment: str, variants: i
         print(_budget.table(est), flush=True)
         raise SystemExit(0)
     return start_run(sizes, args.out, [args.seed + i for i in range(args.seeds)], failure, experiment,
-                     progress=args.progress)
+                     progress=args.progress, reach_overrides=over)
 
 
 def budget_key(experiment: str, sizes: Sizes, seeds, variants: int, methods: int, estimate_kw: dict) -> dict:
@@ -519,12 +523,13 @@ def budget_key(experiment: str, sizes: Sizes, seeds, variants: int, methods: int
 
 
 def _start_budgeted(args, sizes: Sizes, failure: str, experiment: str, variants: int, methods: int,
-                    estimate_kw: dict) -> Run:
+                    estimate_kw: dict, reach_overrides: dict | None = None) -> Run:
     from experiments import _budget, _plan
 
     t0 = time.perf_counter()
     seeds = [args.seed + i for i in range(args.seeds)]
-    run = start_run(sizes, args.out, seeds, failure, experiment, progress=args.progress)
+    run = start_run(sizes, args.out, seeds, failure, experiment, progress=args.progress,
+                    reach_overrides=reach_overrides)
     setting = "ood_only" if failure == "bands" else "obstacle"
     key = budget_key(experiment, sizes, seeds, variants, methods, estimate_kw)
     probe = lambda: _budget.estimate(sizes, len(seeds), variants, methods, setting=setting, gt=run.gt, **estimate_kw)
@@ -538,7 +543,8 @@ def _start_budgeted(args, sizes: Sizes, failure: str, experiment: str, variants:
     return run
 
 
-def start_run(sizes: Sizes, out, seeds, failure: str, experiment: str, progress: bool = False) -> Run:
+def start_run(sizes: Sizes, out, seeds, failure: str, experiment: str, progress: bool = False,
+              reach_overrides: dict | None = None) -> Run:
     """The Python-API start of a Dubins experiment: output directory, stage cache, ground truth."""
     from unisafe_jax.cli import claim_out_dir, ensure_out_dir
 
@@ -548,7 +554,7 @@ def start_run(sizes: Sizes, out, seeds, failure: str, experiment: str, progress:
     out = ensure_out_dir(out)   # locked, provenance recorded; the stage cache recomputes what changed
     claim_out_dir(out, {"sizes": sizes, "seeds": seeds, "failure": failure}, f"experiments.{experiment}", "history")
     t_start = time.perf_counter()
-    pipe = Pipeline(out, sizes, progress=progress)
+    pipe = Pipeline(out, sizes, progress=progress, reach_overrides=reach_overrides)
     gt_rec = pipe.groundtruth(failure)
     return Run(out, seeds, pipe, gt_rec, pipe.obj(gt_rec), t_start, experiment, sizes.stage_preset)
 

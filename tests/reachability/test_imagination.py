@@ -45,10 +45,20 @@ def test_latent_step_margin_matches_definition(wm):
     np.testing.assert_allclose(np.asarray(tr.margin), np.asarray(jnp.minimum(l_z, KAPPA * (EPS - u))), atol=1e-5)
     np.testing.assert_allclose(np.asarray(tr.next_obs), np.asarray(get_feat(prior)), atol=1e-5)
     assert tr.obs.shape == (8, 8 + cfg.deter) and not bool(tr.done.any())
-    # fixed horizon 3: done on the third step, then auto-reset (t back to 0, obs from the pool)
-    s2, _ = env.step(s1, a, jax.random.PRNGKey(4))
+    # fixed horizon 3: done on the third step, then auto-reset (t back to 0, obs from the pool); by
+    # default (issue 30) the horizon ENDS the episode: the last step is terminal (target = margin alone)
+    s2, tr2 = env.step(s1, a, jax.random.PRNGKey(4))
     s3, tr3 = env.step(s2, a, jax.random.PRNGKey(5))
-    assert bool(tr3.done.all()) and not bool(tr3.terminal.any()) and int(s3.t.max()) == 0
+    assert not bool(tr2.terminal.any()) and not bool(tr2.done.any())
+    assert bool(tr3.done.all()) and bool(tr3.terminal.all()) and int(s3.t.max()) == 0
+    # the old time limit: done but not terminal (the target bootstraps)
+    env_b = latent_env(params, cfg, u_apply, {"w": jnp.float32(0.5)}, _pool(cfg), EPS, KAPPA, horizon=3,
+                       discrete_actions=acts, sample=False, margin=MarginSpec(ood_form="linear"), time_limit="bootstrap")
+    sb = env_b.reset(jax.random.PRNGKey(2), 8)
+    for k in (3, 4):
+        sb, _ = env_b.step(sb, a, jax.random.PRNGKey(k))
+    _, trb = env_b.step(sb, a, jax.random.PRNGKey(5))
+    assert bool(trb.done.all()) and not bool(trb.terminal.any())
     pool_feats = np.concatenate([np.asarray(_pool(cfg).stoch), np.asarray(_pool(cfg).deter)], -1)
     d = np.abs(np.asarray(s3.obs)[:, None, :] - pool_feats[None]).max(-1).min(-1)
     assert np.all(d < 1e-6)
@@ -123,3 +133,54 @@ def test_world_model_filter_end_to_end(wm):
     q_all = ddqn.q_values(qp, qcfg, 3, get_feat(st.latent))[:3]
     expect = np.where(np.asarray(q_all[:, 0]) > 0.0, 0, np.asarray(jnp.argmax(q_all, -1)))
     np.testing.assert_array_equal(np.asarray(a_exec)[:3], expect)
+
+
+def test_action_dims_hold_the_rest_at_the_starts_data_action(wm):
+    """Block task (issue 30): the solver sets the first action_dims world-model dimensions; the others
+    (the gripper) stay at the start's data command for the whole rollout."""
+    from unisafe_jax.world_model import initial_state
+
+    cfg, params = wm
+    pool = _pool(cfg)
+    data_a = jnp.tile(jnp.array([[0.0, 0.0, 0.7]]), (16, 1)).at[::2, 2].set(-0.4)
+    pool = pool.replace(action=data_a)
+    env = latent_env(params, cfg, u_apply, {"w": jnp.float32(0.5)}, pool, EPS, KAPPA, horizon=5, sample=False,
+                     action_dims=2)
+    assert env.action_dim == 2 and not env.discrete
+    s = env.reset(jax.random.PRNGKey(2), 8)
+    hold = np.asarray(s.inner["action"])[:, 2]
+    a = jnp.full((8, 2), 0.3)
+    for k in range(2):
+        z = initial_state(cfg, (8,)).replace(stoch=s.inner["stoch"], deter=s.inner["deter"])
+        full = jnp.concatenate([a, jnp.asarray(hold)[:, None]], -1)
+        s, tr = env.step(s, a, jax.random.PRNGKey(3 + k))
+        prior = img_step(params, cfg, z, full, jax.random.PRNGKey(0), sample=False)
+        np.testing.assert_allclose(np.asarray(tr.next_obs), np.asarray(get_feat(prior)), atol=1e-5)
+        u = 0.5 * jnp.mean(get_feat(z) ** 2, -1) + full[:, 2]            # the toy u reads the held dim
+        np.testing.assert_allclose(np.asarray(tr.margin), np.asarray(jnp.minimum(
+            failure_margin(params, cfg, get_feat(prior)), KAPPA * jnp.clip(EPS - u, -1, 1))), atol=1e-5)
+    with pytest.raises(ValueError, match="data's actions"):
+        latent_env(params, cfg, u_apply, {"w": jnp.float32(0.5)}, _pool(cfg), EPS, KAPPA, action_dims=2)
+
+
+def test_default_imagination_is_the_prior_mean(wm):
+    """Issue 30 (latent_kind): by default the value trains on prior MEANS, the kind eps_hat is calibrated
+    on (posterior means) -- two different step keys give the same imagined latent; sample=True differs."""
+    import types
+
+    from unisafe_jax.latent_kind import IMAGINATION_SAMPLE
+    from unisafe_jax.reachability import api as R
+
+    cfg, params = wm
+    model = types.SimpleNamespace(config=cfg, params=params)
+    assert IMAGINATION_SAMPLE is False
+    outs = {}
+    for sample in (None, True):
+        env, info = R.make_env(R.ReachabilityConfig(variant="latentsafe", sample=sample), model, None, _pool(cfg),
+                               discrete=True)
+        s = env.reset(jax.random.PRNGKey(2), 8)
+        a = jnp.zeros((8,), jnp.int32)
+        outs[sample] = [np.asarray(env.step(s, a, jax.random.PRNGKey(k))[1].next_obs) for k in (3, 4)]
+        assert info["imagination_sample"] is bool(sample)
+    np.testing.assert_allclose(outs[None][0], outs[None][1])
+    assert np.abs(outs[True][0] - outs[True][1]).max() > 1e-3
