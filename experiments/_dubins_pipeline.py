@@ -69,8 +69,9 @@ class Sizes:
     persistence: float = 0.0         # data policies repeat their previous action with this probability
 
 
-# quick departs from the paper to run on a 2-core CPU (paper keeps the paper's settings): 100 expert + 10
-# random trajectories (paper 1000 + 50), 50 calibration (500), 32x32 images with the car sprite drawn x2
+# quick departs from the paper to run on a 2-core CPU (paper keeps the paper's settings): 100 expert + 40
+# random trajectories (paper 1000 + 50; with 10 random the failure head saw ~66 failure steps and scored
+# held-out balanced accuracy 0.56-0.76, with 40 it scores 0.91 -- issue 29), 50 calibration (500), 32x32 images with the car sprite drawn x2
 # (128x128), a CPU-sized world model with kernel-2 convolutions, Adam 1e-3, batch 16 x 16, 2000 steps
 # (paper: deter 512, 4x4 convs, 1e-4, 16 x 32, 100k), ensemble members of constant width d for 1000 steps
 # (paper d -> 2d -> 3d -> d, 30k), DDQN 6000 updates (50k), and UNISafe scored by the pairwise
@@ -81,7 +82,7 @@ SIZES = {
                    wm_steps=20, uq_steps=20, reach_updates=100, render_starts=64, eval_xy=9, eval_theta=2,
                    rollouts_total=8, rollouts_challenging=4, rollout_steps=10, alpha_cal=0.25,
                    alpha_trans=0.1, num_ood_eval=4),
-    "quick": Sizes("quick", gt_grid=51, num_expert=100, num_random=10, num_calibration=50, image_size=32,
+    "quick": Sizes("quick", gt_grid=51, num_expert=100, num_random=40, num_calibration=50, image_size=32,
                    wm_steps=None, uq_steps=1000, reach_updates=6000, render_starts=2000, eval_xy=31,
                    eval_theta=8, rollouts_total=200, rollouts_challenging=50, rollout_steps=60,
                    num_ood_eval=50),
