@@ -31,9 +31,11 @@ The measurement (``experiments.exceedance_rates``, quick presets, 2026-12-18, 2-
 block task's quick model (log |JRD|, eps_hat 2.39, held-out ID trajectories, 30 imagined steps from
 step 5) 2.0 % of posterior transitions exceed eps_hat, 2.7 % of imagined ones with prior samples
 (20 % of the windows cross at least once) and 0.0 % with prior means (no window crosses): means stay
-within 2 alpha_trans, samples reach it. On the Dubins OOD-only quick model the issue measured 7 %
-(means) / 22 % (samples) at imagination step 10 and 48 % / 63 % at step 19: means are closer to the
-calibration kind there too, but neither stays within 2 alpha_trans past ~10 steps -- that part is
+within 2 alpha_trans, samples reach it. On the Dubins OOD-only quick model (pairwise C-S, eps_hat
+5.04, its 50 calibration trajectories, 20 steps): posterior means 0.4 %, imagined prior means 11.4 %
+(14.6 % at step 10, 21.4 % at step 19; 26 % of windows cross), prior samples 19.1 % (18.8 %, 31.0 %;
+52 % cross). Means are closer to the calibration kind there too, but neither stays within
+2 alpha_trans past ~5 steps -- that part is
 the world model's drift (issue 29), which a latent kind cannot fix; the terminal horizon and gamma
 (:mod:`unisafe_jax.reachability.env`, :mod:`unisafe_jax.reachability.sac`) bound how much of it the
 value remembers. ``sample=True`` stays available as an option (``ReachabilityConfig(sample=True)``).
