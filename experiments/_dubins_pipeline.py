@@ -229,7 +229,7 @@ def world_model_table(summaries: list[dict], seeds: list[int]) -> list[str]:
                      f"{at(r, 'separation_m', 10)} / {at(r, 'true_separation_m', 10)} | {at(r, 'sign_accuracy', 10)} | "
                      f"{at(r, 'forward_m', 10)} ({at(r, 'true_forward_m', 10)}) | "
                      f"{at(c, 'error_m', 10)} / {at(c, 'still_m', 10)} | {at(c, 'error_m', 20)} / {at(c, 'still_m', 20)} | "
-                     f"{at(c, 'vanished', 20)} | {h.get('balanced_accuracy', float('nan')):.2f} "
+                     f"{at(c, 'vanished', 20)} | {at({'steps': [0], 'b': [h.get('balanced_accuracy')]}, 'b', 0)} "
                      f"({h.get('train_failure_steps', '–')} of {h.get('train_steps', '–')} steps) |")
         warn += [f"- **Warning (seed {seed})**: {w}" for w in h.get("warnings", [])]
     return lines + ([""] + warn if warn else [])
