@@ -200,6 +200,7 @@ def world_model_summary(wm, train, held, source: str, data_dir: Path, key) -> di
     m = wm.metrics
     return {**{k: ev[k] for k in ("failure_accuracy", "failure_balanced_accuracy", "recon_mse", "imagination_mse")},
             "failure_head": head, "car_error": ev.get("car_error"), "action_response": ev.get("action_response"),
+            "pose_probe": ev.get("pose_probe"),
             "imagination_trajectories": probe_data.num, "train_steps": m["train_steps"],
             "steps_per_second": m["steps_per_second"], "model_steps_per_second": m.get("model_steps_per_second"),
             "eval_split": source}

@@ -29,5 +29,7 @@ def test_readme_wrapper_blocks_run_as_written(monkeypatch, capsys, marker):
     monkeypatch.chdir(README.parent)
     scope: dict = {}
     exec(compile(block, str(README), "exec"), scope)   # noqa: S102 -- the README's own code
-    lines = capsys.readouterr().out.strip().splitlines()
+    # mujoco-mjx >= 4 prints "Failed to import warp..." to stdout on import when the optional
+    # warp backend is absent: not the snippet's output
+    lines = [ln for ln in capsys.readouterr().out.strip().splitlines() if not ln.startswith("Failed to import")]
     assert len(lines) == 5 and lines[-1].startswith("4 ")

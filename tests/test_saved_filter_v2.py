@@ -83,6 +83,7 @@ def test_a_part_with_another_configuration_is_refused(saved, tmp_path):
     (lambda m: m["filter_config"].update(epsilon=None), r"filter_config.epsilon: must be a number, got null"),
     (lambda m: m["filter_config"].update(latch_halt="yes"), r"filter_config.latch_halt: must be true or false"),
     (lambda m: m["filter_config"].update(colour=1), r"filter_config: unknown key\(s\) \['colour'\]"),
+    (lambda m: m["filter_config"].update(on_halt="freeze"), r"filter_config.on_halt: must be one of"),
     (lambda m: m.update(extra=1), r"manifest: unknown key\(s\) \['extra'\]"),
     (lambda m: m.pop("task"), r"manifest: missing required key\(s\) \['task'\]"),
     (lambda m: m["action_space"].update(dim=2.5), r"action_space.dim: must be an integer"),
@@ -95,6 +96,18 @@ def test_every_manifest_field_is_typed_and_checked(saved, tmp_path, edit, messag
     _edit(d, edit)
     with pytest.raises(ValueError, match=message):
         load_filter(d)
+
+
+def test_what_a_halt_executes_is_saved_and_an_older_manifest_reads_as_stop(dubins_parts, saved, tmp_path):
+    from unisafe_jax.filter import FilterConfig
+
+    wm, u, value = dubins_parts
+    save_filter(tmp_path / "f", wm, u, value, FilterConfig(on_halt="fallback", latch_halt=False), task=OBSTACLE)
+    flt = load_filter(tmp_path / "f")
+    assert flt.config.on_halt == "fallback" and flt.config.latch_halt is False
+    d = _copy(saved, tmp_path)
+    _edit(d, lambda m: m["filter_config"].pop("on_halt"))      # a filter saved before on_halt existed
+    assert load_filter(d).config.on_halt == "stop"
 
 
 def test_a_failed_save_leaves_the_old_filter_loadable(dubins_parts, saved, tmp_path, monkeypatch):

@@ -12,7 +12,7 @@
   (``config_sha256``: the configuration the loaded part carries). A part copied in from another
   filter or edited in place is refused, naming the part.
 * ``obs_spec`` ({key: [shape, dtype]}), ``action_space`` ({kind: discrete / continuous, dim,
-  num_actions}), ``filter_config`` (delta, epsilon, latch_halt), ``uncertainty_method``, ``solver``,
+  num_actions}), ``filter_config`` (delta, epsilon, latch_halt; on_halt, absent in older filters: "stop"), ``uncertainty_method``, ``solver``,
   ``variant``, ``halt_hold_dims``;
 * ``task``: {env, failure} the filter was trained for (null: not recorded) and
   ``data_fingerprint``: the SHA-256 of the training trajectories (null: not recorded).
@@ -38,7 +38,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from unisafe_jax.filter import FilterConfig, SafetyFilter
+from unisafe_jax.filter import ON_HALT, FilterConfig, SafetyFilter
 
 MANIFEST = "filter.json"
 FORMAT_VERSION = 2
@@ -226,10 +226,12 @@ def validate_manifest(man: Any, where="filter.json") -> dict:
         c.int_(a["num_actions"], "action_space.num_actions", 2)
     elif a["num_actions"] is not None:
         c.fail("action_space.num_actions", f"must be null for continuous actions, got {a['num_actions']!r}")
-    f = c.obj(man["filter_config"], "filter_config", ("delta", "epsilon", "latch_halt"))
+    f = c.obj(man["filter_config"], "filter_config", ("delta", "epsilon", "latch_halt"), ("on_halt",))
     c.num(f["delta"], "filter_config.delta", 0.0, 1.0)
     c.num(f["epsilon"], "filter_config.epsilon")
     c.bool_(f["latch_halt"], "filter_config.latch_halt")
+    if "on_halt" in f:     # absent in filters saved before it existed: the default, "stop"
+        c.str_(f["on_halt"], "filter_config.on_halt", choices=ON_HALT)
     c.str_(man["uncertainty_method"], "uncertainty_method", nullable=True)
     c.str_(man["solver"], "solver", choices=("ddqn", "sac"))
     if (man["solver"] == "ddqn") != (kind == "discrete"):
@@ -359,7 +361,7 @@ def save_filter(directory, world_model, uncertainty, value, config: FilterConfig
         man = {"format_version": FORMAT_VERSION, "unisafe_jax_version": unisafe_jax.__version__,
                "jax_version": jax.__version__, **_describe(flt),
                "filter_config": {"delta": float(flt.config.delta), "epsilon": float(flt.config.epsilon),
-                                 "latch_halt": bool(flt.config.latch_halt)},
+                                 "latch_halt": bool(flt.config.latch_halt), "on_halt": flt.config.on_halt},
                "uncertainty_method": None if uncertainty is None else uncertainty.method,
                "solver": value.solver, "variant": value.variant, "halt_hold_dims": [int(d) for d in halt_hold_dims],
                "task": task, "data_fingerprint": data_fingerprint, "parts": record}
@@ -423,7 +425,8 @@ def load_filter(directory, expect_obs_spec: Mapping[str, tuple] | None = None, *
             raise ManifestError(f"{where}: part {name!r} has another configuration than the one the filter was "
                                 "saved with (config_sha256 differs)")
     fc = man["filter_config"]
-    cfg = FilterConfig(delta=float(fc["delta"]), epsilon=float(fc["epsilon"]), latch_halt=fc["latch_halt"])
+    cfg = FilterConfig(delta=float(fc["delta"]), epsilon=float(fc["epsilon"]), latch_halt=fc["latch_halt"],
+                       on_halt=fc.get("on_halt", "stop"))
     flt = SafetyFilter.from_parts(wm, u, value, cfg, tuple(man["halt_hold_dims"]))
     got = _describe(flt)
     for k in ("obs_spec", "action_space"):

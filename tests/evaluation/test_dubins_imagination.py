@@ -120,3 +120,30 @@ def test_car_error_is_zero_for_the_true_dynamics_and_the_baseline_for_a_frozen_c
 def test_action_response_refuses_steps_beyond_the_horizon():
     with pytest.raises(ValueError, match="horizon"):
         DI.action_response(None, CFG, _dataset(), jax.random.PRNGKey(0), horizon=5, steps=(10,))
+
+
+def test_pose_probe_recovers_a_latent_that_is_the_pose_and_not_noise(monkeypatch):
+    """The ridge probe against its two limits: the oracle's latent is the state, from which
+    (x, y) are linear (R^2 = 1) and (cos, sin) are not (R^2 < 1, > 0 on spread headings); a latent of
+    pure noise scores R^2 <= ~0 on the held-out trajectories."""
+    _oracle(monkeypatch)
+    traj = _dataset(n=40, t_len=20, seed=3)
+    out = DI.latent_pose_probe(None, CFG, traj, jax.random.PRNGKey(0), ridge=1e-6)
+    assert out["r2"]["x"] == pytest.approx(1.0, abs=1e-6) and out["r2"]["y"] == pytest.approx(1.0, abs=1e-6)
+    assert 0.0 < out["heading_r2"] < 0.99
+    assert out["fit_steps"] == 20 * 20 and out["score_steps"] == 20 * 20
+    # the latent = (x, y, cos, sin): every column recovered exactly
+    monkeypatch.setattr(DI, "get_feat", lambda s: _pose(s.stoch))
+    jax.clear_caches()
+    out = DI.latent_pose_probe(None, CFG, traj, jax.random.PRNGKey(0), ridge=1e-6)
+    np.testing.assert_allclose(list(out["r2"].values()), 1.0, atol=1e-6)
+    # noise unrelated to the pose: nothing generalises
+    monkeypatch.setattr(DI, "get_feat", lambda s: jax.random.normal(jax.random.PRNGKey(7), s.stoch.shape[:-1] + (8,)))
+    jax.clear_caches()
+    out = DI.latent_pose_probe(None, CFG, traj, jax.random.PRNGKey(0))
+    assert max(out["r2"].values()) < 0.1
+
+
+def test_pose_probe_refuses_bad_arguments():
+    with pytest.raises(ValueError, match="fit_fraction"):
+        DI.latent_pose_probe(None, CFG, _dataset(), jax.random.PRNGKey(0), fit_fraction=1.0)

@@ -147,3 +147,23 @@ def test_api_rejects_unknown_uq_method_before_any_work(tmp_path):
     with pytest.raises(ValueError, match="unknown uq_method 'entropy'"):
         dubins_obstacle.experiment(P.SIZES["smoke"], tmp_path / "run", uq_method="entropy")
     assert not (tmp_path / "run").exists()
+
+
+def test_exceedance_rates_cli_on_the_obstacle_run(obstacle_run):
+    """The issue-30 tool on a run directory: reuses its stages and writes shares that obey what any
+    exceedance table must: per-step shares and the overall share in [0, 1], the overall share between
+    the per-step extremes (it is their weighted mean), and the share of windows crossing at least once
+    no smaller than any single step's share."""
+    from experiments import exceedance_rates
+
+    out, _ = obstacle_run
+    res = exceedance_rates.main(["--task", "dubins", "--setting", "obstacle", "--preset", "smoke", "--out", str(out)])
+    s = res["seeds"][0]
+    for kind in ("imagined_sample", "imagined_mean"):
+        per = [v for v in s[kind]["per_step"] if v is not None]
+        assert per and all(0.0 <= v <= 1.0 for v in per), kind
+        assert min(per) - 1e-9 <= s[kind]["overall"] <= max(per) + 1e-9, kind
+        assert s[kind]["crossed_once"] >= max(per) - 1e-9, kind
+    assert 0.0 <= s["posterior_all"]["overall"] <= 1.0
+    assert (out / "exceedance_rates.md").read_text().startswith("# Exceedance rates (dubins, obstacle")
+    assert (out / "exceedance_rates.png").stat().st_size > 1000

@@ -13,6 +13,11 @@ control), so they score what the decoder draws, not a latent:
   separation of the left and right rollouts, its sign, and the straight rollout's travel.
 
 Positions are in metres; ``vanished`` frames are left out of an error and count as a wrong sign.
+
+A third probe reads the latent instead of the decoder: :func:`latent_pose_probe` -- how much of the
+true pose (x, y, cos theta, sin theta) a linear map of the posterior's features recovers on
+held-out trajectories (R^2). A prior cannot learn what an action does to a heading its latent does
+not carry (issue 29: at 32 px with the paper's sprite the heading R^2 was 0.4-0.6).
 """
 
 from __future__ import annotations
@@ -227,10 +232,67 @@ def action_response(wm_params, wm_config, traj, key, *, context: int = 5, horizo
     return out
 
 
+@functools.partial(jax.jit, static_argnames=("wm_config",))
+def _feat_chunk(params, obs, action, is_first, k, *, wm_config):
+    post, _ = observe(params, wm_config, obs, action, is_first, k, sample=False)
+    return get_feat(post)
+
+
+def _r2(pred, target):
+    """Coefficient of determination per column: 1 - SSE / SST (SST about the target's mean)."""
+    sse = np.sum((pred - target) ** 2, 0)
+    sst = np.sum((target - target.mean(0)) ** 2, 0)
+    return 1.0 - sse / np.maximum(sst, 1e-12)
+
+
+def latent_pose_probe(wm_params, wm_config, traj, key, *, fit_fraction: float = 0.5, ridge: float = 1e-2,
+                      batch_size: int = 32) -> dict:
+    """Linear (ridge) probe of the true pose from the posterior features.
+
+    The posterior means of every valid step of ``traj`` (features ``(N, T, F)``) are regressed onto
+    (x, y, cos theta, sin theta) by ridge regression (features standardised, bias unpenalised,
+    penalty ``ridge`` times the number of fitting rows) fitted on the first ``fit_fraction`` of the
+    trajectories and scored on the rest. Returns ``r2`` {x, y, cos, sin} on the scored
+    trajectories, ``position_r2`` (mean of x, y), ``heading_r2`` (mean of cos, sin) and the
+    ``fit_steps`` / ``score_steps`` counts."""
+    if not 0.0 < fit_fraction < 1.0:
+        raise ValueError(f"latent_pose_probe: fit_fraction must lie in (0, 1), got {fit_fraction}")
+    if traj.num < 2:
+        raise ValueError(f"latent_pose_probe: needs >= 2 trajectories (fit and score), got {traj.num}")
+    length = np.asarray(traj.length)
+    feats = []
+    for i, (idx, padded) in enumerate(_batches(traj.num, batch_size)):
+        f = jax.device_get(_feat_chunk(wm_params, _obs(wm_config, traj, padded),
+                                       jnp.asarray(np.asarray(traj.action)[padded]),
+                                       jnp.asarray(np.asarray(traj.is_first)[padded]), jax.random.fold_in(key, i),
+                                       wm_config=wm_config))
+        feats.append(np.asarray(f[:len(idx)], np.float64))
+    feat = np.concatenate(feats)                                               # (N, T, F)
+    st = np.asarray(traj.state, np.float64)
+    target = np.concatenate([st[..., :2], np.cos(st[..., 2:3]), np.sin(st[..., 2:3])], -1)   # (N, T, 4)
+    valid = np.arange(feat.shape[1])[None, :] < length[:, None]
+    n_fit = min(traj.num - 1, max(1, int(round(fit_fraction * traj.num))))
+    fit_rows, score_rows = valid.copy(), valid.copy()
+    fit_rows[n_fit:] = False
+    score_rows[:n_fit] = False
+    xf, yf = feat[fit_rows], target[fit_rows]
+    mu, sd = xf.mean(0), xf.std(0) + 1e-6
+    z = lambda x: np.concatenate([(x - mu) / sd, np.ones((len(x), 1))], 1)
+    a = z(xf)
+    pen = ridge * len(a) * np.eye(a.shape[1])
+    pen[-1, -1] = 0.0                                                           # the bias is not penalised
+    w = np.linalg.solve(a.T @ a + pen, a.T @ yf)
+    r2 = _r2(z(feat[score_rows]) @ w, target[score_rows])
+    names = ("x", "y", "cos", "sin")
+    return {"r2": {k: float(v) for k, v in zip(names, r2)}, "position_r2": float(np.mean(r2[:2])),
+            "heading_r2": float(np.mean(r2[2:])), "fit_steps": int(fit_rows.sum()),
+            "score_steps": int(score_rows.sum())}
+
+
 def dubins_probes(context: int = 5, horizon: int = 20) -> dict:
     """The Dubins probes as :func:`unisafe_jax.world_model.evaluate_model` takes them:
-    ``car_error`` (:func:`imagined_car_error`, steps 1 / 5 / 10 / 20) and ``action_response``
-    (:func:`action_response`, steps 5 / 10)."""
+    ``car_error`` (:func:`imagined_car_error`, steps 1 / 5 / 10 / 20), ``action_response``
+    (:func:`action_response`, steps 5 / 10) and ``pose_probe`` (:func:`latent_pose_probe`)."""
     def car(params, config, traj, key):
         if int(np.max(traj.length)) <= context + 1:
             return None
@@ -238,7 +300,9 @@ def dubins_probes(context: int = 5, horizon: int = 20) -> dict:
 
     def response(params, config, traj, key):
         return action_response(params, config, traj, key, context=context, horizon=10, steps=(5, 10))
-    return {"car_error": car, "action_response": response}
+    def pose(params, config, traj, key):
+        return latent_pose_probe(params, config, traj, key) if traj.num >= 2 else None
+    return {"car_error": car, "action_response": response, "pose_probe": pose}
 
 
-__all__ = ["imagined_car_error", "action_response", "car_position", "dubins_probes", "POSE_KEY"]
+__all__ = ["imagined_car_error", "action_response", "latent_pose_probe", "car_position", "dubins_probes", "POSE_KEY"]
