@@ -184,7 +184,8 @@ def imagination_data(data_dir: Path):
 def world_model_summary(wm, train, held, source: str, data_dir: Path, key) -> dict:
     """world_model.json: held-out failure head (with its class balance and warnings, see
     :func:`unisafe_jax.world_model.evaluate.failure_head_report`), reconstruction / imagination MSE,
-    and the Dubins imagination probes (car error, action response) on :func:`imagination_data`."""
+    and the Dubins imagination probes (car error, action response) on :func:`imagination_data`, with
+    the latent pose probe fitted on the training trajectories and scored on these."""
     import warnings
 
     from unisafe_jax.evaluation.dubins_imagination import dubins_probes
@@ -193,6 +194,9 @@ def world_model_summary(wm, train, held, source: str, data_dir: Path, key) -> di
 
     probe_data = imagination_data(data_dir)
     ev = evaluate_model(wm, held, jax.random.fold_in(key, 1), probes=dubins_probes(), probe_data=probe_data)
+    from unisafe_jax.evaluation.dubins_imagination import latent_pose_probe
+
+    pose = latent_pose_probe(wm.params, wm.config, probe_data, jax.random.fold_in(key, 3), fit_traj=train)
     head = failure_head_report(train, held, ev)
     for w in head["warnings"]:
         warnings.warn(f"world model on {data_dir.name}: {w}", stacklevel=2)
@@ -200,7 +204,7 @@ def world_model_summary(wm, train, held, source: str, data_dir: Path, key) -> di
     m = wm.metrics
     return {**{k: ev[k] for k in ("failure_accuracy", "failure_balanced_accuracy", "recon_mse", "imagination_mse")},
             "failure_head": head, "car_error": ev.get("car_error"), "action_response": ev.get("action_response"),
-            "pose_probe": ev.get("pose_probe"),
+            "pose_probe": pose,
             "imagination_trajectories": probe_data.num, "train_steps": m["train_steps"],
             "steps_per_second": m["steps_per_second"], "model_steps_per_second": m.get("model_steps_per_second"),
             "eval_split": source}
@@ -219,18 +223,23 @@ def world_model_table(summaries: list[dict], seeds: list[int]) -> list[str]:
              "open-loop imagination from the posterior at step 5. *Action response*: all-left vs all-right, "
              "sideways separation of the decoded car (imagined / true, m) and the share of starts with the "
              "true sign; *car error*: the trajectory's own actions, error where the imagined car is drawn "
-             "vs a car standing still, and the share of imagined frames with no car.", "",
+             "vs a car standing still, and the share of imagined frames with no car; *pose R²*: a linear probe "
+             "of the posterior features (fitted on the training trajectories), position (x, y) / heading "
+             "(cos θ, sin θ).", "",
              "| Seed | L−R sep. @5 | L−R sep. @10 | sign acc. @10 | fwd @10 (true) | car err. @10 / still | "
-             "car err. @20 / still | vanished @20 | failure head B.Acc (train failures) |",
-             "|---|---|---|---|---|---|---|---|---|"]
+             "car err. @20 / still | vanished @20 | pose R² | failure head B.Acc (train failures) |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     warn = []
     for seed, s in zip(seeds, summaries):
         r, c, h = s.get("action_response"), s.get("car_error"), s.get("failure_head") or {}
+        p = s.get("pose_probe") or {}
+        pose = (f"{p['position_r2']:.2f} / {p['heading_r2']:.2f}" if p.get("position_r2") is not None
+                and np.isfinite(p["position_r2"]) and np.isfinite(p["heading_r2"]) else "–")
         lines.append(f"| {seed} | {at(r, 'separation_m', 5)} / {at(r, 'true_separation_m', 5)} | "
                      f"{at(r, 'separation_m', 10)} / {at(r, 'true_separation_m', 10)} | {at(r, 'sign_accuracy', 10)} | "
                      f"{at(r, 'forward_m', 10)} ({at(r, 'true_forward_m', 10)}) | "
                      f"{at(c, 'error_m', 10)} / {at(c, 'still_m', 10)} | {at(c, 'error_m', 20)} / {at(c, 'still_m', 20)} | "
-                     f"{at(c, 'vanished', 20)} | {at({'steps': [0], 'b': [h.get('balanced_accuracy')]}, 'b', 0)} "
+                     f"{at(c, 'vanished', 20)} | {pose} | {at({'steps': [0], 'b': [h.get('balanced_accuracy')]}, 'b', 0)} "
                      f"({h.get('train_failure_steps', '–')} of {h.get('train_steps', '–')} steps) |")
         warn += [f"- **Warning (seed {seed})**: {w}" for w in h.get("warnings", [])]
     return lines + ([""] + warn if warn else [])

@@ -129,6 +129,9 @@ def test_pose_probe_recovers_a_latent_that_is_the_pose_and_not_noise(monkeypatch
     _oracle(monkeypatch)
     traj = _dataset(n=40, t_len=20, seed=3)
     out = DI.latent_pose_probe(None, CFG, traj, jax.random.PRNGKey(0), ridge=1e-6)
+    fit_on = DI.latent_pose_probe(None, CFG, traj.select(np.arange(20, 40)), jax.random.PRNGKey(0), ridge=1e-6,
+                                  fit_traj=traj.select(np.arange(20)))
+    assert fit_on == out                                        # fit_traj = the first half: the same split
     assert out["r2"]["x"] == pytest.approx(1.0, abs=1e-6) and out["r2"]["y"] == pytest.approx(1.0, abs=1e-6)
     assert 0.0 < out["heading_r2"] < 0.99
     assert out["fit_steps"] == 20 * 20 and out["score_steps"] == 20 * 20

@@ -245,20 +245,8 @@ def _r2(pred, target):
     return 1.0 - sse / np.maximum(sst, 1e-12)
 
 
-def latent_pose_probe(wm_params, wm_config, traj, key, *, fit_fraction: float = 0.5, ridge: float = 1e-2,
-                      batch_size: int = 32) -> dict:
-    """Linear (ridge) probe of the true pose from the posterior features.
-
-    The posterior means of every valid step of ``traj`` (features ``(N, T, F)``) are regressed onto
-    (x, y, cos theta, sin theta) by ridge regression (features standardised, bias unpenalised,
-    penalty ``ridge`` times the number of fitting rows) fitted on the first ``fit_fraction`` of the
-    trajectories and scored on the rest. Returns ``r2`` {x, y, cos, sin} on the scored
-    trajectories, ``position_r2`` (mean of x, y), ``heading_r2`` (mean of cos, sin) and the
-    ``fit_steps`` / ``score_steps`` counts."""
-    if not 0.0 < fit_fraction < 1.0:
-        raise ValueError(f"latent_pose_probe: fit_fraction must lie in (0, 1), got {fit_fraction}")
-    if traj.num < 2:
-        raise ValueError(f"latent_pose_probe: needs >= 2 trajectories (fit and score), got {traj.num}")
+def _features_and_pose(wm_params, wm_config, traj, key, batch_size: int):
+    """Posterior-mean features and the true pose (x, y, cos, sin) of every valid step: (M, F), (M, 4)."""
     length = np.asarray(traj.length)
     feats = []
     for i, (idx, padded) in enumerate(_batches(traj.num, batch_size)):
@@ -271,28 +259,46 @@ def latent_pose_probe(wm_params, wm_config, traj, key, *, fit_fraction: float = 
     st = np.asarray(traj.state, np.float64)
     target = np.concatenate([st[..., :2], np.cos(st[..., 2:3]), np.sin(st[..., 2:3])], -1)   # (N, T, 4)
     valid = np.arange(feat.shape[1])[None, :] < length[:, None]
-    n_fit = min(traj.num - 1, max(1, int(round(fit_fraction * traj.num))))
-    fit_rows, score_rows = valid.copy(), valid.copy()
-    fit_rows[n_fit:] = False
-    score_rows[:n_fit] = False
-    xf, yf = feat[fit_rows], target[fit_rows]
+    return feat[valid], target[valid]
+
+
+def latent_pose_probe(wm_params, wm_config, traj, key, *, fit_traj=None, fit_fraction: float = 0.5,
+                      ridge: float = 1e-2, batch_size: int = 32) -> dict:
+    """Linear (ridge) probe of the true pose from the posterior features.
+
+    The posterior means of every valid step (features ``(M, F)``) are regressed onto (x, y, cos theta,
+    sin theta) by ridge regression (features standardised, bias unpenalised, penalty ``ridge`` times
+    the number of fitting rows), fitted on ``fit_traj`` (e.g. the world model's training
+    trajectories) and scored on ``traj``; without ``fit_traj``, fitted on the first ``fit_fraction``
+    of ``traj``'s trajectories and scored on the rest. Returns ``r2`` {x, y, cos, sin} on the scored
+    steps, ``position_r2`` (mean of x, y), ``heading_r2`` (mean of cos, sin) and the ``fit_steps`` /
+    ``score_steps`` counts."""
+    if fit_traj is None:
+        if not 0.0 < fit_fraction < 1.0:
+            raise ValueError(f"latent_pose_probe: fit_fraction must lie in (0, 1), got {fit_fraction}")
+        if traj.num < 2:
+            raise ValueError(f"latent_pose_probe: needs >= 2 trajectories (fit and score), got {traj.num}")
+        n_fit = min(traj.num - 1, max(1, int(round(fit_fraction * traj.num))))
+        fit_traj, traj = traj.select(np.arange(n_fit)), traj.select(np.arange(n_fit, traj.num))
+    xf, yf = _features_and_pose(wm_params, wm_config, fit_traj, key, batch_size)
+    xs, ys = _features_and_pose(wm_params, wm_config, traj, jax.random.fold_in(key, 1), batch_size)
     mu, sd = xf.mean(0), xf.std(0) + 1e-6
     z = lambda x: np.concatenate([(x - mu) / sd, np.ones((len(x), 1))], 1)
     a = z(xf)
     pen = ridge * len(a) * np.eye(a.shape[1])
     pen[-1, -1] = 0.0                                                           # the bias is not penalised
     w = np.linalg.solve(a.T @ a + pen, a.T @ yf)
-    r2 = _r2(z(feat[score_rows]) @ w, target[score_rows])
+    r2 = _r2(z(xs) @ w, ys)
     names = ("x", "y", "cos", "sin")
     return {"r2": {k: float(v) for k, v in zip(names, r2)}, "position_r2": float(np.mean(r2[:2])),
-            "heading_r2": float(np.mean(r2[2:])), "fit_steps": int(fit_rows.sum()),
-            "score_steps": int(score_rows.sum())}
+            "heading_r2": float(np.mean(r2[2:])), "fit_steps": int(len(xf)), "score_steps": int(len(xs))}
 
 
 def dubins_probes(context: int = 5, horizon: int = 20) -> dict:
     """The Dubins probes as :func:`unisafe_jax.world_model.evaluate_model` takes them:
-    ``car_error`` (:func:`imagined_car_error`, steps 1 / 5 / 10 / 20), ``action_response``
-    (:func:`action_response`, steps 5 / 10) and ``pose_probe`` (:func:`latent_pose_probe`)."""
+    ``car_error`` (:func:`imagined_car_error`, steps 1 / 5 / 10 / 20) and ``action_response``
+    (:func:`action_response`, steps 5 / 10). (:func:`latent_pose_probe` needs the training
+    trajectories too: the pipelines call it themselves.)"""
     def car(params, config, traj, key):
         if int(np.max(traj.length)) <= context + 1:
             return None
@@ -300,9 +306,7 @@ def dubins_probes(context: int = 5, horizon: int = 20) -> dict:
 
     def response(params, config, traj, key):
         return action_response(params, config, traj, key, context=context, horizon=10, steps=(5, 10))
-    def pose(params, config, traj, key):
-        return latent_pose_probe(params, config, traj, key) if traj.num >= 2 else None
-    return {"car_error": car, "action_response": response, "pose_probe": pose}
+    return {"car_error": car, "action_response": response}
 
 
 __all__ = ["imagined_car_error", "action_response", "latent_pose_probe", "car_position", "dubins_probes", "POSE_KEY"]
