@@ -120,7 +120,7 @@ def run(ctx: P.Run, sizes: P.Sizes, uq_method: str) -> dict:
             res["seed"] = seed
             res["failure_classifier_accuracy"] = wms[i]["summary"]["failure_accuracy"]
             res["car_error"] = wms[i]["summary"].get("car_error")
-            res["world_model"] = {k: wms[i]["summary"].get(k) for k in ("car_error", "action_response", "failure_head")}
+            res["world_model"] = {k: wms[i]["summary"].get(k) for k in ("car_error", "action_response", "pose_probe", "failure_head")}
             per_seed[v].append(res)
             P.log(f"[{v} seed {seed}] B.Acc {res['balanced_accuracy']:.3f} FPR {res['fpr']:.3f} "
                   f"(min: {res['balanced_accuracy_min']:.3f} / {res['fpr_min']:.3f}) "
