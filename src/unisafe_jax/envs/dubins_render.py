@@ -24,7 +24,7 @@ import functools
 import jax
 import jax.numpy as jnp
 
-from unisafe_jax.envs.dubins import DubinsConfig, _check_state, check_failure
+from unisafe_jax.envs.dubins_config import DubinsConfig, _check_state, check_failure
 
 GREY = (0xB3, 0xB3, 0xB3)
 PURPLE = (0xBB, 0x96, 0xEB)
