@@ -5,6 +5,7 @@
     rssm.py        RSSMState, img_step, observe, imagine, prior_ensemble
     model.py       parameters, encode / decode / failure margin, loss
     sampler.py     sequence windows sampled inside jit
+    train_state.py the optimiser and a fresh training state
     train.py       jitted scan chunks, host loop, resumable checkpoints
     checkpoint.py  orbax save / restore, load_world_model
     evaluate.py    encode_trajectories, held-out metrics, open-loop frames

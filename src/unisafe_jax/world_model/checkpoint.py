@@ -20,6 +20,7 @@ from unisafe_jax.checkpoints import restore_state, save_state  # noqa: F401  (re
 from unisafe_jax.io import read_json, write_json
 from unisafe_jax.world_model.config import (TrainConfig, WorldModelConfig, config_from_dict,
                                             config_to_dict)
+from unisafe_jax.world_model.train_state import init_train_state
 
 
 def checkpoint_manager(out_dir, keep: int = 2) -> ocp.CheckpointManager:
@@ -41,8 +42,6 @@ def write_configs(out_dir, config: WorldModelConfig, train_config: TrainConfig) 
 def load_world_model(out_dir, step: int | None = None):
     """``(params, config)`` of the latest (or given) checkpoint of a training run in ``out_dir``
     (the project's order: parameters first, as every apply function takes them)."""
-    from unisafe_jax.world_model.train import init_train_state  # avoid an import cycle
-
     out_dir = Path(out_dir)
     if not (out_dir / "config.json").exists():
         raise FileNotFoundError(f"{out_dir / 'config.json'}: missing; not a world-model training directory")

@@ -7,10 +7,10 @@ On CPU the K steps of a chunk run by default as a host loop over one jitted step
 convolutions are matmuls (``PatchConv``), which run as fast inside the loop, so its TrainConfig sets
 ``scan_chunk="scan"`` (1.4x the host loop on a 2-core CPU). Both give identical results.
 
-Training state (a dict pytree, checkpointed whole): ``params``, ``opt_state``, ``step`` (int32),
-``key`` (uint32 PRNG key). Each step splits ``key`` into a window-sampling key, an ensemble
-member (EnsembleRSSM only) and a model-sampling key, so a resumed run continues the same RNG
-stream and reproduces an uninterrupted run exactly.
+Training state (a dict pytree, checkpointed whole; :mod:`unisafe_jax.world_model.train_state`):
+``params``, ``opt_state``, ``step`` (int32), ``key`` (uint32 PRNG key). Each step splits ``key``
+into a window-sampling key, an ensemble member (EnsembleRSSM only) and a model-sampling key, so a
+resumed run continues the same RNG stream and reproduces an uninterrupted run exactly.
 """
 
 from __future__ import annotations
@@ -29,28 +29,9 @@ from unisafe_jax.sharding import constrain_batch, num_shards, per_device, replic
 from unisafe_jax.world_model import checkpoint as ckpt
 from unisafe_jax.world_model import sampler
 from unisafe_jax.world_model.config import TrainConfig, WorldModelConfig, conv_impl
-from unisafe_jax.world_model.model import failure_class_weights, init_world_model, world_model_loss
+from unisafe_jax.world_model.model import failure_class_weights, world_model_loss
 from unisafe_jax.world_model.rssm import num_heads
-
-
-def make_optimizer(train_config: TrainConfig) -> optax.GradientTransformation:
-    """Global-norm clipping then Adam."""
-    return optax.chain(optax.clip_by_global_norm(train_config.grad_clip),
-                       optax.adam(train_config.lr, eps=train_config.adam_eps))
-
-
-def init_train_state(config: WorldModelConfig, train_config: TrainConfig, key) -> dict:
-    """Fresh training state (jitted: one compilation per config)."""
-    return _init_train_state(config, dataclasses.replace(train_config, steps=0, chunk=0, checkpoint_every=0,
-                                                         keep_checkpoints=0), key)
-
-
-@functools.partial(jax.jit, static_argnums=(0, 1))
-def _init_train_state(config: WorldModelConfig, train_config: TrainConfig, key) -> dict:
-    k_init, k_run = jax.random.split(key)
-    params = init_world_model(config, k_init)
-    return {"params": params, "opt_state": make_optimizer(train_config).init(params),
-            "step": jnp.zeros((), jnp.int32), "key": k_run}
+from unisafe_jax.world_model.train_state import init_train_state, init_train_states, make_optimizer
 
 
 def train_step(config: WorldModelConfig, train_config: TrainConfig, state: dict, data: dict, starts,
@@ -135,14 +116,6 @@ def _step_fn(config, train_config, seeds: bool, shard_windows: bool):
     if not seeds:
         return step
     return jax.vmap(step) if shard_windows else per_device(jax.vmap(step))
-
-
-def init_train_states(config: WorldModelConfig, train_config: TrainConfig, keys) -> dict:
-    """S fresh training states stacked on a leading axis (one per key of ``keys`` (S, 2)). Each is
-    :func:`init_train_state` of its key (initialised one by one, not under ``vmap``: the RBG draws of
-    the initialisers are not vmap-invariant, and seed i must start where a single run starts)."""
-    states = [init_train_state(config, train_config, k) for k in jnp.asarray(keys)]
-    return jax.tree_util.tree_map(lambda *x: jnp.stack(x), *states)
 
 
 def _pad_to(x, n: int, t: int | None):
