@@ -8,17 +8,23 @@ rollout with both cameras, in batches of ``collect_batch``), the world model, th
 method that trains one, and the closed loops' simulator part. Estimates, not promises: the filter's
 own cost inside the closed loop (encoder, ensemble, critic per step) is not probed -- measure it with
 ``benchmarks.bench_blocks_filter`` -- and neither are encoding, calibration and plots.
+
+The block launchers' ``--dry-run`` (:func:`dry_run`) and ``--time-budget`` (:func:`budgeted`,
+:func:`record_budget`) live here too.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from experiments._blocks_pipeline import Sizes, log, write_outputs
 from experiments._budget import _timed
 
 PROBE_STEPS = 4   # control steps of the probe rollout
@@ -195,4 +201,66 @@ def table(est: dict) -> str:
     return _budget.table(est, "encoding, calibration, plots and the filter's own cost in the closed loop")
 
 
-__all__ = ["estimate", "table"]
+# --- the command line: --dry-run, --time-budget ------------------------------------------------------
+
+def dry_run(args, sizes) -> dict:
+    """``--dry-run``: time a few steps of every stage at the run's sizes, print the estimate, write
+    nothing. Returns the estimate."""
+    est = estimate(sizes, args.setting, args.policy, args.policy_checkpoint)
+    print(table(est), flush=True)
+    return est
+
+
+BUDGET_LABELS = {"world_model": "world model", "uncertainty": "ensemble", "reachability": "SAC"}
+
+
+def budgeted(args, sizes: Sizes, experiment: str, probe_sizes: Sizes | None = None, extra_sac_runs: int = 0,
+             parser=None):
+    """``--time-budget``: (scaled sizes, plan record) from the measured rates
+    (:func:`experiments._plan.budget_plan`, the plan kept in ``--out``); ``--dry-run`` prints the plan
+    and exits. Without a budget: (sizes, None). ``probe_sizes``: the sizes the probe times (default
+    ``sizes``); ``extra_sac_runs``: SAC-sized trainings the probe's method list does not hold (the
+    LOMPO task policies), added to the reachability row. A budget too small: ``parser.error``."""
+    if getattr(args, "time_budget", None) is None:
+        return sizes, None
+    import time
+
+    from experiments import _plan
+    from unisafe_jax.cli import ensure_out_dir
+
+    t0 = time.perf_counter()
+    out = ensure_out_dir(args.out)
+    key = {"experiment": experiment, "preset": sizes.stage_preset, "seed": args.seed, "setting": args.setting,
+           "policy": args.policy, "sizes": dataclasses.asdict(sizes), "device": str(jax.devices()[0])}
+    def probe():
+        est = estimate(probe_sizes or sizes, args.setting, args.policy, args.policy_checkpoint)
+        r = est["rows"]["reachability"]
+        if extra_sac_runs:
+            r["seconds"] += extra_sac_runs * r["steps"] * r["step_s"]
+            r["note"] += f" + {extra_sac_runs} task-policy run(s)"
+        est["rows"]["total"] = {"seconds": sum(v["seconds"] for k, v in est["rows"].items() if k != "total")}
+        return est
+    try:
+        rec = _plan.budget_plan(out, key, args.time_budget, probe, log=log, started=t0)
+    except _plan.BudgetError as e:
+        if parser is None:
+            raise
+        parser.error(str(e))
+    print(table(rec["estimate"]), flush=True)
+    print(_plan.plan_table(rec["plan"]), flush=True)
+    if args.dry_run:
+        raise SystemExit(0)
+    return _plan.scaled_sizes(sizes, rec["plan"]), rec
+
+
+def record_budget(out: Path, rec: dict | None, results: dict, md: str, name: str = "results") -> None:
+    """A budgeted run: ``time_budget`` (the plan) in results.json and its departure line in results.md."""
+    if rec is None:
+        return
+    from experiments._plan import departure_line
+
+    results["time_budget"] = {**rec["plan"], "estimate": rec["estimate"]}
+    write_outputs(out, results, md.rstrip("\n") + "\n\n" + departure_line(rec["plan"], BUDGET_LABELS) + "\n", name)
+
+
+__all__ = ["estimate", "table", "dry_run", "budgeted", "record_budget"]

@@ -28,6 +28,7 @@ import jax
 import numpy as np
 
 from experiments import _blocks_pipeline as P
+from experiments import _budget_blocks
 from unisafe_jax.cli import base_parser, ensure_out_dir, with_devices
 from unisafe_jax.envs.blocks.cpu import configure_mjx_cpu
 from unisafe_jax.io import device_info
@@ -246,11 +247,11 @@ def main(argv=None):
     sizes = P.sizes_from_args(args)
     # the budget's probe: the dry-run's stand-in methods + one SAC-sized run per LOMPO task policy (the
     # reward head is not probed: seconds, inside the safety margin)
-    sizes, budget = P.budgeted(args, sizes, "blocks_lompo",
+    sizes, budget = _budget_blocks.budgeted(args, sizes, "blocks_lompo",
                                dataclasses.replace(sizes, methods=("no_filter", "unisafe_jrd_abs")),
                                extra_sac_runs=1 + bool(args.unpenalized), parser=p)
     if args.dry_run:
-        est = P.dry_run(args, dataclasses.replace(sizes, methods=("no_filter", "unisafe_jrd_abs")))
+        est = _budget_blocks.dry_run(args, dataclasses.replace(sizes, methods=("no_filter", "unisafe_jrd_abs")))
         P.log("(blocks_lompo adds a reward head -- seconds -- and one SAC run per task policy, about the "
               "reachability row's SAC time each; the estimate above leaves them out)")
         return est
@@ -258,7 +259,7 @@ def main(argv=None):
     results = experiment(args.preset, out, setting=args.setting, policy=args.policy,
                          policy_checkpoint=args.policy_checkpoint, seed=args.seed, sizes=sizes, penalty=args.penalty,
                          unpenalized=args.unpenalized, progress=args.progress)
-    P.record_budget(out, budget, results, markdown(results), name="lompo")
+    _budget_blocks.record_budget(out, budget, results, markdown(results), name="lompo")
     return results
 
 

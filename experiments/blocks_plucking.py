@@ -27,6 +27,7 @@ import jax
 import numpy as np
 
 from experiments import _blocks_pipeline as P
+from experiments import _budget_blocks
 from unisafe_jax.cli import base_parser, ensure_out_dir, with_devices
 from unisafe_jax.envs.blocks.cpu import configure_mjx_cpu
 from unisafe_jax.io import device_info
@@ -168,14 +169,14 @@ def main(argv=None):
     P.add_args(p)
     args = p.parse_args(argv)
     sizes = P.sizes_from_args(args)
-    sizes, budget = P.budgeted(args, sizes, "blocks_plucking", parser=p)
+    sizes, budget = _budget_blocks.budgeted(args, sizes, "blocks_plucking", parser=p)
     if args.dry_run:
-        return P.dry_run(args, sizes)
+        return _budget_blocks.dry_run(args, sizes)
     out = ensure_out_dir(args.out, args, on_change="history")   # stage cache: recomputes what changed
     results = experiment(args.preset, out, setting=args.setting, policy=args.policy,
                          policy_checkpoint=args.policy_checkpoint, seed=args.seed, sizes=sizes,
                          progress=args.progress, reach_overrides=P.reach_overrides_from_args(args))
-    P.record_budget(out, budget, results, markdown(results))
+    _budget_blocks.record_budget(out, budget, results, markdown(results))
     return results
 
 

@@ -25,6 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from experiments import _blocks_pipeline as P
+from experiments import _budget_blocks
 from unisafe_jax.cli import base_parser, ensure_out_dir, with_devices
 from unisafe_jax.envs.blocks.cpu import configure_mjx_cpu
 from unisafe_jax.io import device_info
@@ -131,7 +132,7 @@ def main(argv=None):
     methods = P.parse_methods(args.methods) if args.methods else DEFAULT_METHODS
     if args.dry_run:
         import dataclasses
-        return P.dry_run(args, dataclasses.replace(sizes, methods=tuple(methods)))
+        return _budget_blocks.dry_run(args, dataclasses.replace(sizes, methods=tuple(methods)))
     out = ensure_out_dir(args.out, args, on_change="history")   # stage cache: recomputes what changed
     return experiment(args.preset, out, setting=args.setting, policy=args.policy,
                       policy_checkpoint=args.policy_checkpoint, seed=args.seed, sizes=sizes, methods=methods,
