@@ -147,6 +147,8 @@ def load_groundtruth(path) -> GroundTruth:
     """Read a file written by :meth:`GroundTruth.save`; ``ValueError`` naming the problem if invalid."""
     import json
     import zipfile
+
+    from unisafe_jax.config_io import config_from_dict
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"{path}: no such ground-truth file")
@@ -169,12 +171,10 @@ def load_groundtruth(path) -> GroundTruth:
                          f"{[a.shape for a in axes]}; expected value (nx, ny, nθ)")
     if not np.isfinite(v).all():
         raise ValueError(f"{path}: value contains NaN or inf")
-    cfg = dict(meta["config"])
-    cfg["rect_min"] = tuple(cfg["rect_min"])
-    cfg["rect_max"] = tuple(cfg["rect_max"])
+    cfg = config_from_dict(DubinsConfig, meta["config"], source=path)
     return GroundTruth(x=jnp.asarray(axes[0]), y=jnp.asarray(axes[1]), theta=jnp.asarray(axes[2]),
                        values=jnp.asarray(v, jnp.float32), actions=jnp.asarray(arrays["actions"], jnp.float32),
-                       config=DubinsConfig(**cfg), failure=check_failure(meta["failure"]),
+                       config=cfg, failure=check_failure(meta["failure"]),
                        info_items=_info_items(meta.get("info", {})))
 
 

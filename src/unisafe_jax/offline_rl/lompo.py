@@ -150,12 +150,13 @@ class TaskPolicy:
         """Write ``params.msgpack`` and ``task_policy.json`` (SAC config, lambda, metrics) -> the directory."""
         from flax import serialization
 
+        from unisafe_jax.config_io import config_to_dict
         from unisafe_jax.io import atomic_write_bytes, write_json
 
         d = Path(directory)
         d.mkdir(parents=True, exist_ok=True)
         atomic_write_bytes(d / "params.msgpack", serialization.to_bytes(jax.device_get(self.params)))
-        write_json(d / "task_policy.json", {"config": dataclasses.asdict(self.solver_config),
+        write_json(d / "task_policy.json", {"config": config_to_dict(self.solver_config),
                                             "action_dim": self.action_dim, "penalty": self.penalty,
                                             "metrics": self.metrics})
         return d
@@ -165,11 +166,12 @@ class TaskPolicy:
         """Rebuild a policy written by :meth:`save`."""
         from flax import serialization
 
+        from unisafe_jax.config_io import config_from_dict
         from unisafe_jax.io import read_json
 
         d = Path(directory)
         info = read_json(d / "task_policy.json")
-        cfg = sac.SACConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in info["config"].items()})
+        cfg = config_from_dict(sac.SACConfig, info["config"], source=d / "task_policy.json")
         return cls(solver_config=cfg, params=serialization.msgpack_restore((d / "params.msgpack").read_bytes()),
                    action_dim=int(info["action_dim"]), penalty=float(info["penalty"]),
                    metrics=dict(info.get("metrics", {})))

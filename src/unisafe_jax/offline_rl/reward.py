@@ -89,12 +89,13 @@ class RewardModel:
         """Write ``params.msgpack`` and ``reward.json`` (config, standardisation, metrics) -> the directory."""
         from flax import serialization
 
+        from unisafe_jax.config_io import config_to_dict
         from unisafe_jax.io import atomic_write_bytes, write_json
 
         d = Path(directory)
         d.mkdir(parents=True, exist_ok=True)
         atomic_write_bytes(d / "params.msgpack", serialization.to_bytes(jax.device_get(self.params)))
-        write_json(d / "reward.json", {"config": dataclasses.asdict(self.config), "mean": self.mean,
+        write_json(d / "reward.json", {"config": config_to_dict(self.config), "mean": self.mean,
                                        "std": self.std, "metrics": self.metrics})
         return d
 
@@ -103,11 +104,12 @@ class RewardModel:
         """Rebuild a head written by :meth:`save`."""
         from flax import serialization
 
+        from unisafe_jax.config_io import config_from_dict
         from unisafe_jax.io import read_json
 
         d = Path(directory)
         info = read_json(d / "reward.json")
-        cfg = RewardConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in info["config"].items()})
+        cfg = config_from_dict(RewardConfig, info["config"], source=d / "reward.json")
         params = serialization.msgpack_restore((d / "params.msgpack").read_bytes())
         return cls(config=cfg, params=params, mean=float(info["mean"]), std=float(info["std"]),
                    metrics=dict(info.get("metrics", {})))

@@ -167,13 +167,14 @@ class SafetyValue:
         """``params.msgpack`` and ``reachability.json`` (solver, its config, margin, delta, metrics)."""
         from flax import serialization
 
+        from unisafe_jax.config_io import config_to_dict
         from unisafe_jax.io import atomic_write_bytes, write_json
 
         d = Path(directory)
         d.mkdir(parents=True, exist_ok=True)
         atomic_write_bytes(d / "params.msgpack", serialization.to_bytes(jax.device_get(self.params)))
         info = {k: v for k, v in self.metrics.items()}
-        info.update(solver=self.solver, config=dataclasses.asdict(self.solver_config), variant=self.variant,
+        info.update(solver=self.solver, config=config_to_dict(self.solver_config), variant=self.variant,
                     num_actions=self.num_actions, action_dim=self.action_dim, epsilon=self.epsilon,
                     score_scale=self.score_scale, kappa=self.kappa, ood_form=self.ood_form, delta=self.delta)
         write_json(d / "reachability.json", info)
@@ -183,13 +184,14 @@ class SafetyValue:
     def load(cls, directory) -> "SafetyValue":
         from flax import serialization
 
+        from unisafe_jax.config_io import config_from_dict
         from unisafe_jax.io import read_json
 
         d = Path(directory)
         info = read_json(d / "reachability.json")
         solver = info["solver"]
         cls_cfg = ddqn.DDQNConfig if solver == "ddqn" else sac.SACConfig
-        cfg = cls_cfg(**{k: tuple(v) if isinstance(v, list) else v for k, v in info["config"].items()})
+        cfg = config_from_dict(cls_cfg, info["config"], source=d / "reachability.json")
         params = serialization.msgpack_restore((d / "params.msgpack").read_bytes())
         num_actions = info.get("num_actions") or (3 if solver == "ddqn" else None)
         return cls(solver=solver, solver_config=cfg, params=params, variant=info.get("variant", ""),

@@ -404,12 +404,12 @@ def load_ensemble(path: str | Path) -> tuple[EnsembleParams, EnsembleConfig]:
     from flax.traverse_util import unflatten_dict
 
     from unisafe_jax.checkpoints import check_shapes
+    from unisafe_jax.config_io import config_from_dict
     from unisafe_jax.io import read_json, read_npz
 
     path = Path(path)
-    cfg = read_json(path / "ensemble_config.json")
-    cfg["hidden_mults"] = tuple(cfg["hidden_mults"])
-    config = EnsembleConfig(**cfg)
+    config = config_from_dict(EnsembleConfig, read_json(path / "ensemble_config.json"),
+                              source=path / "ensemble_config.json")
     tree = unflatten_dict(read_npz(path / "ensemble_params.npz"), sep="/")
     params = EnsembleParams(members=tree.get("members", {}), norm=tree.get("norm", {}))
     expected = jax.eval_shape(lambda k: init_ensemble(config, k), jax.random.PRNGKey(0))

@@ -189,10 +189,11 @@ def load_flow(path: str | Path) -> tuple[FlowParams, FlowConfig]:
     from flax.traverse_util import unflatten_dict
 
     from unisafe_jax.checkpoints import check_shapes
+    from unisafe_jax.config_io import config_from_dict
     from unisafe_jax.io import read_json, read_npz
 
     path = Path(path)
-    config = FlowConfig(**read_json(path / "flow_config.json"))
+    config = config_from_dict(FlowConfig, read_json(path / "flow_config.json"), source=path / "flow_config.json")
     tree = unflatten_dict(read_npz(path / "flow_params.npz"), sep="/")
     params = FlowParams(net=tree.get("net", {}), mean=tree.get("mean"), std=tree.get("std"))
     expected = jax.eval_shape(lambda k: init_flow(config, k), jax.random.PRNGKey(0))

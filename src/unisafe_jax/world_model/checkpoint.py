@@ -17,6 +17,7 @@ import orbax.checkpoint as ocp
 
 from unisafe_jax.checkpoints import checkpoint_manager as _shared_manager
 from unisafe_jax.checkpoints import restore_state, save_state  # noqa: F401  (re-exported)
+from unisafe_jax.config_io import config_from_dict as _from_dict
 from unisafe_jax.io import read_json, write_json
 from unisafe_jax.world_model.config import (TrainConfig, WorldModelConfig, config_from_dict,
                                             config_to_dict)
@@ -46,7 +47,7 @@ def load_world_model(out_dir, step: int | None = None):
     if not (out_dir / "config.json").exists():
         raise FileNotFoundError(f"{out_dir / 'config.json'}: missing; not a world-model training directory")
     config = config_from_dict(read_json(out_dir / "config.json"))
-    train_config = TrainConfig(**read_json(out_dir / "train_config.json"))
+    train_config = _from_dict(TrainConfig, read_json(out_dir / "train_config.json"), source=out_dir / "train_config.json")
     target = jax.eval_shape(lambda k: init_train_state(config, train_config, k), jax.random.PRNGKey(0))
     manager = checkpoint_manager(out_dir)
     state = restore_state(manager, target, step)

@@ -175,19 +175,18 @@ def obs_spec_from_trajectories(traj, keys=None) -> ObsSpec:
 
 
 def config_to_dict(config: WorldModelConfig) -> dict[str, Any]:
-    d = dataclasses.asdict(config)
-    d["obs_spec"] = [[k, list(s), t] for k, s, t in config.obs_spec]
-    return d
+    """A world-model config as JSON types (``obs_spec`` as nested lists; :mod:`unisafe_jax.config_io`)."""
+    from unisafe_jax.config_io import config_to_dict as to_dict
+
+    return to_dict(config)
 
 
-def config_from_dict(d: Mapping[str, Any]) -> WorldModelConfig:
-    d = dict(d)
-    d["obs_spec"] = tuple((k, tuple(s), t) for k, s, t in d["obs_spec"])
-    fields = {f.name for f in dataclasses.fields(WorldModelConfig)}
-    unknown = sorted(set(d) - fields)
-    if unknown:
-        raise ValueError(f"world-model config has unknown fields {unknown}")
-    return WorldModelConfig(**d)
+def config_from_dict(d: Mapping[str, Any], source=None) -> WorldModelConfig:
+    """:func:`config_to_dict`'s output (e.g. a ``config.json``) -> WorldModelConfig; unknown keys
+    are refused (:func:`unisafe_jax.config_io.config_from_dict`)."""
+    from unisafe_jax.config_io import config_from_dict as from_dict
+
+    return from_dict(WorldModelConfig, d, source=source)
 
 
 # Architecture presets: ``paper`` = the authors' Dubins table (Gaussian 32-D stochastic state),

@@ -26,6 +26,7 @@ import numpy as np
 import optax
 from flax import serialization
 
+from unisafe_jax.config_io import config_from_dict
 from unisafe_jax.data.trajectories import Trajectories
 from unisafe_jax.io import atomic_write_bytes, write_json
 
@@ -143,7 +144,7 @@ class BCPolicy:
 def load_policy(path: Path, env=None) -> BCPolicy:
     path = Path(path)
     raw = json.loads((path / "config.json").read_text())
-    hidden = tuple(raw["hidden"])
+    hidden = config_from_dict(BCConfig, raw, source=path / "config.json").hidden
     template = MLP(hidden).init(jax.random.PRNGKey(0), jnp.zeros((1, FEATURES)))
     params = serialization.from_bytes(template, (path / "params.msgpack").read_bytes())
     return BCPolicy(params=params, hidden=hidden)

@@ -25,6 +25,7 @@ import jax.numpy as jnp
 
 from unisafe_jax.envs.blocks import task
 from unisafe_jax.envs.blocks.env import BlockPluckEnv, BlocksConfig
+from unisafe_jax.config_io import config_from_dict
 from unisafe_jax.io import read_json, write_json
 
 
@@ -168,9 +169,7 @@ def load_policy(path: Path, env: BlockPluckEnv):
     """Rollout policy from a saved PPO run (reads ``obs["state"]`` of a dict-obs env)."""
     from brax.training.agents.ppo import networks as ppo_networks
     path = Path(path)
-    raw = read_json(path / "config.json")
-    raw["hidden"] = tuple(raw["hidden"])
-    cfg = PPOConfig(**raw)
+    cfg = config_from_dict(PPOConfig, read_json(path / "config.json"), source=path / "config.json")
     nets = _networks(cfg)
     ck, _ = latest_checkpoint(path)
     if ck is None:
