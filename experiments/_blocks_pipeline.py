@@ -192,7 +192,7 @@ def make_env(sizes: Sizes, setting: str):
 
 def task_policy(name: str, env, checkpoint: Path | None = None):
     """``scripted`` (the noisy scripted controller), ``ppo`` or ``bc`` (from a checkpoint)."""
-    from experiments.blocks_dataset import make_policy
+    from unisafe_jax.data.blocks import make_policy
 
     return make_policy(name, checkpoint, env)
 
@@ -227,7 +227,8 @@ class Pipeline(StageCache):
     # --- stages ---------------------------------------------------------------------------------
 
     def dataset(self, seed: int) -> dict:
-        from experiments.blocks_dataset import collect_splits
+        from experiments._plots_blocks import save_strip
+        from unisafe_jax.data.blocks import collect_splits
 
         s = self.sizes
         ckpt = None if self.policy_checkpoint is None else str(Path(self.policy_checkpoint).resolve())
@@ -241,7 +242,7 @@ class Pipeline(StageCache):
             summary = collect_splits(self.env, self.policy(), jax.random.PRNGKey(seed), d,
                                      {"train": s.num_train, "calibration": s.num_calibration, "safe_only": num_safe,
                                       "id_eval": s.num_id_eval},
-                                     s.collect_batch, meta_extra={"policy": self.policy_name})
+                                     s.collect_batch, meta_extra={"policy": self.policy_name}, strip=save_strip)
             return {k: v for k, v in summary.items() if k != "config"}, None
         return self._stage(f"dataset_{self.setting}_{self.policy_name}_s{seed}", cfg, fn)
 

@@ -161,3 +161,27 @@ def rates_figure(path: Path, rates: dict[str, dict], labels: dict[str, str], tit
     fig.savefig(path, dpi=120)
     plt.close(fig)
     return Path(path)
+
+
+def save_strip(path: Path, traj, outcome: np.ndarray, frames: int = 6) -> bool:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    picks = [("success", np.nonzero(outcome == 1)[0]), ("failure", np.nonzero(outcome == -1)[0])]
+    rows = [(name, idx[0], cam) for name, idx in picks if len(idx) for cam in ("front", "wrist")]
+    if not rows:
+        return False
+    fig, axes = plt.subplots(len(rows), frames, figsize=(1.6 * frames, 1.7 * len(rows)), squeeze=False)
+    for r, (name, i, cam) in enumerate(rows):
+        ts = np.linspace(0, int(traj.length[i]) - 1, frames).astype(int)
+        for c, t in enumerate(ts):
+            ax = axes[r, c]
+            ax.imshow(np.asarray(traj.obs[cam][i, t]))
+            ax.set_xticks([]), ax.set_yticks([])
+            if c == 0:
+                ax.set_ylabel(f"{name}\n{cam}", fontsize=7)
+            ax.set_title(f"t={t}" + (" (-1)" if traj.label[i, t] < 0 else ""), fontsize=6)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return True

@@ -73,7 +73,7 @@ def main(argv=None):
 def evaluate(policy: str, checkpoint: Path, setting: str, episodes: int, seed: int, batch: int = 256) -> dict:
     """Outcome rates of the trained policy and of the scripted one on the same reset keys
     (camera-free env: rates do not depend on rendering)."""
-    from experiments.blocks_dataset import make_policy, rates
+    from unisafe_jax.data.blocks import make_policy, rates
     from unisafe_jax.envs.blocks.env import BlockPluckEnv, BlocksConfig
     from unisafe_jax.envs.blocks.rollout import make_rollout
 
