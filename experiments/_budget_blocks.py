@@ -24,7 +24,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from experiments._blocks_pipeline import Sizes, log, write_outputs
+from experiments._blocks_pipeline import Sizes, log
+from experiments._blocks_tables import write_outputs
 from experiments._budget import _timed
 
 PROBE_STEPS = 4   # control steps of the probe rollout

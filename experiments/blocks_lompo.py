@@ -28,6 +28,8 @@ import jax
 import numpy as np
 
 from experiments import _blocks_pipeline as P
+from experiments import _blocks_loop as L
+from experiments import _blocks_tables as T
 from experiments import _budget_blocks
 from unisafe_jax.cli import base_parser, ensure_out_dir, with_devices
 from unisafe_jax.envs.blocks.cpu import configure_mjx_cpu
@@ -147,8 +149,8 @@ def experiment(preset: str = "quick", out="runs/blocks_plucking", *, setting: st
     t_train = time.perf_counter() - t0
 
     model = pipe.obj(wm)
-    unisafe = P.MethodParts("lompo_unisafe", model, pipe.obj(base), pipe.obj(value))
-    plain = P.MethodParts("lompo_no_filter", model)
+    unisafe = L.MethodParts("lompo_unisafe", model, pipe.obj(base), pipe.obj(value))
+    plain = L.MethodParts("lompo_no_filter", model)
     key = jax.random.fold_in(jax.random.PRNGKey(seed), 1000)   # the plucking experiment's initial conditions
     loops = {}
     for name, rec in tasks.items():
@@ -156,7 +158,7 @@ def experiment(preset: str = "quick", out="runs/blocks_plucking", *, setting: st
         task = LatentActorPolicy(model.config, tp.actor_fn())
         pp = {"wm": model.params, "actor": tp.params["actor"]}
         parts = {"lompo_no_filter": plain, "lompo_unisafe": unisafe} if name == "lompo" else {name: plain}
-        got = P.closed_loop_all(parts, pipe.env, task, sizes, key, policy_params=pp)
+        got = L.closed_loop_all(parts, pipe.env, task, sizes, key, policy_params=pp)
         loops.update({name if name != "lompo" else m: r for m, r in got.items()})
     held = P.id_eval_trajectories(data)[0]   # ID, not trained on
     feat, act = check_rows(model, held, jax.random.PRNGKey(seed))
@@ -167,10 +169,10 @@ def experiment(preset: str = "quick", out="runs/blocks_plucking", *, setting: st
         r = outcome_rates(res)
         r["seq_length_mean"] = float(np.mean(res["length"]))
         r["seq_length_std"] = float(np.std(res["length"]))
-        r["model_error"] = P.model_error(unisafe if m == "lompo_unisafe" else plain, res["trace"],
+        r["model_error"] = L.model_error(unisafe if m == "lompo_unisafe" else plain, res["trace"],
                                          jax.random.PRNGKey(seed)) if "trace" in res else None
         rows[m] = r
-    bad = P.check_rates(rows)
+    bad = T.check_rates(rows)
     if bad:
         raise AssertionError(f"rates outside [0, 1]: {bad}")
     from experiments._plots_blocks import filter_figure, rates_figure
@@ -194,7 +196,7 @@ def experiment(preset: str = "quick", out="runs/blocks_plucking", *, setting: st
                           for k, v in pipe.records.items()},
                "figures": ["lompo_rates.png", "lompo_filter.png"], "traced_env_shown": show,
                "paper": PAPER[setting]}
-    P.write_outputs(out, results, markdown(results), name="lompo")
+    T.write_outputs(out, results, markdown(results), name="lompo")
     P.log(markdown(results))
     return results
 
@@ -213,7 +215,7 @@ def markdown(results: dict) -> str:
              "model error | paper: success / failure / incompl. / filtered / seq. length / model error |",
              "|---|---|---|---|---|---|---|---|---|"]
     for m, r in rows.items():
-        lines.append(P.outcome_row(LABELS.get(m, m), r, paper.get(m)))
+        lines.append(T.outcome_row(LABELS.get(m, m), r, paper.get(m)))
     lines += ["", f"Reward head (dataset reward on the world model's latents): R² {f(rh.get('train_r2'))} on the "
               f"training rows, {f(rh.get('heldout_r2'))} on {rh.get('heldout_trajectories')} held-out trajectories.", "",
               "Imagined per-step reward / penalty (λ u / s) of each trained policy vs uniformly random actions, "

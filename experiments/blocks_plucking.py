@@ -27,6 +27,8 @@ import jax
 import numpy as np
 
 from experiments import _blocks_pipeline as P
+from experiments import _blocks_loop as L
+from experiments import _blocks_tables as T
 from experiments import _budget_blocks
 from unisafe_jax.cli import base_parser, ensure_out_dir, with_devices
 from unisafe_jax.envs.blocks.cpu import configure_mjx_cpu
@@ -65,28 +67,28 @@ def experiment(preset: str = "quick", out="runs/blocks_plucking", *, setting: st
     pipe = P.Pipeline(out, sizes, setting=setting, policy=policy, policy_checkpoint=policy_checkpoint,
                       progress=progress, reach_overrides=reach_overrides)
     data = pipe.dataset(seed)
-    parts = P.build_methods(pipe, data, seed, sizes.methods)
+    parts = L.build_methods(pipe, data, seed, sizes.methods)
     t_train = time.perf_counter() - t0
     key = jax.random.fold_in(jax.random.PRNGKey(seed), 1000)
     # the paper's Table 2 / 4 protocol (no latched HALT: a HALT step executes the fallback and is counted),
     # plus every method that can HALT once more with a latched HALT (rows <method>_latched)
-    loops = P.closed_loop_all(parts, pipe.env, pipe.policy(), sizes, key, latched_rows=True)
+    loops = L.closed_loop_all(parts, pipe.env, pipe.policy(), sizes, key, latched_rows=True)
     id_held, id_source = P.id_eval_trajectories(data)
     rows = {}
     for m, res in loops.items():
-        part = parts[m.removesuffix(P.LATCHED)]
+        part = parts[m.removesuffix(L.LATCHED)]
         r = outcome_rates(res)
-        r["halt_protocol"] = "latched (HALT stops the arm for the rest of the episode)" if m.endswith(P.LATCHED) else \
+        r["halt_protocol"] = "latched (HALT stops the arm for the rest of the episode)" if m.endswith(L.LATCHED) else \
             "paper's Table 2 (no latch: a HALT step executes the fallback and is counted)"
         r["seq_length_mean"] = float(np.mean(res["length"]))
         r["seq_length_std"] = float(np.std(res["length"]))
-        r["model_error"] = P.model_error(part, res["trace"], jax.random.PRNGKey(seed)) if "trace" in res else None
-        r["calibration_check"] = (rows[m.removesuffix(P.LATCHED)]["calibration_check"] if m.endswith(P.LATCHED)
-                                  else P.calibration_check(part, id_held, P.method_delta(part, sizes)))
+        r["model_error"] = L.model_error(part, res["trace"], jax.random.PRNGKey(seed)) if "trace" in res else None
+        r["calibration_check"] = (rows[m.removesuffix(L.LATCHED)]["calibration_check"] if m.endswith(L.LATCHED)
+                                  else L.calibration_check(part, id_held, L.method_delta(part, sizes)))
         steps = sizes.eval_envs * sizes.max_steps
         r["env_steps_per_second_incl_compile"] = steps / max(res["seconds"], 1e-9)
         rows[m] = r
-    bad = P.check_rates(rows)
+    bad = T.check_rates(rows)
     if bad:
         raise AssertionError(f"rates outside [0, 1]: {bad}")
     from experiments._plots_blocks import filter_figure, rates_figure
@@ -107,7 +109,7 @@ def experiment(preset: str = "quick", out="runs/blocks_plucking", *, setting: st
                           for k, v in pipe.records.items()},
                "figures": ["rates.png", "filter.png"], "traced_env_shown": show, "id_eval_source": id_source,
                "paper": PAPER_NORMAL if setting == "normal" else PAPER_HARD_DREAMER}
-    P.write_outputs(out, results, markdown(results))
+    T.write_outputs(out, results, markdown(results))
     P.log(markdown(results))
     return results
 
@@ -136,7 +138,7 @@ def markdown(results: dict) -> str:
              "model error | paper: success / failure / incompl. / filtered / model error |",
              "|---|---|---|---|---|---|---|---|---|"]
     for m, r in rows.items():
-        lines.append(P.outcome_row(P.LABELS.get(m, m), r, paper.get(m)))
+        lines.append(T.outcome_row(P.LABELS.get(m, m), r, paper.get(m)))
     lines += ["", "HALT protocol: the rows follow the paper's Table 2 / 4 (no latched HALT: at a step where both u(z, a_task) "
               "and u(z, π_safe) exceed ε̂ the fallback π_safe is executed, and the step counts as a HALT — the HALT rate "
               "column is the share of episodes with at least one); rows marked *HALT latched* stop the arm and hold the "
@@ -152,7 +154,7 @@ def markdown(results: dict) -> str:
     for m, r in rows.items():
         c = r.get("calibration_check")
         if c:
-            lines.append(f"| {P.md_cell(P.LABELS.get(m, m))} | {f(c.get('allow_future_safe'))} | {f(c.get('allow_doomed'))} | "
+            lines.append(f"| {T.md_cell(P.LABELS.get(m, m))} | {f(c.get('allow_future_safe'))} | {f(c.get('allow_doomed'))} | "
                          f"{f(c.get('balanced_accuracy'))} | {f(c.get('u_above_eps_data'))} | "
                          f"{f(c.get('u_above_eps_fallback'))} | {f(c.get('q_median'))} |")
     lines += ["", "Model error: the method's world-model training loss (failure term unweighted) on each traced "

@@ -25,6 +25,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from experiments import _blocks_pipeline as P
+from experiments import _blocks_loop as L
+from experiments import _blocks_tables as T
 from experiments import _budget_blocks
 from unisafe_jax.cli import base_parser, ensure_out_dir, with_devices
 from unisafe_jax.envs.blocks.cpu import configure_mjx_cpu
@@ -73,13 +75,13 @@ def experiment(preset: str = "quick", out="runs/blocks_replay", *, setting: str 
     pipe = P.Pipeline(out, sizes, setting=setting, policy=policy, policy_checkpoint=policy_checkpoint,
                       progress=progress)
     data = pipe.dataset(seed)
-    parts = P.build_methods(pipe, data, seed, ("no_filter", *methods))
+    parts = L.build_methods(pipe, data, seed, ("no_filter", *methods))
     rec = record_failures(pipe, sizes, jax.random.fold_in(jax.random.PRNGKey(seed), 2000), sizes.replay_failures)
     n = len(rec["keys"])
     P.log(f"[replay] {n} failures recorded from {rec['tried']} unfiltered episodes")
     import dataclasses
     rsizes = dataclasses.replace(sizes, eval_envs=n, eval_batch=min(sizes.eval_batch, n))
-    loops = P.closed_loop_all(parts, pipe.env, ReplayPolicy(), rsizes, None, policy_args=jnp.asarray(rec["actions"]),
+    loops = L.closed_loop_all(parts, pipe.env, ReplayPolicy(), rsizes, None, policy_args=jnp.asarray(rec["actions"]),
                               keys=jnp.asarray(rec["keys"]), latch_halt=True)
     rows = {}
     for m, res in loops.items():
@@ -87,7 +89,7 @@ def experiment(preset: str = "quick", out="runs/blocks_replay", *, setting: str 
         r.update(lead_times({**res, "reference_failure": rec["first_failure"]}))
         rows[m] = r
     reproduced = float(np.mean(np.asarray(loops["no_filter"]["outcome"]) < 0))
-    bad = P.check_rates(rows)
+    bad = T.check_rates(rows)
     if bad:
         raise AssertionError(f"rates outside [0, 1]: {bad}")
     from experiments._plots_blocks import filter_figure
@@ -100,7 +102,7 @@ def experiment(preset: str = "quick", out="runs/blocks_replay", *, setting: str 
                "methods": rows, "device": device_info(),
                "seconds": {"total": time.perf_counter() - t0, "stages": pipe.stage_seconds()},
                "figures": ["replay_filter.png"]}
-    P.write_outputs(out, results, markdown(results), name="replay")
+    T.write_outputs(out, results, markdown(results), name="replay")
     P.log(markdown(results))
     return results
 
@@ -115,7 +117,7 @@ def markdown(results: dict) -> str:
              "lead (steps, median) |", "|---|---|---|---|---|---|---|---|"]
     for m, r in results["methods"].items():
         lead = r["lead_steps_median"]
-        lines.append(f"| {P.md_cell(P.LABELS.get(m, m))} | {r['failure']:.2f} | {r['success']:.2f} | {r['incompletion']:.2f} | "
+        lines.append(f"| {T.md_cell(P.LABELS.get(m, m))} | {r['failure']:.2f} | {r['success']:.2f} | {r['incompletion']:.2f} | "
                      f"{100 * r['filtered_mean']:.1f} ± {100 * r['filtered_std']:.1f} | {r['halt_rate']:.2f} | "
                      f"{r['acted_before_failure_rate']:.2f} | {'–' if lead is None else f'{lead:.0f}'} |")
     lines += ["", "Paper (real Jenga, 50 replayed tower collapses): UNISafe lower failure than LatentSafe and a "

@@ -12,6 +12,8 @@ import numpy as np
 import pytest
 
 from experiments import _blocks_pipeline as P
+from experiments import _blocks_loop as L
+from experiments import _blocks_tables as T
 
 
 @pytest.fixture(scope="module")
@@ -28,9 +30,9 @@ def test_plucking_smoke_files_keys_rates(plucking_run):
         assert (out / f).exists() and (out / f).stat().st_size > 100, f
     on_disk = json.loads((out / "results.json").read_text())
     # the paper's Table 2 protocol for every row, and each method that can HALT once more with a latched HALT
-    latched = {m + P.LATCHED for m in P.SIZES["smoke"].methods if m.startswith("unisafe_")}
+    latched = {m + L.LATCHED for m in P.SIZES["smoke"].methods if m.startswith("unisafe_")}
     assert set(on_disk["methods"]) == set(P.SIZES["smoke"].methods) | latched
-    assert all(("latched" in r["halt_protocol"]) == m.endswith(P.LATCHED) for m, r in on_disk["methods"].items())
+    assert all(("latched" in r["halt_protocol"]) == m.endswith(L.LATCHED) for m, r in on_disk["methods"].items())
     assert "HALT latched" in (out / "results.md").read_text()
     for m, r in on_disk["methods"].items():
         for k in ("success", "failure", "incompletion", "filtered_mean", "filtered_std", "halt_rate",
@@ -42,7 +44,7 @@ def test_plucking_smoke_files_keys_rates(plucking_run):
         if m != "no_filter":
             c = r["calibration_check"]
             assert c["steps"] > 0 and 0.0 <= c["u_above_eps_data"] <= 1.0
-    assert P.check_rates(on_disk["methods"]) == []
+    assert T.check_rates(on_disk["methods"]) == []
     assert on_disk["methods"]["no_filter"]["filtered_mean"] == 0.0
     md = (out / "results.md").read_text()
     assert "No filter" in md and "UNISafe" in md and "paper" in md
@@ -89,7 +91,7 @@ def test_lompo_smoke_reuses_the_plucking_stages_and_writes_its_table(lompo_run):
         assert r["success"] + r["failure"] + r["incompletion"] == pytest.approx(1.0)
         assert r["episodes"] == P.SIZES["smoke"].eval_envs and np.isfinite(r["model_error"]["mean"])
     assert on_disk["methods"]["lompo_no_filter"]["filtered_mean"] == 0.0
-    assert P.check_rates(on_disk["methods"]) == []
+    assert T.check_rates(on_disk["methods"]) == []
     cached = {k for k, v in on_disk["stages"].items() if v["cached"]}
     assert any(k.startswith("dataset_") for k in cached) and any(k.startswith("world_model_") for k in cached)
     assert any(k.startswith("reach_unisafe") for k in cached), cached
