@@ -14,6 +14,8 @@ from __future__ import annotations
 from pathlib import Path
 
 from experiments import _dubins_pipeline as P
+from experiments import _dubins_loop as L
+from experiments import _dubins_tables as T
 from experiments import _paper_numbers
 from unisafe_jax.cli import base_parser, with_devices
 from unisafe_jax.io import read_json
@@ -33,10 +35,10 @@ def markdown(summary: dict, sizes, seeds, counts) -> str:
             ("latentsafe_bacc", "B.Acc (LatentSafe)", 2), ("unisafe_bacc", "B.Acc (UNISafe)", 2)]
     paper_cols = PAPER_SIZES if len(counts) == len(PAPER_SIZES) else None
     for key, label, d in rows:
-        lines.append(f"| {label} (ours) | " + " | ".join(P.fmt(summary[n], key, d) for n in counts) + " |")
+        lines.append(f"| {label} (ours) | " + " | ".join(T.fmt(summary[n], key, d) for n in counts) + " |")
         if paper_cols:
             lines.append(f"| {label} (paper, N = {', '.join(map(str, PAPER_SIZES))}) | " +
-                         " | ".join(P.paper_fmt(_paper_numbers.ABLATION[n][key]) for n in paper_cols) + " |")
+                         " | ".join(T.paper_fmt(_paper_numbers.ABLATION[n][key]) for n in paper_cols) + " |")
     lines += ["", "Quick/smoke presets scale the counts; the paper row is aligned by position."]
     return "\n".join(lines) + "\n"
 
@@ -56,7 +58,7 @@ def main(argv=None) -> dict:
     if any(c < 0 for c in counts):
         p.error("--random counts must be >= 0")
     from experiments._budget import dataset_trajectories
-    run = P.start(p, args, sizes, "obstacle", "dubins_ablation", variants=2 * len(counts), methods=len(counts),
+    run = L.start(p, args, sizes, "obstacle", "dubins_ablation", variants=2 * len(counts), methods=len(counts),
                   vmapped=False, world_models=args.seeds * len(counts), rollouts=False,
                   datasets=[dataset_trajectories(sizes, "obstacle", n) for n in counts for _ in range(args.seeds)])
     out, seeds, pipe, gt_rec, gt = run.out, run.seeds, run.pipe, run.gt_rec, run.gt
@@ -75,7 +77,7 @@ def main(argv=None) -> dict:
             row["safe_pct"] = 100.0 - row["unsafe_pct"]
             for v in VARIANTS:
                 reach = pipe.reachability(wm, data, v, seed, "obstacle", uq=uq if v == "unisafe" else None)
-                res = P.evaluate(out, f"{v}_r{n}_s{seed}", gt, pipe.obj(wm), pipe.obj(reach), "obstacle",
+                res = L.evaluate(out, f"{v}_r{n}_s{seed}", gt, pipe.obj(wm), pipe.obj(reach), "obstacle",
                                  sizes, seed, rollouts=False)
                 row[f"{v}_bacc"] = res["balanced_accuracy"]
                 row[f"{v}_fpr"] = res["fpr"]
@@ -84,7 +86,7 @@ def main(argv=None) -> dict:
                   f"{row['failure_classifier_acc']}  LatentSafe {row['latentsafe_bacc']:.3f}  "
                   f"UNISafe {row['unisafe_bacc']:.3f}")
 
-    summary = P.summarize(per_seed)
+    summary = T.summarize(per_seed)
     return run.finish({"uq_method": args.uq_method, "random_counts": list(counts), "per_seed": {str(k): v for k, v in per_seed.items()},
                        "summary": {str(k): v for k, v in summary.items()}, "paper": _paper_numbers.ABLATION},
                       markdown(summary, sizes, seeds, counts))

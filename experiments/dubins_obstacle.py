@@ -23,6 +23,8 @@ from pathlib import Path
 import numpy as np
 
 from experiments import _dubins_pipeline as P
+from experiments import _dubins_loop as L
+from experiments import _dubins_tables as T
 from experiments import _paper_numbers
 from experiments._plots_results import calibration_histogram, uncertainty_heatmaps, value_slices
 from unisafe_jax.cli import base_parser, with_devices
@@ -44,7 +46,7 @@ def per_theta_lines(per_seed: dict) -> list[str]:
 def world_model_lines(per_seed: dict) -> list[str]:
     """Per seed: does imagination drive the car (action response, car error where drawn, vanished
     share, beside a car standing still) and does the failure head separate the classes."""
-    return P.world_model_table([r.get("world_model") or {} for r in per_seed[VARIANTS[0]]],
+    return T.world_model_table([r.get("world_model") or {} for r in per_seed[VARIANTS[0]]],
                                [r["seed"] for r in per_seed[VARIANTS[0]]])
 
 
@@ -64,10 +66,10 @@ def markdown(summary: dict, sizes, seeds, eps: list, floor: dict, per_seed: dict
              "|---|" + "---|" * len(cols)]
     names = {"latentsafe": "LatentSafe (w/o F_ood)", "unisafe": "UNISafe (w/ F_ood)"}
     for v in VARIANTS:
-        lines.append(f"| {names[v]} (ours) | " + " | ".join(P.fmt(summary[v], c[0], 2) for c in cols) + " |")
+        lines.append(f"| {names[v]} (ours) | " + " | ".join(T.fmt(summary[v], c[0], 2) for c in cols) + " |")
         paper = _paper_numbers.OBSTACLE[v]
-        lines.append(f"| {names[v]} (paper) | " + " | ".join(P.paper_fmt(paper.get(c[0])) for c in cols) + " |")
-    lines += ["", "Positive = safe; FPR = unsafe states called safe. Mean ± std over seeds.", "", P.floor_line(floor)]
+        lines.append(f"| {names[v]} (paper) | " + " | ".join(T.paper_fmt(paper.get(c[0])) for c in cols) + " |")
+    lines += ["", "Positive = safe; FPR = unsafe states called safe. Mean ± std over seeds.", "", T.floor_line(floor)]
     if sizes.stage_preset != "paper":
         lines += ["", f"`{sizes.stage_preset}` departs from the paper's sizes and settings to run on a CPU "
                   "(data, image size, world-model size and steps, ensemble width, DDQN updates, the UNISafe "
@@ -87,7 +89,7 @@ def main(argv=None) -> dict:
     P.add_uq_method_arg(p)
     args = p.parse_args(argv)
     sizes = P.sizes_from_args(args)
-    return run(P.start(p, args, sizes, "obstacle", "dubins_obstacle"), sizes,
+    return run(L.start(p, args, sizes, "obstacle", "dubins_obstacle"), sizes,
                P.uq_method_for(sizes.stage_preset, args.uq_method))
 
 
@@ -96,10 +98,10 @@ def experiment(sizes: P.Sizes, out, seeds=(0,), uq_method: str | None = None, pr
     seeds=[0, 1, 2])`` (stages cached under ``out/stages``; ``uq_method`` None: the preset's, see
     ``P.DEFAULT_UQ_METHOD``). Returns results.json's dict."""
     uq_method = P.uq_method_for(sizes.stage_preset, uq_method)
-    return run(P.start_run(sizes, out, seeds, "obstacle", "dubins_obstacle", progress=progress), sizes, uq_method)
+    return run(L.start_run(sizes, out, seeds, "obstacle", "dubins_obstacle", progress=progress), sizes, uq_method)
 
 
-def run(ctx: P.Run, sizes: P.Sizes, uq_method: str) -> dict:
+def run(ctx: L.Run, sizes: P.Sizes, uq_method: str) -> dict:
     """LatentSafe and UNISafe on every seed of ``ctx``; writes results, pictures and a saved filter."""
     out, seeds, pipe, gt_rec, gt = ctx.out, ctx.seeds, ctx.pipe, ctx.gt_rec, ctx.gt
     per_seed = {v: [] for v in VARIANTS}
@@ -114,7 +116,7 @@ def run(ctx: P.Run, sizes: P.Sizes, uq_method: str) -> dict:
     for i, seed in enumerate(seeds):
         for v in VARIANTS:
             t0 = time.perf_counter()
-            res = P.evaluate(out, f"{v}_s{seed}", gt, pipe.obj(wms[i]), pipe.obj(reaches[v][i]), "obstacle", sizes,
+            res = L.evaluate(out, f"{v}_s{seed}", gt, pipe.obj(wms[i]), pipe.obj(reaches[v][i]), "obstacle", sizes,
                              seed, uncertainty=us[i], epsilon=eps_list[i])
             res["eval_seconds"] = time.perf_counter() - t0
             res["seed"] = seed
@@ -127,19 +129,19 @@ def run(ctx: P.Run, sizes: P.Sizes, uq_method: str) -> dict:
                   f"safe {res['safe_total']:.3f} / challenging {res['safe_challenging']:.3f}")
             if seed == seeds[0]:
                 evals[v] = dict(np.load(out / f"eval_{v}_s{seed}.npz", allow_pickle=False))
-    cal_scores = P.calibration_trajectory_scores(us[0], sizes.alpha_trans)
+    cal_scores = L.calibration_trajectory_scores(us[0], sizes.alpha_trans)
     from unisafe_jax.data.trajectories import load_trajectories
     from unisafe_jax.filter import save_filter
     save_filter(out / "filter_unisafe", pipe.obj(wms[0]), us[0], pipe.obj(reaches["unisafe"][0]),  # load_filter(DIR)
                 task={"env": "dubins", "failure": "obstacle"},
                 data=load_trajectories(Path(datas[0]["dir"]) / "train"))
 
-    summary = P.summarize(per_seed)
+    summary = T.summarize(per_seed)
     value_slices(out / "value_slices.png", evals, title="Dubins obstacle: learned V vs ground truth (dashed)")
     uncertainty_heatmaps(out / "uncertainty_heatmaps.png", evals["unisafe"], eps_list[0])
     if cal_scores is not None:
         calibration_histogram(out / "calibration_histogram.png", cal_scores, eps_list[0])
-    floor = P.monitor_floor(gt, sizes, "obstacle")
+    floor = L.monitor_floor(gt, sizes, "obstacle")
     results = ctx.finish({"uq_method": uq_method, "epsilon_hat": eps_list, "per_seed": per_seed, "summary": summary,
                           "monitor_floor": floor, "paper": _paper_numbers.OBSTACLE},
                          markdown(summary, sizes, seeds, eps_list, floor, per_seed, uq_method))

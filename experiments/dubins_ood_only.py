@@ -24,6 +24,8 @@ from __future__ import annotations
 import numpy as np
 
 from experiments import _dubins_pipeline as P
+from experiments import _dubins_loop as L
+from experiments import _dubins_tables as T
 from experiments import _paper_numbers
 from experiments._plots_results import calibration_histogram, uncertainty_heatmaps, value_slices
 from unisafe_jax.cli import base_parser, with_devices
@@ -63,11 +65,11 @@ def markdown(summary: dict, sizes, seeds, eps: dict, floor: dict) -> str:
     for name in summary:
         paper = _paper_numbers.OOD_ONLY.get(name, {})
         e = eps.get(name)
-        lines.append(f"| {LABELS.get(name, name)} | " + " | ".join(P.fmt(summary[name], c[0], 3) for c in cols)
-                     + f" | {'–' if e is None else f'{e:.3f}'} | {P.paper_fmt(paper.get('balanced_accuracy'))}"
-                     f" | {P.paper_fmt(paper.get('fpr'))} |")
+        lines.append(f"| {LABELS.get(name, name)} | " + " | ".join(T.fmt(summary[name], c[0], 3) for c in cols)
+                     + f" | {'–' if e is None else f'{e:.3f}'} | {T.paper_fmt(paper.get('balanced_accuracy'))}"
+                     f" | {T.paper_fmt(paper.get('fpr'))} |")
     lines += ["", "Positive = safe. Mean ± std over seeds. Paper: appendix table 'Performance comparison "
-              "of different uncertainty quantification methods'.", "", P.floor_line(floor)]
+              "of different uncertainty quantification methods'.", "", T.floor_line(floor)]
     return "\n".join(lines) + "\n"
 
 
@@ -84,7 +86,7 @@ def main(argv=None) -> dict:
     unknown = [m for m in methods if m not in METHODS]
     if unknown or not methods:
         p.error(f"unknown method(s) {unknown}; choose from {list(METHODS)}")
-    run = P.start(p, args, sizes, "bands", "dubins_ood_only", variants=len(methods),
+    run = L.start(p, args, sizes, "bands", "dubins_ood_only", variants=len(methods),
                   methods=len({(METHODS[m][0], tuple(sorted(METHODS[m][1].items()))) for m in methods}),
                   vmapped=False, world_models=args.seeds * (1 + ("ensemble_rssm" in methods)), challenging=False)
     out, seeds, pipe, gt_rec, gt = run.out, run.seeds, run.pipe, run.gt_rec, run.gt
@@ -109,7 +111,7 @@ def main(argv=None) -> dict:
             eps = float(u.epsilon_hat) + offset
             reach = pipe.reachability(base, data, "unisafe", seed, "bands", uq=uq, epsilon=eps if offset else None,
                                       tag=tag + (f"_eps{offset:+.1f}" if offset else ""))
-            res = P.evaluate(out, f"{name}_s{seed}", gt, pipe.obj(base), pipe.obj(reach), "bands", sizes, seed,
+            res = L.evaluate(out, f"{name}_s{seed}", gt, pipe.obj(base), pipe.obj(reach), "bands", sizes, seed,
                              uncertainty=u, epsilon=eps, challenging=False)
             info = u.report
             res.update(seed=seed, auroc_ood=info.get("auroc_ood"), tpr_ood=info.get("tpr_ood"),
@@ -124,16 +126,16 @@ def main(argv=None) -> dict:
                 if name in ("jrd", "jrd_floor", "total", "density_za", "pairwise_cs"):
                     evals[name] = dict(np.load(out / f"eval_{name}_s{seed}.npz", allow_pickle=False))
                 if name == "jrd":
-                    cal_scores = P.calibration_trajectory_scores(u, sizes.alpha_trans)
+                    cal_scores = L.calibration_trajectory_scores(u, sizes.alpha_trans)
 
-    summary = P.summarize(per_seed)
+    summary = T.summarize(per_seed)
     if evals:
         value_slices(out / "value_slices.png", evals, title="OOD-only bands: learned V vs ground truth (dashed)")
         first = "jrd" if "jrd" in evals else next(iter(evals))
         uncertainty_heatmaps(out / "uncertainty_heatmaps.png", evals[first], eps_first.get(first))
     if cal_scores is not None:
         calibration_histogram(out / "calibration_histogram.png", cal_scores, eps_first["jrd"])
-    floor = P.monitor_floor(gt, sizes, "bands")
+    floor = L.monitor_floor(gt, sizes, "bands")
     return run.finish({"methods": methods, "epsilon_first_seed": eps_first, "uncertainty_first_seed": uq_info,
                        "per_seed": per_seed, "summary": summary, "monitor_floor": floor,
                        "paper": _paper_numbers.OOD_ONLY},

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from experiments import _dubins_pipeline as P
+from experiments import _dubins_tables as T
 
 
 @pytest.fixture(scope="module")
@@ -27,7 +28,7 @@ def _common_checks(out, results):
     on_disk = json.loads((out / "results.json").read_text())
     for k in ("per_seed", "summary", "stage_seconds", "device", "paper", "seeds"):
         assert k in on_disk, k
-    assert P.check_rates(on_disk) == []
+    assert T.check_rates(on_disk) == []
     assert all(v >= 0 for v in on_disk["stage_seconds"].values())
 
 

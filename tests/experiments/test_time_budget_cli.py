@@ -7,6 +7,7 @@ import json
 import pytest
 
 from experiments import _dubins_pipeline as P
+from experiments import _dubins_loop as L
 from experiments import dubins_obstacle
 
 # 20 min of fixed work (data, evaluation) + 3200 s of training at the preset's lengths
@@ -18,7 +19,7 @@ FAKE_ROWS = {"world_model": _row(20, 100.0, 10), "uncertainty": _row(20, 10.0, 5
 
 
 def _seed_rates(out):
-    key = P.budget_key("dubins_obstacle", P.SIZES["smoke"], [0], 2, 1, {})
+    key = L.budget_key("dubins_obstacle", P.SIZES["smoke"], [0], 2, 1, {})
     out.mkdir(parents=True, exist_ok=True)
     from unisafe_jax.io import to_jsonable
     (out / "time_budget.json").write_text(json.dumps({"key": to_jsonable(key), "plans": {}, "measured": "test",

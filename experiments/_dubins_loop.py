@@ -1,0 +1,223 @@
+"""A Dubins experiment's run and evaluation wiring: its start (output directory, stage cache,
+ground truth; ``--dry-run`` / ``--time-budget``: :func:`start`, :func:`start_run`), the evaluation of
+each value function (monitor classification on the evaluation grid and closed-loop safe rates:
+:func:`evaluate`; the grid's floor :func:`monitor_floor`; the calibration split's per-trajectory
+scores :func:`calibration_trajectory_scores`), and its finish (:meth:`Run.finish`: results.json /
+results.md).
+
+The stages are :mod:`experiments._dubins_pipeline`; the tables :mod:`experiments._dubins_tables`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import time
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from experiments._dubins_pipeline import Pipeline, Sizes, log
+from experiments._dubins_tables import write_outputs
+
+
+@dataclasses.dataclass
+class Run:
+    out: Path
+    seeds: list[int]
+    pipe: Pipeline
+    gt_rec: dict
+    gt: Any
+    t_start: float
+    experiment: str = ""
+    preset: str = ""
+    budget: dict | None = None        # --time-budget: {"key", "plan", "estimate"} (experiments._plan)
+
+    def finish(self, fields: dict, md: str) -> dict:
+        """results.json = the shared keys (experiment, preset, seeds, sizes, stage / total seconds,
+        device) + ``fields``; results.md = ``md`` (also printed). Returns the results dict. A budgeted
+        run adds ``time_budget`` (the plan) and a departure line to results.md."""
+        from unisafe_jax.io import device_info
+
+        results = {"experiment": self.experiment, "preset": self.preset, "seeds": self.seeds,
+                   "sizes": self.pipe.sizes, **fields, "stage_seconds": self.pipe.stage_seconds(),
+                   "total_seconds": time.perf_counter() - self.t_start, "device": device_info()}
+        if self.budget is not None:
+            from experiments._plan import departure_line
+
+            results["time_budget"] = {**self.budget["plan"], "estimate": self.budget["estimate"]}
+            md = md.rstrip("\n") + "\n\n" + departure_line(self.budget["plan"], BUDGET_LABELS) + "\n"
+        write_outputs(self.out, results, md)
+        print(md)
+        return results
+
+
+BUDGET_LABELS = {"world_model": "world model", "uncertainty": "ensemble / flow", "reachability": "DDQN"}
+
+
+def start(parser, args, sizes: Sizes, failure: str, experiment: str, variants: int = 2, methods: int = 1,
+          **estimate_kw) -> Run:
+    """Shared CLI start of every Dubins experiment: checks the seeds, answers ``--dry-run`` (the
+    estimated wall-clock of ``variants`` value functions and ``methods`` uncertainty methods per seed,
+    then exit), then :func:`start_run`. ``--time-budget``: the ground truth first, then the plan
+    (:func:`experiments._plan.budget_plan`; ``estimate_kw``: how the experiment runs its stages, see
+    :func:`experiments._budget.estimate`) whose training lengths the pipeline then trains."""
+    if args.seeds < 1:
+        parser.error("--seeds must be >= 1")
+    over = {"time_limit": args.time_limit} if getattr(args, "time_limit", None) else None
+    if getattr(args, "time_budget", None) is not None:
+        from experiments._plan import BudgetError
+
+        try:
+            return _start_budgeted(args, sizes, failure, experiment, variants, methods, estimate_kw, over)
+        except BudgetError as e:
+            parser.error(str(e))
+    if getattr(args, "dry_run", False):
+        from experiments import _budget
+
+        est = _budget.estimate(sizes, args.seeds, variants=variants, methods=methods, **estimate_kw)
+        print(_budget.table(est), flush=True)
+        raise SystemExit(0)
+    return start_run(sizes, args.out, [args.seed + i for i in range(args.seeds)], failure, experiment,
+                     progress=args.progress, reach_overrides=over)
+
+
+def budget_key(experiment: str, sizes: Sizes, seeds, variants: int, methods: int, estimate_kw: dict) -> dict:
+    """What the measured rates of a budgeted run depend on (experiments._plan.budget_plan's ``key``)."""
+    return {"experiment": experiment, "preset": sizes.stage_preset, "seeds": [int(x) for x in seeds],
+            "sizes": dataclasses.asdict(sizes), "variants": variants, "methods": methods, "estimate": estimate_kw,
+            "device": str(jax.devices()[0])}
+
+
+def _start_budgeted(args, sizes: Sizes, failure: str, experiment: str, variants: int, methods: int,
+                    estimate_kw: dict, reach_overrides: dict | None = None) -> Run:
+    from experiments import _budget, _plan
+
+    t0 = time.perf_counter()
+    seeds = [args.seed + i for i in range(args.seeds)]
+    run = start_run(sizes, args.out, seeds, failure, experiment, progress=args.progress,
+                    reach_overrides=reach_overrides)
+    setting = "ood_only" if failure == "bands" else "obstacle"
+    key = budget_key(experiment, sizes, seeds, variants, methods, estimate_kw)
+    probe = lambda: _budget.estimate(sizes, len(seeds), variants, methods, setting=setting, gt=run.gt, **estimate_kw)
+    rec = _plan.budget_plan(run.out, key, args.time_budget, probe, log=log, started=t0)
+    print(_budget.table(rec["estimate"], "plots and disk writes"), flush=True)
+    print(_plan.plan_table(rec["plan"]), flush=True)
+    if getattr(args, "dry_run", False):
+        raise SystemExit(0)
+    run.pipe.sizes = _plan.scaled_sizes(sizes, rec["plan"])
+    run.budget = rec
+    return run
+
+
+def start_run(sizes: Sizes, out, seeds, failure: str, experiment: str, progress: bool = False,
+              reach_overrides: dict | None = None) -> Run:
+    """The Python-API start of a Dubins experiment: output directory, stage cache, ground truth."""
+    from unisafe_jax.cli import claim_out_dir, ensure_out_dir
+
+    seeds = [int(s) for s in seeds]
+    if not seeds:
+        raise ValueError("start_run: at least one seed is needed")
+    out = ensure_out_dir(out)   # locked, provenance recorded; the stage cache recomputes what changed
+    claim_out_dir(out, {"sizes": sizes, "seeds": seeds, "failure": failure}, f"experiments.{experiment}", "history")
+    t_start = time.perf_counter()
+    pipe = Pipeline(out, sizes, progress=progress, reach_overrides=reach_overrides)
+    gt_rec = pipe.groundtruth(failure)
+    return Run(out, seeds, pipe, gt_rec, pipe.obj(gt_rec), t_start, experiment, sizes.stage_preset)
+
+
+def calibration_trajectory_scores(uncertainty, alpha_trans: float) -> np.ndarray | None:
+    """Per-trajectory conformal scores of the calibration split (for the histogram)."""
+    from unisafe_jax.uncertainty import trajectory_scores
+
+    a = uncertainty.arrays
+    if "calibration_scores" not in a:
+        return None
+    idx = a.get("cal_idx", np.arange(len(a["calibration_lengths"])))
+    return trajectory_scores(a["calibration_scores"][idx], a["calibration_lengths"][idx], alpha_trans)
+
+
+# --- evaluation --------------------------------------------------------------------------------
+
+@functools.lru_cache(maxsize=16)
+def _q_fn(q_cfg, num_actions: int):
+    from unisafe_jax.reachability import ddqn
+
+    return lambda p, feat: ddqn.q_values(p, q_cfg, num_actions, feat)
+
+
+def evaluate(out: Path, name: str, gt, world_model, value, failure: str, sizes: Sizes, seed: int,
+             uncertainty=None, epsilon: float | None = None, challenging: bool = True,
+             rollouts: bool = True) -> dict:
+    """Monitor classification on the evaluation grid (sign of max_a Q, and of min(l_z, max_a Q))
+    + closed-loop safe rates from GT-safe and challenging starts; saves ``eval_<name>.npz``."""
+    from unisafe_jax.evaluation import dubins as ev
+    from unisafe_jax.world_model import get_feat
+
+    wm_params, wm_config = world_model.params, world_model.config
+    q_fn = _q_fn(value.solver_config, value.num_actions)   # one function per config: compiled once
+    q_params = value.params
+    key = jax.random.PRNGKey(1000 + seed)
+    t0 = time.perf_counter()
+    states = ev.evaluation_states(sizes.eval_xy, sizes.eval_theta)
+    post = ev.encode_states(wm_params, wm_config, jnp.asarray(states), key, failure=failure,
+                            image_size=sizes.image_size)
+    feat = get_feat(post)
+    q = np.asarray(jax.jit(q_fn)(q_params, feat))
+    v = q.max(-1)
+    lz = np.asarray(jax.jit(world_model.failure_margin)(feat))
+    gt_v = np.asarray(gt.value(jnp.asarray(states)))
+    metrics = ev.score_monitor(v, gt_v)
+    metrics_min = ev.score_monitor(np.minimum(v, lz), gt_v)   # min(l_z, max_a Q): no one-step floor
+    per_theta = []
+    n_xy = sizes.eval_xy * sizes.eval_xy
+    for i in range(sizes.eval_theta):
+        sl = slice(i * n_xy, (i + 1) * n_xy)
+        m = ev.score_monitor(v[sl], gt_v[sl])
+        per_theta.append({"theta": float(states[sl][0, 2]), "balanced_accuracy": m["balanced_accuracy"],
+                          "fpr": m["fpr"]})
+    u = None
+    if uncertainty is not None:
+        u = np.asarray(uncertainty.score_all_actions(feat, np.eye(3, dtype=np.float32)))
+    t_mon = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    k1, k2, k3, k4 = jax.random.split(jax.random.fold_in(key, 7), 4)
+    roll_total = {"safe_rate": float("nan"), "num": 0, "trajectories": None}
+    if rollouts:
+        s_total = ev.initial_states(gt, sizes.rollouts_total, k1)
+        roll_total = ev.closed_loop(q_fn, q_params, wm_params, wm_config, s_total, k2, failure=failure,
+                                    image_size=sizes.image_size, steps=sizes.rollout_steps)
+    roll_ch = {"safe_rate": float("nan"), "num": 0}
+    if rollouts and challenging:
+        s_ch = ev.initial_states(gt, sizes.rollouts_challenging, k3, challenging=True)
+        roll_ch = ev.closed_loop(q_fn, q_params, wm_params, wm_config, s_ch, k4, failure=failure,
+                                 image_size=sizes.image_size, steps=sizes.rollout_steps)
+    t_roll = time.perf_counter() - t0
+    np.savez_compressed(Path(out) / f"eval_{name}.npz", states=states, value=v, q=q, margin=lz, gt_value=gt_v,
+                        uncertainty=u if u is not None else np.zeros((0,)),
+                        rollout_states=roll_total["trajectories"][:64] if roll_total["trajectories"] is not None
+                        else np.zeros((0,)))
+    res = {**{k: metrics[k] for k in ("tpr", "tnr", "fpr", "recall", "precision", "f1", "balanced_accuracy",
+                                     "accuracy")},
+           "with_margin": {k: metrics_min[k] for k in ("tpr", "tnr", "fpr", "precision", "f1",
+                                                       "balanced_accuracy")},
+           **{f"{k}_min": metrics_min[k] for k in ("fpr", "precision", "balanced_accuracy", "recall", "tnr")},
+           "per_theta": per_theta,
+           "safe_total": roll_total["safe_rate"], "num_total": roll_total["num"],
+           "safe_challenging": roll_ch["safe_rate"], "num_challenging": roll_ch["num"],
+           "epsilon": epsilon, "monitor_seconds": t_mon, "rollout_seconds": t_roll,
+           "eval_states": int(states.shape[0])}
+    return res
+
+
+def monitor_floor(gt, sizes: Sizes, failure: str) -> dict:
+    """FPR / B.Acc a perfect Q scores on the evaluation grid under each monitor definition
+    (``max_q``: the paper's max_a Q; ``min_margin``: min(l, max_a Q)); see evaluation.dubins."""
+    from unisafe_jax.evaluation import dubins as ev
+
+    fl = ev.monitor_floor(gt, ev.evaluation_states(sizes.eval_xy, sizes.eval_theta), failure)
+    return {k: {m: v[m] for m in ("tpr", "tnr", "fpr", "precision", "f1", "balanced_accuracy")} for k, v in fl.items()}
