@@ -22,7 +22,7 @@ import jax
 
 from unisafe_jax.cli import base_parser, ensure_out_dir, with_devices
 from unisafe_jax.uncertainty import METHODS, fit, uncertainty_preset
-from unisafe_jax.uncertainty.api import encode_dataset, load_encoded, save_encoded
+from unisafe_jax.uncertainty.encoded import encode_dataset, load_encoded, save_encoded
 
 
 @with_devices

@@ -6,7 +6,8 @@ import pytest
 from experiments import train_uncertainty as tu
 from unisafe_jax.io import read_json
 from unisafe_jax.uncertainty import calibrate_threshold, load_uncertainty
-from unisafe_jax.uncertainty.api import EncodedSplit, encode_dataset, save_encoded, uncertainty_preset
+from unisafe_jax.uncertainty.api import uncertainty_preset
+from unisafe_jax.uncertainty.encoded import EncodedSplit, encode_dataset, save_encoded
 
 
 def _split(rng, n, t, ood=False):

@@ -9,6 +9,7 @@
     interface.py  u = fn(z, a) for every method; all-candidate-actions variant
     conformal.py  trajectory-level class-conditional calibration of epsilon_hat
     training.py   ensemble / flow training on the shared host loop
+    encoded.py    EncodedSplit: a split's posterior latents; encode, save / load, score transitions
     api.py        the stage: fit(config, key, world_model, train, calibration) -> Uncertainty
 """
 
@@ -23,8 +24,8 @@ from unisafe_jax.uncertainty.flows import (FlowConfig, FlowParams, flow_log_prob
 from unisafe_jax.uncertainty.interface import (ENSEMBLE_METHODS, METHODS, load_uncertainty, load_uncertainty_params, make_uncertainty_fn, uncertainty_pure,
                                                make_uncertainty_fn_all_actions)
 from unisafe_jax.uncertainty.jrd import DEFAULT_FLOOR, jrd, jrd_from_logvar, log_jrd, log_jrd_from_logvar
-from unisafe_jax.uncertainty.api import (EncodedSplit, Uncertainty, UncertaintyConfig, calibrate, encode_split,
-                                         evaluate_ood, fit, uncertainty_preset)
+from unisafe_jax.uncertainty.encoded import EncodedSplit, encode_split
+from unisafe_jax.uncertainty.api import Uncertainty, UncertaintyConfig, calibrate, evaluate_ood, fit, uncertainty_preset
 
 __all__ = [
     "max_aleatoric", "max_aleatoric_from_logvar", "total_variance", "calibrate_threshold",
