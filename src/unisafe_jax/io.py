@@ -1,11 +1,13 @@
-"""Atomic file writes, JSON helpers and a record of the device a run used."""
+"""Atomic file writes, one-rename directory replacement, JSON helpers and a record of the device a run used."""
 
 from __future__ import annotations
 
+import ctypes
 import dataclasses
 import json
 import os
 import platform
+import shutil
 import tempfile
 from pathlib import Path
 from typing import Any
@@ -158,3 +160,40 @@ def device_info() -> dict[str, Any]:
         "host": platform.node(),
         "cpu_count": os.cpu_count(),
     }
+
+
+# --- one-rename directory replacement -------------------------------------------------------------
+
+_RENAME_EXCHANGE = 2
+_AT_FDCWD = -100
+
+
+def _exchange(a: Path, b: Path) -> bool:
+    """Swap two directories atomically (Linux ``renameat2``); False where unsupported."""
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        fn = libc.renameat2
+    except (OSError, AttributeError):
+        return False
+    fn.argtypes = [ctypes.c_int, ctypes.c_char_p, ctypes.c_int, ctypes.c_char_p, ctypes.c_uint]
+    if fn(_AT_FDCWD, os.fsencode(a), _AT_FDCWD, os.fsencode(b), _RENAME_EXCHANGE) == 0:
+        return True
+    err = ctypes.get_errno()
+    if err in (22, 38, 95):     # EINVAL / ENOSYS / EOPNOTSUPP: file system or kernel without it
+        return False
+    raise OSError(err, f"renameat2({a}, {b}, RENAME_EXCHANGE): {os.strerror(err)}")
+
+
+def replace_directory(new: Path, target: Path) -> None:
+    """Put directory ``new`` at ``target`` in one rename, then delete what was there."""
+    new, target = Path(new), Path(target)
+    if not target.exists():
+        os.rename(new, target)
+        return
+    if _exchange(new, target):                 # target now holds the new tree, ``new`` the old one
+        shutil.rmtree(new, ignore_errors=True)
+        return
+    old = target.with_name(f".{target.name}.old-{os.getpid()}")
+    os.rename(target, old)                     # fallback: two renames (a moment with no target)
+    os.rename(new, target)
+    shutil.rmtree(old, ignore_errors=True)
