@@ -93,6 +93,7 @@ def ensemble_rate(sizes) -> dict:
 def ddqn_rate(sizes, seeds: int) -> dict:
     """DDQN in a random world model of the preset's sizes with a K = 10 ensemble."""
     from unisafe_jax.reachability import api as R
+    from unisafe_jax.reachability.dubins import dubins_box
     from unisafe_jax.reachability import ddqn
     from unisafe_jax.reachability.imagination import StartPool
     from unisafe_jax.uncertainty import Uncertainty
@@ -107,7 +108,7 @@ def ddqn_rate(sizes, seeds: int) -> dict:
     pool = StartPool(stoch=jnp.zeros((n, stoch_dim(wcfg))), deter=jnp.zeros((n, wcfg.deter)), priv=jnp.zeros((n, 3)))
     config = R.ReachabilityConfig(variant="unisafe", solver="ddqn", preset=sizes.stage_preset, updates=sizes.reach_updates)
     _, sc = R.resolve_solver(config, True, 3)
-    envs = [R.make_env(config, wm, u, pool, True, R.dubins_box(True))[0] for _ in range(max(1, seeds))]
+    envs = [R.make_env(config, wm, u, pool, True, dubins_box(True))[0] for _ in range(max(1, seeds))]
     chunk = 20
     if seeds > 1:
         params = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *[e.params for e in envs])

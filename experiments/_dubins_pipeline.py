@@ -362,7 +362,7 @@ class Pipeline(StageCache):
     def reachability(self, wm: dict, data: dict, variant: str, seed: int, failure: str, uq: dict | None = None,
                      epsilon: float | None = None, tag: str = "", **config_overrides) -> dict:
         from unisafe_jax.reachability import api as R
-        from unisafe_jax.reachability.dubins import rendered_start_pool
+        from unisafe_jax.reachability.dubins import dubins_box, rendered_start_pool
 
         s = self.sizes
         config = R.ReachabilityConfig(variant=variant, solver="ddqn", preset=s.stage_preset, epsilon=epsilon,
@@ -377,7 +377,7 @@ class Pipeline(StageCache):
             key = jax.random.PRNGKey(seed)
             starts = rendered_start_pool(model, s.render_starts, failure, jax.random.fold_in(key, 4))
             value = R.fit(config, jax.random.fold_in(key, 2), model, u, starts, discrete=True,
-                          privileged=R.dubins_box(True), workdir=d, progress=self.progress)
+                          privileged=dubins_box(True), workdir=d, progress=self.progress)
             value.save(d)
             m = value.metrics
             return {k: m.get(k) for k in ("updates", "updates_per_second", "imagined_transitions_per_second",
@@ -394,7 +394,7 @@ class Pipeline(StageCache):
             return [self.reachability(wms[0], datas[0], variant, seeds[0], failure, uq=uqs[0] if uqs else None,
                                       epsilon=epsilon, tag=tag, **config_overrides)]
         from unisafe_jax.reachability import api as R
-        from unisafe_jax.reachability.dubins import rendered_start_pool
+        from unisafe_jax.reachability.dubins import dubins_box, rendered_start_pool
 
         s = self.sizes
         config = R.ReachabilityConfig(variant=variant, solver="ddqn", preset=s.stage_preset, epsilon=epsilon,
@@ -412,7 +412,7 @@ class Pipeline(StageCache):
             keys = jnp.stack([jax.random.fold_in(jax.random.PRNGKey(seed), 2) for seed in seeds])
             starts = [rendered_start_pool(m, s.render_starts, failure, jax.random.fold_in(jax.random.PRNGKey(seed), 4))
                       for m, seed in zip(models, seeds)]
-            values = R.fit_seeds(config, keys, models, us, starts, discrete=True, privileged=R.dubins_box(True),
+            values = R.fit_seeds(config, keys, models, us, starts, discrete=True, privileged=dubins_box(True),
                                  workdir=d / "train", progress=self.progress)
             for seed, v in zip(seeds, values):
                 v.save(sub(d, seed))

@@ -3,7 +3,6 @@ the floor line, results.json / results.md, and the rate sanity check the smoke t
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
@@ -97,7 +96,3 @@ def check_rates(results: dict) -> list[str]:
                 walk(v, f"{path}[{i}]")
     walk(results, "results")
     return bad
-
-
-def dump(obj) -> str:
-    return json.dumps(obj, indent=1, default=str)

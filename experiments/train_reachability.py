@@ -25,6 +25,7 @@ import numpy as np
 
 from unisafe_jax.cli import base_parser, ensure_out_dir, with_devices
 from unisafe_jax.reachability import api as R
+from unisafe_jax.reachability.dubins import dubins_box
 from unisafe_jax.reachability.bellman import OOD_FORMS
 from unisafe_jax.reachability.conservative import VARIANTS, get_variant
 
@@ -82,7 +83,7 @@ def main(argv=None) -> dict:
     if uq is not None and args.method not in (None, uq.method):
         raise ValueError(f"--method {args.method} but {args.uncertainty} holds a {uq.method!r} run")
     enc = wm.encode(traj, jax.random.fold_in(key, 1))
-    priv = R.dubins_box(discrete) if args.privileged_box else None
+    priv = dubins_box(discrete) if args.privileged_box else None
     if args.render_starts > 0:
         from unisafe_jax.reachability.dubins import rendered_start_pool
         starts = rendered_start_pool(wm, args.render_starts, args.failure, jax.random.fold_in(key, 4))

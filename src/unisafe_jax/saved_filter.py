@@ -38,7 +38,7 @@ from typing import Any, Mapping
 import numpy as np
 
 from unisafe_jax.filter import ON_HALT, FilterConfig, SafetyFilter
-from unisafe_jax.io import replace_directory
+from unisafe_jax.io import _umask, replace_directory
 
 MANIFEST = "filter.json"
 FORMAT_VERSION = 2
@@ -335,12 +335,6 @@ def save_filter(directory, world_model, uncertainty, value, config: FilterConfig
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return dataclasses.replace(flt, manifest=man)
-
-
-def _umask() -> int:
-    m = os.umask(0)
-    os.umask(m)
-    return m
 
 
 def load_filter(directory, expect_obs_spec: Mapping[str, tuple] | None = None, *,

@@ -14,8 +14,9 @@
     api.py           the stage: fit(config, key, world_model, uncertainty, starts) -> SafetyValue
 """
 
-from unisafe_jax.reachability.api import (Privileged, ReachabilityConfig, SafetyValue, dubins_box, fit,
-                                          fit_seeds, offline_transitions)
+from unisafe_jax.reachability.api import (Privileged, ReachabilityConfig, SafetyValue, fit, fit_seeds,
+                                          offline_transitions)
+from unisafe_jax.reachability.dubins import dubins_box
 
 __all__ = ["Privileged", "ReachabilityConfig", "SafetyValue", "dubins_box", "fit", "fit_seeds",
            "offline_transitions"]

@@ -92,16 +92,6 @@ class Privileged(NamedTuple):
     terminal: Callable | None = None
 
 
-def dubins_box(discrete: bool = True) -> Privileged:
-    """The paper's Dubins rule: no OOD penalty outside |x|, |y| <= 1, and leaving the box is
-    terminal with margin +1 (the authors' ``g_x = 1``, done)."""
-    from unisafe_jax.envs import dubins
-
-    step = (lambda s, a: dubins.step_discrete(s, a)) if discrete else (
-        lambda s, a: dubins.step(s, a[..., 0] * dubins.DubinsConfig().u_max))
-    return Privileged(step=step, mask=lambda s: dubins.in_box(s), terminal=lambda s: ~dubins.in_box(s))
-
-
 class _ActionSpace(NamedTuple):   # what SAC's networks read off an env
     action_dim: int
     discrete: bool = False
@@ -339,7 +329,7 @@ def fit(config: ReachabilityConfig, key, world_model, uncertainty, starts: Start
     starts: imagination start pool (:func:`~imagination.pool_from_encoded`, or rendered Dubins starts
     :func:`unisafe_jax.reachability.dubins.rendered_start_pool`). dataset: real transitions
     (:func:`offline_transitions`), needed by cql / combo. calibration: Trajectories to choose
-    cql / combo's delta on. privileged: Dubins box tracking (:func:`dubins_box`)."""
+    cql / combo's delta on. privileged: Dubins box tracking (:func:`unisafe_jax.reachability.dubins.dubins_box`)."""
     variant = get_variant(config.variant)
     a_dim = int(world_model.config.action_dim)
     if discrete is None:
@@ -453,5 +443,5 @@ def fit_seeds(config: ReachabilityConfig, keys, world_models, uncertainties, sta
     return out
 
 
-__all__ = ["fit_seeds", "ReachabilityConfig", "Privileged", "dubins_box", "SafetyValue", "offline_transitions",
+__all__ = ["fit_seeds", "ReachabilityConfig", "Privileged", "SafetyValue", "offline_transitions",
            "future_safe_labels", "one_hot_actions", "resolve_solver", "make_env", "ood_form_for", "fit", "HORIZON"]

@@ -1,10 +1,10 @@
-"""Dubins-specific inputs of the reachability stage: the authors' rendered start pool.
+"""Dubins-specific inputs of the reachability stage: the authors' rendered start pool and box rule.
 
 The authors start imagination from random states of the box rendered with one step of history
 and encoded (``sample_random_state`` in their Dubins env), not from dataset posteriors: every
 region of the box is a start, including the never-visited ones near and inside the disc, which
 is where the OOD term has to act. The true state of each start rides along for the privileged
-box rule (:func:`unisafe_jax.reachability.api.dubins_box`).
+box rule (:func:`dubins_box`).
 """
 
 from __future__ import annotations
@@ -12,6 +12,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from unisafe_jax.reachability.api import Privileged
 from unisafe_jax.reachability.imagination import StartPool, pool_from_sequences
 
 
@@ -37,4 +38,16 @@ def rendered_start_pool(world_model, n: int, failure: str, key) -> StartPool:
                                sample=False)
 
 
-__all__ = ["rendered_start_pool"]
+
+
+def dubins_box(discrete: bool = True) -> Privileged:
+    """The paper's Dubins rule: no OOD penalty outside |x|, |y| <= 1, and leaving the box is
+    terminal with margin +1 (the authors' ``g_x = 1``, done)."""
+    from unisafe_jax.envs import dubins
+
+    step = (lambda s, a: dubins.step_discrete(s, a)) if discrete else (
+        lambda s, a: dubins.step(s, a[..., 0] * dubins.DubinsConfig().u_max))
+    return Privileged(step=step, mask=lambda s: dubins.in_box(s), terminal=lambda s: ~dubins.in_box(s))
+
+
+__all__ = ["rendered_start_pool", "dubins_box"]
