@@ -47,3 +47,18 @@ def test_auroc_rejects_nan_and_empty():
 def test_mean_std():
     out = mean_std([{"a": 1.0, "b": "x"}, {"a": 3.0, "b": "y"}])
     assert out == {"a": {"mean": 2.0, "std": 1.0, "n": 2}}
+
+
+def test_r_squared_is_the_squared_correlation_of_a_least_squares_line_and_nan_on_a_constant():
+    """Independent reference: for the least-squares line with intercept, R^2 = corr(x, y)^2."""
+    from unisafe_jax.metrics import r_squared
+
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=200)
+    y = 2.0 * x + rng.normal(size=200)
+    slope, icpt = np.polyfit(x, y, 1)
+    assert r_squared(slope * x + icpt, y) == pytest.approx(np.corrcoef(x, y)[0, 1] ** 2, rel=1e-9)
+    cols = r_squared(np.stack([slope * x + icpt, np.zeros(200)], 1), np.stack([y, np.ones(200)], 1))
+    assert cols[0] == pytest.approx(np.corrcoef(x, y)[0, 1] ** 2) and np.isnan(cols[1])
+    with pytest.raises(ValueError, match="must be equal"):
+        r_squared(np.zeros(3), np.zeros(4))

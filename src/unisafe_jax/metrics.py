@@ -1,4 +1,4 @@
-"""Classification of learned safety values against ground truth, and rollout statistics.
+"""Classification of learned safety values against ground truth, rollout statistics, and the R² of a fit.
 
 Convention (as in the paper): **positive = safe**. A false positive is a ground-truth unsafe
 state that the learned value calls safe -- the dangerous error.
@@ -81,3 +81,18 @@ def auroc(scores_neg, scores_pos) -> float:
     r_pos = ranks[neg.size:].sum()
     u = r_pos - pos.size * (pos.size + 1) / 2.0
     return float(u / (pos.size * neg.size))
+
+
+def r_squared(pred, target):
+    """Coefficient of determination along axis 0: ``1 - SSE / SST`` with SST about the target's mean.
+
+    pred, target (M,) or (M, K) -> a float (1-D) or (K,) array; NaN where the target is constant."""
+    pred = np.asarray(pred, np.float64)
+    target = np.asarray(target, np.float64)
+    if pred.shape != target.shape or pred.ndim not in (1, 2) or target.shape[0] < 1:
+        raise ValueError(f"r_squared: pred {pred.shape} and target {target.shape} must be equal (M,) or (M, K), M >= 1")
+    sse = np.sum((pred - target) ** 2, 0)
+    sst = np.sum((target - target.mean(0)) ** 2, 0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        r2 = np.where(sst > 0, 1.0 - sse / np.where(sst > 0, sst, 1.0), np.nan)
+    return float(r2) if pred.ndim == 1 else r2

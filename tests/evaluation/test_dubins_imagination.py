@@ -122,12 +122,18 @@ def test_action_response_refuses_steps_beyond_the_horizon():
         DI.action_response(None, CFG, _dataset(), jax.random.PRNGKey(0), horizon=5, steps=(10,))
 
 
+def _oracle_encoder(monkeypatch, feat_of_state):
+    """encode_trajectories -> feat = feat_of_state(the trajectory's true states)."""
+    monkeypatch.setattr(DI, "encode_trajectories",
+                        lambda params, config, traj, batch_size, key, sample=False: {"feat": feat_of_state(traj.state)})
+
+
 def test_pose_probe_recovers_a_latent_that_is_the_pose_and_not_noise(monkeypatch):
-    """The ridge probe against its two limits: the oracle's latent is the state, from which
-    (x, y) are linear (R^2 = 1) and (cos, sin) are not (R^2 < 1, > 0 on spread headings); a latent of
-    pure noise scores R^2 <= ~0 on the held-out trajectories."""
-    _oracle(monkeypatch)
+    """The ridge probe against its limits: a latent that is the state gives (x, y) exactly
+    (R^2 = 1) and (cos, sin) only in part; a latent that is (x, y, cos, sin) gives every column
+    exactly; a latent of pure noise scores R^2 <= ~0 on the held-out trajectories."""
     traj = _dataset(n=40, t_len=20, seed=3)
+    _oracle_encoder(monkeypatch, lambda s: np.asarray(s))
     out = DI.latent_pose_probe(None, CFG, traj, jax.random.PRNGKey(0), ridge=1e-6)
     fit_on = DI.latent_pose_probe(None, CFG, traj.select(np.arange(20, 40)), jax.random.PRNGKey(0), ridge=1e-6,
                                   fit_traj=traj.select(np.arange(20)))
@@ -135,18 +141,23 @@ def test_pose_probe_recovers_a_latent_that_is_the_pose_and_not_noise(monkeypatch
     assert out["r2"]["x"] == pytest.approx(1.0, abs=1e-6) and out["r2"]["y"] == pytest.approx(1.0, abs=1e-6)
     assert 0.0 < out["heading_r2"] < 0.99
     assert out["fit_steps"] == 20 * 20 and out["score_steps"] == 20 * 20
-    # the latent = (x, y, cos, sin): every column recovered exactly
-    monkeypatch.setattr(DI, "get_feat", lambda s: _pose(s.stoch))
-    jax.clear_caches()
+    _oracle_encoder(monkeypatch, lambda s: np.asarray(_pose(s)))
     out = DI.latent_pose_probe(None, CFG, traj, jax.random.PRNGKey(0), ridge=1e-6)
     np.testing.assert_allclose(list(out["r2"].values()), 1.0, atol=1e-6)
-    # noise unrelated to the pose: nothing generalises
-    monkeypatch.setattr(DI, "get_feat", lambda s: jax.random.normal(jax.random.PRNGKey(7), s.stoch.shape[:-1] + (8,)))
-    jax.clear_caches()
+    rngs = iter(np.random.default_rng(k) for k in (7, 8))            # fit half, then scored half
+    _oracle_encoder(monkeypatch, lambda s: next(rngs).normal(size=s.shape[:2] + (8,)))
     out = DI.latent_pose_probe(None, CFG, traj, jax.random.PRNGKey(0))
     assert max(out["r2"].values()) < 0.1
 
 
 def test_pose_probe_refuses_bad_arguments():
+    import dataclasses
+
     with pytest.raises(ValueError, match="fit_fraction"):
         DI.latent_pose_probe(None, CFG, _dataset(), jax.random.PRNGKey(0), fit_fraction=1.0)
+    with pytest.raises(ValueError, match="2 trajectories"):
+        DI.latent_pose_probe(None, CFG, _dataset(n=1), jax.random.PRNGKey(0))
+    traj = _dataset()
+    wide = dataclasses.replace(traj, state=np.zeros(traj.state.shape[:2] + (21,), np.float32))   # a block state
+    with pytest.raises(ValueError, match=r"Dubins state \(N, T, 3\)"):
+        DI.latent_pose_probe(None, CFG, wide, jax.random.PRNGKey(0))

@@ -17,7 +17,7 @@ Positions are in metres; ``vanished`` frames are left out of an error and count 
 A third probe reads the latent instead of the decoder: :func:`latent_pose_probe` -- how much of the
 true pose (x, y, cos theta, sin theta) a linear map of the posterior's features recovers on
 held-out trajectories (R^2). A prior cannot learn what an action does to a heading its latent does
-not carry (issue 29: at 32 px with the paper's sprite the heading R^2 was 0.4-0.6).
+not carry (issue 29: the quick 32 px models score heading R^2 0.17-0.45, position 0.80-0.88).
 """
 
 from __future__ import annotations
@@ -29,7 +29,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from unisafe_jax.envs import dubins
-from unisafe_jax.world_model import decode, get_feat, imagine, observe
+from unisafe_jax.metrics import r_squared
+from unisafe_jax.world_model import decode, encode_trajectories, get_feat, imagine, observe
 
 POSE_KEY = "pose"          # the state-observation control's vector: (x, y, cos theta, sin theta)
 LEFT, STRAIGHT, RIGHT = 2, 1, 0   # indices into dubins.DISCRETE_ACTIONS = (-1.25, 0, +1.25): u > 0 turns left
@@ -232,34 +233,16 @@ def action_response(wm_params, wm_config, traj, key, *, context: int = 5, horizo
     return out
 
 
-@functools.partial(jax.jit, static_argnames=("wm_config",))
-def _feat_chunk(params, obs, action, is_first, k, *, wm_config):
-    post, _ = observe(params, wm_config, obs, action, is_first, k, sample=False)
-    return get_feat(post)
-
-
-def _r2(pred, target):
-    """Coefficient of determination per column: 1 - SSE / SST (SST about the target's mean)."""
-    sse = np.sum((pred - target) ** 2, 0)
-    sst = np.sum((target - target.mean(0)) ** 2, 0)
-    return 1.0 - sse / np.maximum(sst, 1e-12)
-
-
 def _features_and_pose(wm_params, wm_config, traj, key, batch_size: int):
     """Posterior-mean features and the true pose (x, y, cos, sin) of every valid step: (M, F), (M, 4)."""
-    length = np.asarray(traj.length)
-    feats = []
-    for i, (idx, padded) in enumerate(_batches(traj.num, batch_size)):
-        f = jax.device_get(_feat_chunk(wm_params, _obs(wm_config, traj, padded),
-                                       jnp.asarray(np.asarray(traj.action)[padded]),
-                                       jnp.asarray(np.asarray(traj.is_first)[padded]), jax.random.fold_in(key, i),
-                                       wm_config=wm_config))
-        feats.append(np.asarray(f[:len(idx)], np.float64))
-    feat = np.concatenate(feats)                                               # (N, T, F)
-    st = np.asarray(traj.state, np.float64)
-    target = np.concatenate([st[..., :2], np.cos(st[..., 2:3]), np.sin(st[..., 2:3])], -1)   # (N, T, 4)
-    valid = np.arange(feat.shape[1])[None, :] < length[:, None]
-    return feat[valid], target[valid]
+    state = np.asarray(traj.state, np.float64)
+    if state.ndim != 3 or state.shape[-1] != 3:
+        raise ValueError(f"latent_pose_probe: trajectories need a Dubins state (N, T, 3) = (x, y, theta), "
+                         f"got state of shape {state.shape}")
+    feat = encode_trajectories(wm_params, wm_config, traj, batch_size, key, sample=False)["feat"]   # (N, T, F)
+    target = np.concatenate([state[..., :2], np.cos(state[..., 2:3]), np.sin(state[..., 2:3])], -1)
+    valid = np.asarray(traj.valid_mask(), bool)
+    return np.asarray(feat, np.float64)[valid], target[valid]
 
 
 def latent_pose_probe(wm_params, wm_config, traj, key, *, fit_traj=None, fit_fraction: float = 0.5,
@@ -288,7 +271,7 @@ def latent_pose_probe(wm_params, wm_config, traj, key, *, fit_traj=None, fit_fra
     pen = ridge * len(a) * np.eye(a.shape[1])
     pen[-1, -1] = 0.0                                                           # the bias is not penalised
     w = np.linalg.solve(a.T @ a + pen, a.T @ yf)
-    r2 = _r2(z(xs) @ w, ys)
+    r2 = r_squared(z(xs) @ w, ys)
     names = ("x", "y", "cos", "sin")
     return {"r2": {k: float(v) for k, v in zip(names, r2)}, "position_r2": float(np.mean(r2[:2])),
             "heading_r2": float(np.mean(r2[2:])), "fit_steps": int(len(xf)), "score_steps": int(len(xs))}

@@ -27,6 +27,8 @@ import numpy as np
 import optax
 from flax import struct
 
+from unisafe_jax.metrics import r_squared
+
 
 @dataclasses.dataclass(frozen=True)
 class RewardConfig:
@@ -142,11 +144,6 @@ class _State:
     step: jax.Array
 
 
-def _r2(pred, target) -> float:
-    var = float(np.var(target))
-    return float(1.0 - np.mean((pred - target) ** 2) / var) if var > 0 else float("nan")
-
-
 def fit_reward(config: RewardConfig, key, feat, action, reward, group=None, *, workdir=None,
                progress: bool = False) -> RewardModel:
     """Fit the head on rows ``feat`` (M, F), ``action`` (M, A), ``reward`` (M,) (see the module
@@ -203,12 +200,12 @@ def fit_reward(config: RewardConfig, key, feat, action, reward, group=None, *, w
     predict = jax.jit(lambda p, f, a: reward_apply(p, config, mean, std, f, a))
     pred_tr = np.asarray(predict(head.params, x_f, x_a))
     metrics = {"rows": int(n), "heldout_rows": int(held.sum()), "heldout_trajectories": int(n_held),
-               "reward_mean": mean, "reward_std": std, "train_r2": _r2(pred_tr, reward[tr]),
+               "reward_mean": mean, "reward_std": std, "train_r2": r_squared(pred_tr, reward[tr]),
                "train_mse": float(np.mean((pred_tr - reward[tr]) ** 2)), "steps": loop.steps,
                "seconds": loop.seconds, "final_loss": loop.history[-1]["loss"] if loop.history else None}
     if held.any():
         pred_h = np.asarray(predict(head.params, jnp.asarray(feat[held]), jnp.asarray(action[held])))
-        metrics.update(heldout_r2=_r2(pred_h, reward[held]), heldout_mse=float(np.mean((pred_h - reward[held]) ** 2)))
+        metrics.update(heldout_r2=r_squared(pred_h, reward[held]), heldout_mse=float(np.mean((pred_h - reward[held]) ** 2)))
     return dataclasses.replace(head, metrics=metrics)
 
 
