@@ -168,3 +168,33 @@ def test_exceedance_rates_cli_on_the_obstacle_run(obstacle_run):
     assert 0.0 <= s["posterior_all"]["overall"] <= 1.0
     assert (out / "exceedance_rates.md").read_text().startswith("# Exceedance rates (dubins, obstacle")
     assert (out / "exceedance_rates.png").stat().st_size > 1000
+
+
+def test_world_model_curve_on_the_obstacle_runs_data(obstacle_run, tmp_path):
+    """experiments.world_model_curve on the obstacle run's dataset: a row per milestone with the probes'
+    figures in range and the files; a rerun keeps the measured rows (read back from curve.json) without
+    training (resuming with more milestones: tests/world_model/test_training.py)."""
+    from experiments import world_model_curve as C
+
+    out, _ = obstacle_run
+    data = next((out / "stages").glob("dataset_obstacle_*"))
+    argv = ["--preset", "smoke", "--data", str(data), "--milestones", "5", "--out", str(tmp_path / "c"), "--no-progress"]
+    res = C.main(argv)
+    again = C.main(argv)
+    assert [r["step"] for r in res["rows"]] == [5] == [r["step"] for r in again["rows"]]
+    kept = ("train_seconds", "sign_acc_10", "position_r2", "heading_r2", "kl")
+    assert [again["rows"][0][k] for k in kept] == [res["rows"][0][k] for k in kept]
+    r = res["rows"][0]
+    for k in ("sign_acc_5", "sign_acc_10", "vanished_20"):
+        assert r[k] is None or 0.0 <= r[k] <= 1.0, (k, r[k])
+    assert r["heading_r2"] is None or r["heading_r2"] <= 1.0
+    assert res["meta"]["image_size"] == 64 and res["meta"]["device"]["backend"] == "cpu"
+    for f in ("curve.json", "results.md", "curve.png", "open_loop_5.png"):
+        assert (tmp_path / "c" / f).stat().st_size > 100, f
+    assert "| 5 |" in (tmp_path / "c" / "results.md").read_text()
+    for bad in ("10,5", "0", "a"):
+        with pytest.raises(SystemExit):
+            C.main(["--preset", "smoke", "--data", str(data), "--milestones", bad, "--out", str(tmp_path / "bad")])
+    with pytest.raises(SystemExit):      # not a dataset directory: refused before --out is claimed
+        C.main(["--preset", "smoke", "--data", str(tmp_path), "--out", str(tmp_path / "bad2")])
+    assert not (tmp_path / "bad").exists() and not (tmp_path / "bad2").exists()

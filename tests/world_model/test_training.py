@@ -186,3 +186,36 @@ def test_padded_starts_sample_only_valid_steps():
     assert firsts == {0.0, 1.0}          # only the first two starts (trajectory 0, steps 0 and 1)
     with pytest.raises(ValueError, match="pad_to"):
         valid_starts(length, pad_to=4)
+
+
+def test_learning_curve_scores_the_models_single_runs_give(cfg, dot_train, tmp_path):
+    """The model a curve scores at milestone m is the model of one uninterrupted m-step run (an
+    independent reference); rows already measured are kept and not retrained; a workdir past a
+    milestone is refused rather than scored at the wrong step."""
+    key = jax.random.PRNGKey(6)
+    ref, _ = wm.train_world_model(cfg, _short(20), key, dot_train, out_dir=tmp_path / "ref", progress=False)
+    seen, rows_cb = [], []
+
+    def evaluate(model, step):
+        seen.append(step)
+        return {"leaf": np.asarray(jax.tree_util.tree_leaves(model.params)[0]).copy(),
+                "steps_trained": model.metrics["train_steps"]}
+
+    rows = wm.learning_curve(cfg, _short(0), key, dot_train, [10, 20], evaluate, workdir=tmp_path / "c",
+                             progress=False, on_row=rows_cb.append)
+    assert [r["step"] for r in rows] == [10, 20] and seen == [10, 20] and rows_cb == rows
+    assert [r["steps_trained"] for r in rows] == [10, 20]
+    assert rows[1]["train_seconds"] >= rows[0]["train_seconds"] > 0
+    np.testing.assert_array_equal(rows[1]["leaf"], np.asarray(jax.tree_util.tree_leaves(ref)[0]))
+    assert not np.array_equal(rows[0]["leaf"], rows[1]["leaf"])
+    # a resumed curve: the measured rows come back untouched, only the new milestone trains
+    more = wm.learning_curve(cfg, _short(0), key, dot_train, [10, 20, 30], evaluate, workdir=tmp_path / "c",
+                             progress=False, done={10: rows[0], 20: rows[1]})
+    assert seen == [10, 20, 30] and more[:2] == rows[:2] and more[2]["steps_trained"] == 30
+    with pytest.raises(ValueError, match="past the milestone"):
+        wm.learning_curve(cfg, _short(0), key, dot_train, [20], evaluate, workdir=tmp_path / "c", progress=False)
+    for bad in ([], [10, 10], [0, 10]):
+        with pytest.raises(ValueError, match="strictly increasing"):
+            wm.learning_curve(cfg, _short(0), key, dot_train, bad, evaluate, workdir=tmp_path / "d")
+    with pytest.raises(ValueError, match="needs a workdir"):
+        wm.learning_curve(cfg, _short(0), key, dot_train, [10], evaluate, workdir=None)

@@ -21,7 +21,7 @@ from unisafe_jax.world_model.model import (decode, encode, failure_class_weights
 from unisafe_jax.world_model.rssm import (RSSMState, get_feat, imagine, img_step, initial_state, kl_divergence,
                                           prior_ensemble)
 from unisafe_jax.world_model.train import init_train_state, make_train_chunk, train_world_model
-from unisafe_jax.world_model.api import WorldModel, evaluate_model, fit, fit_seeds
+from unisafe_jax.world_model.api import WorldModel, evaluate_model, fit, fit_seeds, learning_curve
 
 __all__ = [
     "TrainConfig", "WorldModelConfig", "feat_dim", "obs_spec_from_trajectories", "stoch_dim", "train_preset",
@@ -29,5 +29,5 @@ __all__ = [
     "decode", "encode", "failure_class_weights", "failure_logit", "failure_margin", "init_world_model",
     "obs_step", "observe", "world_model_loss", "RSSMState", "get_feat", "imagine", "img_step", "initial_state",
     "kl_divergence", "prior_ensemble", "init_train_state", "make_train_chunk", "train_world_model",
-    "WorldModel", "fit", "fit_seeds", "evaluate_model",
+    "WorldModel", "fit", "fit_seeds", "evaluate_model", "learning_curve",
 ]

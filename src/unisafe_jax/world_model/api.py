@@ -145,4 +145,48 @@ def evaluate_model(world_model: WorldModel, held_out, key, horizon: int = 20, co
     return ev
 
 
-__all__ = ["WorldModel", "fit", "fit_seeds", "evaluate_model"]
+def check_milestones(milestones) -> list[int]:
+    """``milestones`` as a list of ints, or ValueError unless they are strictly increasing train-step
+    counts >= 1 (what :func:`learning_curve` accepts)."""
+    ms = [int(m) for m in milestones]
+    if not ms or any(m < 1 for m in ms) or any(b <= a for a, b in zip(ms, ms[1:])):
+        raise ValueError(f"milestones must be strictly increasing train-step counts >= 1, got {list(milestones)}")
+    return ms
+
+
+def learning_curve(config: WorldModelConfig, train_config: TrainConfig, key, trajectories, milestones, evaluate, *,
+                   workdir, progress: bool = True, done: dict | None = None, on_row=None) -> list[dict]:
+    """Train one world model through increasing ``milestones`` (train steps) and score it at each.
+
+    ``evaluate(world_model, step) -> dict`` scores the model at every milestone; the result is a list
+    of ``{"step": m, "train_seconds": cumulative s, "steps_per_second": ..., **evaluate(...)}`` in
+    milestone order, each also passed to ``on_row(row)`` as it comes (to write partial results).
+    Training is one run in ``workdir`` (required: each milestone resumes the previous checkpoint, so
+    the model at step m is the one a single run of m steps gives -- every preset's learning rate is
+    constant). ``done`` maps milestones to rows already measured (a resumed curve): they are returned
+    as they are, and training goes on only as far as the last milestone not in ``done``."""
+    if workdir is None:
+        raise ValueError("learning_curve needs a workdir: each milestone resumes the previous one's checkpoint")
+    ms = check_milestones(milestones)
+    done = {int(k): v for k, v in (done or {}).items()}
+    rows, seconds = [], 0.0
+    for m in ms:
+        if m in done:
+            rows.append(done[m])
+            seconds = float(done[m].get("train_seconds", seconds))
+            continue
+        wm = fit(config, dataclasses.replace(train_config, steps=m), key, trajectories, workdir=workdir,
+                 progress=progress)
+        if wm.metrics["train_steps"] != m:
+            raise ValueError(f"{workdir}: its checkpoint is at step {wm.metrics['train_steps']}, past the milestone "
+                             f"{m}; a curve cannot go back -- use a fresh workdir")
+        seconds += float(wm.metrics["seconds"])
+        row = {"step": m, "train_seconds": seconds, "steps_per_second": wm.metrics["steps_per_second"],
+               **evaluate(wm, m)}
+        rows.append(row)
+        if on_row is not None:
+            on_row(row)
+    return rows
+
+
+__all__ = ["WorldModel", "fit", "fit_seeds", "evaluate_model", "learning_curve"]
