@@ -71,6 +71,7 @@ class Sizes:
     methods: tuple[str, ...]     # default method list
     alpha_cal: float = 0.05
     alpha_trans: float = 0.05
+    calibration_window: int = 1  # eps_hat on the max of u over W-step windows (1: the paper's; issue 30)
     delta: float = 0.1           # filter value margin (paper: 0.1 on the block task)
     wm_batch: int | None = None  # world-model batch (None: the preset's)
     num_id_eval: int = 0         # held-out ID trajectories for the ID FPR / filter checks (0: 20 % of calibration)
@@ -119,6 +120,9 @@ def add_args(parser) -> None:
     h = parser.add_argument_group("value function (issue 30; defaults: the new behaviour)")
     h.add_argument("--time-limit", choices=("terminal", "bootstrap"), default=None,
                    help="imagined episodes end at their horizon (terminal, default) or bootstrap (the old time limit)")
+    h.add_argument("--calibration-window", type=int, default=None, metavar="W",
+                   help="calibrate eps_hat on the max of u over each W-step window (the value's horizon, 30, makes "
+                        "'at most alpha_trans of ID windows cross' what the value sees; default 1: the paper's)")
     h.add_argument("--gamma-schedule", choices=("step", "loglinear"), default=None,
                    help="SAC's gamma: the authors' step schedule (default) or the old log-linear anneal to 0.9999")
     parser.add_argument("--methods", default=None,
@@ -146,7 +150,8 @@ def sizes_from_args(args) -> Sizes:
     if budget is not None and not (np.isfinite(budget) and budget > 0):
         raise ValueError(f"--time-budget must be a positive number of minutes, got {budget}")
     over = {k: getattr(args, k) for k in ("wm_steps", "uq_steps", "reach_updates", "num_train", "eval_envs",
-                                         "image_size", "num_id_eval") if getattr(args, k, None) is not None}
+                                         "image_size", "num_id_eval", "calibration_window")
+            if getattr(args, k, None) is not None}
     for k, v in over.items():
         if v < (0 if k == "num_id_eval" else 1):
             raise ValueError(f"--{k.replace('_', '-')} must be >= 1, got {v}")
@@ -305,7 +310,8 @@ class Pipeline(StageCache):
 
         s = self.sizes
         config = uncertainty_preset(s.stage_preset, method=method, steps=s.uq_steps, alpha_cal=s.alpha_cal,
-                                    alpha_trans=s.alpha_trans, **(overrides or {}))
+                                    alpha_trans=s.alpha_trans, calibration_window=s.calibration_window,
+                                    **(overrides or {}))
         key_cfg = {"wm": wm["hash"], "data": data["hash"], "split": split, "seed": seed, "config": _key_of(config),
                    "base": base["hash"] if base else None}
         model = self.obj(wm)
@@ -317,7 +323,8 @@ class Pipeline(StageCache):
                 b = self.obj(base)
                 u = dataclasses.replace(b, method=method, epsilon_hat=None, arrays={},
                                         report={**b.report, "method": method, "ensemble_from": base["name"]})
-                u = calibrate(u, encode_split(model, cal), config.alpha_trans, config.alpha_cal, config.score_batch)
+                u = calibrate(u, encode_split(model, cal), config.alpha_trans, config.alpha_cal, config.score_batch,
+                              window=config.calibration_window)
                 ev = evaluate_ood(u, encode_split(model, id_eval), None, config.band_y, config.alpha_trans,
                                   config.score_batch)
                 ev.pop("arrays", None)

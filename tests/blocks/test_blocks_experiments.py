@@ -112,3 +112,28 @@ def test_paper_rows_are_keyed_by_our_method_names():
     assert set(blocks_plucking.PAPER_HARD_DREAMER) <= set(P.METHODS)
     for rows in blocks_lompo.PAPER.values():
         assert set(rows) <= set(blocks_lompo.LABELS)
+
+
+def test_calibration_window_option_reaches_the_threshold(plucking_run):
+    """``--calibration-window W`` reaches the uncertainty stage: its conformal report records W and,
+    the window maximum being >= every step's score, eps_hat is at least the per-transition one."""
+    import argparse
+    import dataclasses
+
+    p = argparse.ArgumentParser()
+    P.add_args(p)
+    p.add_argument("--preset", default="smoke")
+    sizes = P.sizes_from_args(p.parse_args(["--calibration-window", "30"]))
+    assert sizes.calibration_window == 30 and P.sizes_from_args(p.parse_args([])).calibration_window == 1
+    with pytest.raises(ValueError, match="calibration-window"):
+        P.sizes_from_args(p.parse_args(["--calibration-window", "0"]))
+    out, _ = plucking_run
+    eps = {}
+    for w in (1, 30):
+        pipe = P.Pipeline(out, dataclasses.replace(P.SIZES["smoke"], calibration_window=w), setting="normal",
+                          policy="scripted")
+        data = pipe.dataset(0)
+        u = pipe.obj(pipe.uncertainty(pipe.world_model(data, 0), data, "jrd_abs", 0))
+        assert u.report["calibration"]["window"] == w
+        eps[w] = u.epsilon_hat
+    assert eps[30] >= eps[1]

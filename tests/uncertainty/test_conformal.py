@@ -91,3 +91,78 @@ def test_bad_inputs():
         calibrate_threshold(u, lengths, 0.05, 1.5)
     with pytest.raises(ValueError, match="alpha_trans"):
         calibrate_threshold(u, lengths, -0.1, 0.05)
+
+
+def test_window_max_matches_a_loop_and_cuts_at_the_end():
+    from unisafe_jax.uncertainty.conformal import window_max
+
+    rng = np.random.default_rng(4)
+    u, lengths = _synthetic(rng, 40)
+    for w in (1, 2, 7, 30, 100):
+        got = window_max(u, lengths, w)
+        for i in range(40):
+            n = lengths[i]
+            ref = [np.max(u[i, t:min(t + w, n)]) for t in range(n)]
+            np.testing.assert_array_equal(got[i, :n], ref)
+            assert np.all(np.isnan(got[i, n:]))
+    for bad in (0, 1.5, -3):
+        with pytest.raises(ValueError, match="window"):
+            window_max(u, lengths, bad)
+
+
+def test_window_calibration_bounds_the_share_of_windows_crossing():
+    """With window W the guarantee is about W-step windows: on fresh exchangeable ID trajectories the
+    share of trajectories with more than alpha_trans of their windows crossing eps_hat is <= alpha_cal
+    (Monte Carlo), while the per-transition eps_hat lets far more windows cross; W = 1 is the paper's."""
+    from unisafe_jax.uncertainty.conformal import window_max
+
+    rng = np.random.default_rng(5)
+
+    def iid(n):                  # nearly i.i.d. steps: a small per-trajectory offset, lengths 40-80
+        lengths = rng.integers(40, 81, n)
+        u = rng.normal(0.0, 0.2, (n, 1)) + rng.normal(0.0, 1.0, (n, 80))
+        u[np.arange(80)[None] >= lengths[:, None]] = np.nan
+        return u, lengths
+
+    u, lengths = iid(200)
+    eps1, rep1 = calibrate_threshold(u, lengths, 0.05, 0.05)
+    assert (eps1, rep1["window"]) == (calibrate_threshold(u, lengths, 0.05, 0.05, window=1)[0], 1)
+    eps10, rep10 = calibrate_threshold(u, lengths, 0.05, 0.05, window=10)
+    assert rep10["window"] == 10 and eps10 > eps1
+    fresh_u, fresh_len = iid(20_000)
+    wm = window_max(fresh_u, fresh_len, 10)
+
+    def share_bad(eps):          # trajectories with more than alpha_trans of their windows above eps
+        frac = [np.mean(wm[i, :fresh_len[i]] > eps) for i in range(fresh_len.size)]
+        return np.mean(np.asarray(frac) > 0.05)
+
+    assert share_bad(eps10) <= 0.05 + 3 * np.sqrt(0.05 * 0.95 / 200)
+    assert share_bad(eps1) > 2 * share_bad(eps10)
+
+
+def test_uncertainty_config_checks_the_calibration_window():
+    from unisafe_jax.uncertainty import UncertaintyConfig
+
+    assert UncertaintyConfig().calibration_window == 1
+    for bad in (0, -1, 2.5):
+        with pytest.raises(ValueError, match="calibration_window"):
+            UncertaintyConfig(calibration_window=bad)
+
+
+def test_evaluate_ood_scores_trajectories_with_the_calibrations_window():
+    """The ID trajectory FPR uses the nonconformity eps_hat was calibrated with: with a recorded window
+    W, the (1 - alpha_trans) quantile of each trajectory's W-step window maxima (loop reference)."""
+    from unisafe_jax.uncertainty import Uncertainty
+    from unisafe_jax.uncertainty.api import evaluate_ood
+
+    rng = np.random.default_rng(6)
+    u, lengths = _synthetic(rng, 80)
+    eps = float(np.nanquantile(u, 0.9))
+    for w in (1, 8):
+        unc = Uncertainty("pairwise_cs", None, None, epsilon_hat=eps, report={"calibration": {"window": w}})
+        got = evaluate_ood(unc, (u, lengths), alpha_trans=0.05)["id_eval"]["trajectory_fpr_id"]
+        ref = np.mean([np.quantile([np.max(u[i, t:min(t + w, n)]) for t in range(n)], 0.95, method="inverted_cdf") > eps
+                       for i, n in enumerate(lengths)])
+        assert got == pytest.approx(ref)
+    assert evaluate_ood(Uncertainty("pairwise_cs", None, None, epsilon_hat=eps), (u, lengths))["id_eval"][
+        "trajectory_fpr_id"] < got        # no recorded window: per transition (fewer trajectories above)

@@ -51,6 +51,8 @@ class UncertaintyConfig:
     sample_posterior: bool = False            # train split on posterior samples (calibration: means)
     alpha_trans: float = 0.05
     alpha_cal: float = 0.05
+    calibration_window: int = 1               # > 1: calibrate on the max of u over each W-step window
+                                              # (conformal.window_max; 1: the paper's per-transition score)
     id_eval_fraction: float = 0.2             # without an id_eval split: calibration held out for the ID FPR
     encode_batch: int = 32
     score_batch: int = 4096
@@ -75,6 +77,8 @@ class UncertaintyConfig:
                 raise ValueError(f"min_logvar must be below the ceiling {EnsembleConfig.max_logvar}, got {self.min_logvar}")
         if not 0.0 <= self.id_eval_fraction < 1.0:
             raise ValueError(f"id_eval_fraction must be in [0, 1), got {self.id_eval_fraction}")
+        if int(self.calibration_window) != self.calibration_window or self.calibration_window < 1:
+            raise ValueError(f"calibration_window must be an integer >= 1, got {self.calibration_window}")
 
 
 PRESETS = {
@@ -238,9 +242,12 @@ def train_method(config: UncertaintyConfig, key, train: EncodedSplit, world_mode
 
 
 def calibrate(uncertainty: Uncertainty, calibration: EncodedSplit, alpha_trans: float = 0.05,
-              alpha_cal: float = 0.05, batch: int = 4096, holdout: np.ndarray | None = None) -> Uncertainty:
+              alpha_cal: float = 0.05, batch: int = 4096, holdout: np.ndarray | None = None,
+              window: int = 1) -> Uncertainty:
     """Conformal ``epsilon_hat`` and ``score_scale`` on the calibration split (all trajectories but
-    the ``holdout`` indices) -> a calibrated copy; its report holds the conformal report."""
+    the ``holdout`` indices) -> a calibrated copy; its report holds the conformal report.
+    ``window``: calibrate on the max of u over each ``window``-step window
+    (:func:`unisafe_jax.uncertainty.conformal.calibrate_threshold`; 1: the paper's)."""
     from unisafe_jax.reachability.bellman import score_scale
     from unisafe_jax.uncertainty.conformal import calibrate_threshold
 
@@ -249,7 +256,7 @@ def calibrate(uncertainty: Uncertainty, calibration: EncodedSplit, alpha_trans: 
     idx = np.nonzero(lengths >= 1)[0]
     if holdout is not None:
         idx = np.setdiff1d(idx, holdout)
-    eps, report = calibrate_threshold(scores[idx], lengths[idx], alpha_trans, alpha_cal)
+    eps, report = calibrate_threshold(scores[idx], lengths[idx], alpha_trans, alpha_cal, window)
     flat = scores[idx]
     scale = score_scale(flat[np.isfinite(flat)])
     rep = {**uncertainty.report, "calibration": report, "calibration_trajectories": int(idx.size)}
@@ -261,9 +268,10 @@ def evaluate_ood(uncertainty: Uncertainty, id_eval: EncodedSplit | tuple, ood_ev
                  band_y: float = 0.6, alpha_trans: float = 0.05, batch: int = 4096) -> dict:
     """ID false-positive rate at epsilon_hat on held-out ID trajectories (``id_eval``: a split, or
     precomputed ``(scores (N, T-1), lengths (N,))``) and, with ``ood_eval`` (Dubins bands), AUROC /
-    TPR of band-entering and in-band transitions against the ID ones."""
+    TPR of band-entering and in-band transitions against the ID ones. ``trajectory_fpr_id`` scores each
+    trajectory as eps_hat's calibration did (the window its report records, 1 if none)."""
     from unisafe_jax.metrics import auroc
-    from unisafe_jax.uncertainty.conformal import trajectory_scores
+    from unisafe_jax.uncertainty.conformal import trajectory_scores, window_max
 
     eps = uncertainty.epsilon_hat
     if eps is None:
@@ -272,7 +280,9 @@ def evaluate_ood(uncertainty: Uncertainty, id_eval: EncodedSplit | tuple, ood_ev
     sc, ln = id_eval if isinstance(id_eval, tuple) else score_split(fn, id_eval, batch)
     keep = ln >= 1
     ids = sc[keep][np.isfinite(sc[keep])]
-    q = trajectory_scores(sc[keep], ln[keep], alpha_trans)
+    # the trajectory score of eps_hat's own calibration (its window, recorded by ``calibrate``)
+    window = int((uncertainty.report.get("calibration") or {}).get("window", 1))
+    q = trajectory_scores(window_max(sc[keep], ln[keep], window) if window > 1 else sc[keep], ln[keep], alpha_trans)
     out = {"id_eval": {"num_trajectories": int(keep.sum()), "num_transitions": int(ids.size),
                        "fpr_id": float(np.mean(ids > eps)), "trajectory_fpr_id": float(np.mean(q > eps))},
            "arrays": {"id_eval_scores": sc, "id_eval_lengths": ln}}
@@ -323,7 +333,8 @@ def fit(config: UncertaintyConfig, key, world_model, train, calibration, *, id_e
         rng.shuffle(idx)
         holdout = np.sort(idx[:int(round(config.id_eval_fraction * idx.size))])
         id_source = f"{holdout.size} trajectories held out of calibration (no id_eval split)"
-    u = calibrate(u, calibration, config.alpha_trans, config.alpha_cal, config.score_batch, holdout)
+    u = calibrate(u, calibration, config.alpha_trans, config.alpha_cal, config.score_batch, holdout,
+                  config.calibration_window)
     rep = dict(u.report)
     arrays = dict(u.arrays)
     if holdout is not None and holdout.size:

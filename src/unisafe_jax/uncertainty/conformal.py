@@ -11,6 +11,14 @@ For N held-out in-distribution trajectories with per-step uncertainties ``u_t``:
 For an exchangeable ID test trajectory, ``P(Q_test <= epsilon_hat) >= 1 - alpha_cal``; conditional
 on the calibration set the coverage is distributed ``Beta(k, N + 1 - k) = Beta(N + 1 - l, l)`` with
 ``l = N + 1 - k = floor((N + 1) alpha_cal)`` (continuous scores, no ties).
+
+**Windows** (``window = W > 1``, not in the paper): each step's score is first replaced by the maximum
+of ``u`` over the W transitions starting there (:func:`window_max`), so the guarantee reads "at most
+alpha_trans of an ID trajectory's W-step windows hold any transition above epsilon_hat". That is the
+event a reach-avoid value with a W-step horizon scores (one exceedance anywhere in the window makes the
+state unsafe), whereas the paper's per-transition quantile lets up to alpha_trans of the transitions
+exceed -- on the block task's quick model 3 % of ID transitions did, and 37-44 % of the 30-step ID
+windows held one (issue 30). ``W = 1`` is the paper's calibration.
 """
 
 from __future__ import annotations
@@ -77,18 +85,38 @@ def trajectory_scores(scores, lengths, alpha_trans: float) -> np.ndarray:
     return srt[np.arange(n), rank - 1]
 
 
-def calibrate_threshold(scores, lengths, alpha_trans: float, alpha_cal: float
+def window_max(scores, lengths, window: int) -> np.ndarray:
+    """Sliding-window maximum of padded per-step scores (N, T): entry (i, t), t < lengths[i], is
+    ``max(scores[i, t : min(t + window, lengths[i])])`` (windows are cut at the trajectory's end);
+    entries past ``lengths[i]`` are NaN. ``window = 1`` returns the valid scores unchanged."""
+    scores = np.asarray(scores, dtype=np.float64)
+    lengths = np.asarray(lengths).astype(np.int64)
+    if int(window) != window or window < 1:
+        raise ValueError(f"window must be an integer >= 1, got {window}")
+    if scores.ndim != 2 or lengths.shape != scores.shape[:1]:
+        raise ValueError(f"scores (N, T) and lengths (N,) expected, got {scores.shape} and {lengths.shape}")
+    n, t = scores.shape
+    valid = np.arange(t)[None, :] < lengths[:, None]
+    x = np.where(valid, scores, -np.inf)
+    out = x.copy()
+    for k in range(1, min(int(window), t)):       # out[:, j] = max(x[:, j], ..., x[:, j + k])
+        out[:, :t - k] = np.maximum(out[:, :t - k], x[:, k:])
+    return np.where(valid, out, np.nan)
+
+
+def calibrate_threshold(scores, lengths, alpha_trans: float, alpha_cal: float, window: int = 1
                         ) -> tuple[float, dict[str, Any]]:
     """Conformal OOD threshold ``epsilon_hat`` and a report (see the module docstring).
 
-    scores (N, T) per-step uncertainties of N padded ID calibration trajectories; lengths (N,).
-    Raises ``ValueError`` when N is too small for ``alpha_cal`` (naming the smallest N that works),
-    on NaN scores, mismatched shapes or lengths outside [1, T].
+    scores (N, T) per-step uncertainties of N padded ID calibration trajectories; lengths (N,);
+    ``window``: score each step by the maximum over its next ``window`` transitions first (1: the
+    paper's per-transition score). Raises ``ValueError`` when N is too small for ``alpha_cal``
+    (naming the smallest N that works), on NaN scores, mismatched shapes or lengths outside [1, T].
     """
     from scipy import stats
 
     alpha_cal = _check_alpha("alpha_cal", alpha_cal, allow_zero=False)
-    q = trajectory_scores(scores, lengths, alpha_trans)
+    q = trajectory_scores(window_max(scores, lengths, window) if window != 1 else scores, lengths, alpha_trans)
     n = q.shape[0]
     k = _ceil((1 - alpha_cal) * (n + 1))
     if k > n:
@@ -104,6 +132,7 @@ def calibrate_threshold(scores, lengths, alpha_trans: float, alpha_cal: float
         "order_statistic": k,
         "alpha_trans": float(alpha_trans),
         "alpha_cal": alpha_cal,
+        "window": int(window),
         "trajectory_quantile_method": QUANTILE_METHOD,
         "beta_l": l,
         "coverage_beta_params": [n + 1 - l, l],
