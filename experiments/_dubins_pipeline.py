@@ -181,18 +181,19 @@ def imagination_data(data_dir: Path):
     return concatenate(parts) if len(parts) > 1 else parts[0]
 
 
-def world_model_summary(wm, train, held, source: str, data_dir: Path, key) -> dict:
+def world_model_summary(wm, train, held, source: str, data_dir: Path, key, probe_data=None) -> dict:
     """world_model.json: held-out failure head (with its class balance and warnings, see
     :func:`unisafe_jax.world_model.evaluate.failure_head_report`), reconstruction / imagination MSE,
-    and the Dubins imagination probes (car error, action response) on :func:`imagination_data`, with
-    the latent pose probe fitted on the training trajectories and scored on these."""
+    and the Dubins imagination probes (car error, action response) on :func:`imagination_data` (or
+    ``probe_data``: the same trajectories as the model observes them), with the latent pose probe
+    fitted on the training trajectories and scored on these."""
     import warnings
 
     from unisafe_jax.evaluation.dubins_imagination import dubins_probes
     from unisafe_jax.world_model import evaluate_model
     from unisafe_jax.world_model.evaluate import failure_head_report
 
-    probe_data = imagination_data(data_dir)
+    probe_data = imagination_data(data_dir) if probe_data is None else probe_data
     ev = evaluate_model(wm, held, jax.random.fold_in(key, 1), probes=dubins_probes(), probe_data=probe_data)
     from unisafe_jax.evaluation.dubins_imagination import latent_pose_probe
 

@@ -16,6 +16,15 @@ against steps, log scale) and ``open_loop_<step>.png``; the world model trains u
 and a rerun with more milestones resumes it (rows already measured are kept). Overrides of the data
 (``--image-size``) and of the training (``--lr``, ``--batch-size``, ``--seq-len``) ask what the curve
 depends on; the KL and every probe are the figures of issue 29 (``RESULTS.md``).
+
+**State-observation control** (``--observation pose`` or ``xy``): the same RSSM on the privileged state
+of the same trajectories, ``(x, y, cos theta, sin theta)`` or ``(x, y)``, optionally degraded with
+i.i.d. per-step noise (``--heading-noise DEG``, ``--position-noise M``;
+:func:`unisafe_jax.data.dubins_pose.pose_observations`) -- what the dynamics need from perception.
+No open-loop strips then (nothing to draw). ``--train-policy expert`` / ``random`` trains on one policy's
+trajectories of the training split only (the probes unchanged) -- the expert's choice of an action reveals
+the state it was chosen in, random actions do not; ``--num-expert`` / ``--num-random`` set the generated
+data's mix (calibration and id_eval follow it).
 """
 
 from __future__ import annotations
@@ -75,10 +84,22 @@ def _fmt(v, key: str, row: dict) -> str:
     return f"{v:.1f}" if key == "kl" else f"{v:.2f}"
 
 
+def observed(meta: dict) -> str:
+    """What the model observes, in words: ``32² images`` or the control's vector and its noise."""
+    kind = meta.get("observation", "image")
+    if kind == "image":
+        return f"{meta['image_size']}² images"
+    noise = [f"heading noise {meta['heading_noise_deg']:g}°" if meta.get("heading_noise_deg") else "",
+             f"position noise {meta['position_noise_m']:g} m" if meta.get("position_noise_m") else ""]
+    noise = ", ".join(n for n in noise if n)
+    return ("state (x, y, cos θ, sin θ)" if kind == "pose" else "state (x, y)") + (f", {noise}" if noise else "")
+
+
 def markdown(rows: list[dict], meta: dict) -> str:
     head = ("| steps | train s | " + " | ".join(label for _, label in COLUMNS) + " |")
     lines = [f"# Dubins world-model learning curve — preset `{meta['preset']}`, seed {meta['seed']}", "",
-             f"Data: {meta['train_trajectories']} training trajectories at {meta['image_size']}² "
+             f"Data: {meta['train_trajectories']} training trajectories"
+             f"{'' if meta.get('train_policy', 'all') == 'all' else ' (' + meta['train_policy'] + ' only)'}, observed as {observed(meta)} "
              f"(held-out probes on {meta['probe_trajectories']} ID trajectories); model preset "
              f"`{meta['model_preset']}`{''.join(f', {k} = {v}' for k, v in meta['overrides'].items())}, batch {meta['batch_size']} × {meta['seq_len']}, Adam {meta['lr']:g}; "
              f"device {meta['device'].get('backend', '?')} ({meta['device'].get('device_kind', '?')}).", "",
@@ -173,6 +194,19 @@ def main(argv=None):
     p.add_argument("--lr", type=float, default=None)
     p.add_argument("--batch-size", type=int, default=None)
     p.add_argument("--seq-len", type=int, default=None)
+    p.add_argument("--observation", choices=("image", "pose", "xy"), default="image",
+                   help="what the model observes: the images, or the state-observation control's vector "
+                        "(x, y, cos θ, sin θ) / (x, y) of the same trajectories")
+    p.add_argument("--heading-noise", type=float, default=0.0, metavar="DEG",
+                   help="--observation pose: i.i.d. N(0, DEG) noise on the observed heading per step")
+    p.add_argument("--position-noise", type=float, default=0.0, metavar="M",
+                   help="--observation pose / xy: i.i.d. N(0, M) noise on the observed x and y per step")
+    p.add_argument("--train-policy", choices=("all", "expert", "random"), default="all",
+                   help="train on the training split's trajectories of this policy only (probes unchanged)")
+    p.add_argument("--num-expert", type=int, default=None, help="generated data: expert training trajectories "
+                   "(default: the preset's)")
+    p.add_argument("--num-random", type=int, default=None, help="generated data: random-action training "
+                   "trajectories (default: the preset's)")
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
     try:
@@ -184,6 +218,22 @@ def main(argv=None):
         v = getattr(args, name)
         if v is not None and not v > 0:
             p.error(f"--{name.replace('_', '-')} must be > 0, got {v}")
+    for name in ("heading_noise", "position_noise"):
+        v = getattr(args, name)
+        if not (np.isfinite(v) and v >= 0):
+            p.error(f"--{name.replace('_', '-')} must be a finite number >= 0, got {v}")
+        if v and args.observation == "image":
+            p.error(f"--{name.replace('_', '-')} applies to --observation pose / xy, not to images")
+    if args.num_expert is not None and args.num_expert < 1:
+        p.error(f"--num-expert must be >= 1, got {args.num_expert}")
+    if args.num_random is not None and args.num_random < 0:
+        p.error(f"--num-random must be >= 0, got {args.num_random}")
+    if args.data is not None and (args.num_expert is not None or args.num_random is not None):
+        p.error("--num-expert / --num-random apply to generated data, not to --data")
+    if args.image_size is not None and args.observation != "image":
+        p.error("--image-size applies to --observation image")
+    if args.heading_noise and args.observation == "xy":
+        p.error("--heading-noise needs --observation pose (xy observes no heading)")
     if args.data is not None:          # checked before --out is claimed: a bad call leaves nothing behind
         if args.image_size is not None:
             p.error("--image-size applies to generated data, not to --data")
@@ -202,9 +252,28 @@ def main(argv=None):
         data_dir = args.data
     else:
         pipe = P.Pipeline(out, sizes, progress=not args.no_progress)
-        data_dir = Path(pipe.dataset("obstacle", pipe.groundtruth("obstacle"), args.seed)["dir"])
+        data_dir = Path(pipe.dataset("obstacle", pipe.groundtruth("obstacle"), args.seed, num_expert=args.num_expert,
+                                     num_random=args.num_random)["dir"])
     mp = args.model_preset or sizes.stage_preset
-    train, held, source = world_model_split(data_dir, 0.1, 100 if mp != "paper" else None)
+    from unisafe_jax.data.dubins import policy_subset
+
+    max_eval = 100 if mp != "paper" else None
+    if args.train_policy == "all":
+        train, held, source = world_model_split(data_dir, 0.1, max_eval)
+    else:     # one policy's trajectories, chosen before world_model_split may hold some of them out
+        try:
+            train, held, source = world_model_split(data_dir, 0.1, max_eval,
+                                                    select=lambda t: policy_subset(t, args.train_policy))
+        except ValueError as e:
+            p.error(f"--train-policy {args.train_policy}: {e}")
+    probe_data = P.imagination_data(data_dir)
+    if args.observation != "image":     # the state-observation control: same trajectories, vector observations
+        from unisafe_jax.data.dubins_pose import pose_observations
+
+        kw = dict(heading_noise=args.heading_noise, position_noise=args.position_noise,
+                  heading=args.observation == "pose")
+        train, held, probe_data = (pose_observations(t, seed=args.seed * 3 + i, **kw)
+                                   for i, t in enumerate((train, held, probe_data)))
     config = world_model_preset(mp, obs_spec_from_trajectories(train), train.action.shape[-1], **sets)
     tcfg = train_preset(mp, **{k: v for k, v in dict(lr=args.lr, batch_size=args.batch_size,
                                                      seq_len=args.seq_len).items() if v is not None})
@@ -220,7 +289,9 @@ def main(argv=None):
     done = {r["step"]: r for r in old.get("rows", []) if r["step"] in milestones}
     measured = dict(done)
     meta = {"preset": args.preset, "model_preset": mp, "seed": args.seed,
-            "image_size": int(obs_spec_from_trajectories(train)[0][1][0]),
+            "image_size": int(obs_spec_from_trajectories(train)[0][1][0]) if args.observation == "image" else None,
+            "observation": args.observation, "heading_noise_deg": args.heading_noise, "train_policy": args.train_policy,
+            "position_noise_m": args.position_noise,
             "overrides": sets, "batch_size": tcfg.batch_size, "seq_len": tcfg.seq_len, "lr": tcfg.lr, "milestones": milestones,
             "train_trajectories": train.num, "held_out": held.num, "eval_split": source, "device": device_info(),
             "data_dir": str(data_dir)}
@@ -231,12 +302,13 @@ def main(argv=None):
         write_json(out / "curve.json", {"meta": meta, "rows": rows})
         (out / "results.md").write_text(markdown(rows, meta))
         plot_curve(out / "curve.png", rows, f"Dubins world model, preset {args.preset} ({mp} model, "
-                   f"{meta['image_size']}², seed {args.seed})")
+                   f"{observed(meta)}, seed {args.seed})")
 
     def evaluate(wm, step):
         t = time.perf_counter()
-        summary = P.world_model_summary(wm, train, held, source, data_dir, key)
-        open_loop_strip(out / f"open_loop_{step}.png", wm, held, jax.random.fold_in(key, 2))
+        summary = P.world_model_summary(wm, train, held, source, data_dir, key, probe_data=probe_data)
+        if args.observation == "image":
+            open_loop_strip(out / f"open_loop_{step}.png", wm, held, jax.random.fold_in(key, 2))
         row = {**curve_row(summary, wm.metrics["history"]), "summary": summary}
         P.log(f"step {step}: " + ", ".join(f"{k} {_fmt(row.get(k), k, row)}" for k, _ in COLUMNS)
               + f" (eval {time.perf_counter() - t:.0f} s)")

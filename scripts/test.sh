@@ -10,8 +10,19 @@ export XLA_FLAGS="${XLA_FLAGS:-} --xla_cpu_use_fusion_emitters=false"
 XDIST=(-n 2 --dist loadfile)
 # 1. Everything but MuJoCo MJX and the multi-device tests.
 python -m pytest "${XDIST[@]}" --ignore=tests/blocks --ignore=tests/blocks_render --ignore=tests/sharding "$@"
-# 2. Data parallelism on 4 host "devices" (the flag must be set before JAX starts, hence a process).
-XLA_FLAGS="$XLA_FLAGS --xla_force_host_platform_device_count=4" python -m pytest "${XDIST[@]}" tests/sharding "$@"
+# 2. Data parallelism on 4 host "devices" (the flag must be set before JAX starts, hence a process),
+# in the background while 3 runs: 3's MJX processes are single-threaded (below) and one of its two
+# workers idles for minutes behind the block-experiment file, so 2 fills that core. Its report
+# follows 3's; either failing fails the script.
+P2_LOG="$(mktemp)"
+XLA_FLAGS="$XLA_FLAGS --xla_force_host_platform_device_count=4" python -m pytest tests/sharding "$@" >"$P2_LOG" 2>&1 &
+P2=$!
 # 3. MJX on jax >= 0.10 CPU: with two XLA CPU threads a batched Cholesky in the constraint solver can
 # deadlock (both pool threads wait on work queued behind themselves); one thread per process is robust.
-PJRT_NPROC=1 python -m pytest "${XDIST[@]}" tests/blocks tests/blocks_render "$@"
+status=0
+PJRT_NPROC=1 python -m pytest "${XDIST[@]}" tests/blocks tests/blocks_render "$@" || status=$?
+wait "$P2" || status=$?
+echo "=== tests/sharding (ran alongside the MJX tests) ==="
+cat "$P2_LOG"
+rm -f "$P2_LOG"
+exit "$status"

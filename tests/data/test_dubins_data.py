@@ -89,6 +89,23 @@ def test_obstacle_splits(obstacle_splits, gt_obstacle):
     assert stats["transitions"]["train"] == int((tr.length - 1).sum())
 
 
+def test_policy_subset_picks_each_policys_trajectories(obstacle_splits, gt_obstacle):
+    tr = obstacle_splits["train"]
+    exp, rnd = DD.policy_subset(tr, "expert"), DD.policy_subset(tr, "random")
+    assert (exp.num, rnd.num) == (10, 4) and DD.policy_subset(tr, "all") is tr
+    # the expert never fails and starts heading roughly to the origin; random starts lie outside |x|, |y| < 0.5
+    assert (exp.label[exp.valid_mask()] == 1).all()
+    assert (np.maximum(np.abs(rnd.state[:, 0, 0]), np.abs(rnd.state[:, 0, 1])) >= 0.5).all()
+    np.testing.assert_array_equal(np.concatenate([exp.state, rnd.state]), tr.state)
+    with pytest.raises(ValueError, match="expert or random"):
+        DD.policy_subset(tr, "mixture")
+    with pytest.raises(ValueError, match="meta"):
+        DD.policy_subset(tr.select(np.arange(5)), "expert")          # meta no longer matches the rows
+    expert_only = DD.make_dubins_dataset("obstacle", 2, 0, 5, image_size=8, gt=gt_obstacle, max_len=5)["train"]
+    with pytest.raises(ValueError, match="no random"):
+        DD.policy_subset(expert_only, "random")
+
+
 def test_expert_rarely_rejected(gt_obstacle):
     tr = DD.collect_expert(jax.random.PRNGKey(5), gt_obstacle, 100, image_size=8)
     assert tr.meta["rejected"] <= 5

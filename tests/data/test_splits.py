@@ -39,6 +39,19 @@ def test_auto_uses_train_holdout_when_calibration_has_no_failures(dots, tmp_path
     assert source_c == "calibration" and train_c.num == dots.num and not _fails(held_c).any()
 
 
+def test_select_is_applied_before_the_holdout(dots, tmp_path):
+    """``select`` picks trajectories of the loaded train split first; the hold-out then comes from
+    those only (so a subset chosen by position, as policy_subset does, is never misaligned)."""
+    save_trajectories(tmp_path / "train", dots)
+    save_trajectories(tmp_path / "calibration", _only_safe(moving_dot(n=30, t=10, size=8, seed=4)))
+    first = dots.select(np.arange(40))
+    train, held, source = _split(tmp_path, 0.2, None, select=lambda t: t.select(np.arange(40)))
+    assert "train" in source and train.num + held.num == 40
+    chosen = {a.tobytes() for a in np.asarray(first.action)}
+    assert {a.tobytes() for a in np.asarray(held.action)} <= chosen
+    assert {a.tobytes() for a in np.asarray(train.action)} <= chosen
+
+
 def test_auto_uses_calibration_when_it_has_both_classes(dots, tmp_path):
     save_trajectories(tmp_path / "train", dots)
     save_trajectories(tmp_path / "calibration", moving_dot(n=30, t=10, size=8, seed=4))

@@ -92,9 +92,9 @@ def test_ood_only_smoke(tmp_path):
     from experiments import dubins_ood_only
 
     res = dubins_ood_only.main(["--preset", "smoke", "--out", str(tmp_path),
-                                "--methods", "jrd,jrd_minus_0.3,total,pairwise_cs"])
+                                "--methods", "jrd,jrd_minus_0.3,pairwise_cs"])
     _common_checks(tmp_path, res)
-    assert set(res["per_seed"]) == {"jrd", "jrd_minus_0.3", "total", "pairwise_cs"}
+    assert set(res["per_seed"]) == {"jrd", "jrd_minus_0.3", "pairwise_cs"}   # "total": tests/uncertainty
     e = res["epsilon_first_seed"]
     assert e["jrd_minus_0.3"] == pytest.approx(e["jrd"] - 0.3)
     # the drift diagnostic on the same stages: one share per imagined step, all in [0, 1]
@@ -106,7 +106,7 @@ def test_ood_only_smoke(tmp_path):
     data = next(st.glob("dataset_ood_only_*"))
     drift = imagination_drift.main(["--world-model", str(wm), "--data", str(data), "--preset", "smoke",
                                     "--out", str(tmp_path / "drift"), "--uncertainty", *map(str, uq)])
-    assert len(drift["runs"]) == len(uq) == 3
+    assert len(drift["runs"]) == len(uq) == 2
     for row in drift["runs"].values():
         shares = row["imagined_above_eps_by_step"] + [row["posterior_above_eps"]]
         assert len(shares) == 4 and all(0.0 <= x <= 1.0 for x in shares)
@@ -198,3 +198,31 @@ def test_world_model_curve_on_the_obstacle_runs_data(obstacle_run, tmp_path):
     with pytest.raises(SystemExit):      # not a dataset directory: refused before --out is claimed
         C.main(["--preset", "smoke", "--data", str(tmp_path), "--out", str(tmp_path / "bad2")])
     assert not (tmp_path / "bad").exists() and not (tmp_path / "bad2").exists()
+
+
+def test_world_model_curve_state_observation_control(obstacle_run, tmp_path):
+    """--observation pose / xy: the same curve on the state vector of the same trajectories (no strips),
+    here on the expert trajectories only (--train-policy); the options are refused where they do not
+    apply, before --out is claimed."""
+    from experiments import world_model_curve as C
+
+    out, _ = obstacle_run
+    data = next((out / "stages").glob("dataset_obstacle_*"))
+    base = ["--preset", "smoke", "--data", str(data), "--milestones", "5", "--no-progress"]
+    res = C.main(base + ["--observation", "pose", "--heading-noise", "10", "--train-policy", "expert",
+                         "--out", str(tmp_path / "p")])
+    r, meta = res["rows"][0], res["meta"]
+    assert meta["observation"] == "pose" and meta["heading_noise_deg"] == 10.0 and meta["image_size"] is None
+    assert meta["train_policy"] == "expert" and meta["train_trajectories"] == P.SIZES["smoke"].num_expert
+    assert r["summary"]["car_error"] is not None and r["vanished_20"] == 0.0   # a vector model always "draws" the car
+    assert r["heading_r2"] is None or r["heading_r2"] <= 1.0
+    md = (tmp_path / "p" / "results.md").read_text()
+    assert "(expert only), observed as state (x, y, cos θ, sin θ), heading noise 10°" in md
+    assert not list((tmp_path / "p").glob("open_loop_*.png")) and (tmp_path / "p" / "curve.png").exists()
+    for i, bad in enumerate((["--heading-noise", "5"], ["--observation", "xy", "--heading-noise", "5"],
+                             ["--observation", "pose", "--position-noise", "-1"],
+                             ["--observation", "pose", "--heading-noise", "nan"],
+                             ["--observation", "xy", "--image-size", "32"], ["--num-random", "3"])):
+        with pytest.raises(SystemExit):
+            C.main(base + bad + ["--out", str(tmp_path / f"bad{i}")])
+        assert not (tmp_path / f"bad{i}").exists()

@@ -204,20 +204,29 @@ def test_fast_inference_matches_float32_on_trained(trained):
         fast_inference(params, CFG, dtype="float16")
 
 
-def test_padded_training_data_are_never_drawn():
+def test_padded_training_data_are_never_drawn(monkeypatch):
     """Training pairs are padded to a power of two (one compilation for data of similar size); the
-    padding rows (here: wild targets) are never sampled, so the fit is the one of the valid rows."""
+    padding rows are never sampled, so the fit is the one of the valid rows. The padded *targets* are
+    made wild here (1e3, where the trainer's copies of row 0 would be harmless): measured, a trainer
+    that samples all 2048 rows fits this linear map with an error of 1.1-1.3 x mean |y| (2 seeds), the
+    real one 0.04-0.05."""
+    from unisafe_jax.uncertainty import ensemble as E
     from unisafe_jax.uncertainty.ensemble import pad_rows
 
     x = np.arange(10, dtype=np.float32)[:, None]
     px, m = pad_rows(x, minimum=16)
     assert px.shape == (16, 1) and m == 10 and np.all(px[10:] == x[0])
     assert pad_rows(np.zeros((1024, 2)), minimum=16)[0].shape == (1024, 2)
+
+    def wild(a, minimum=1024):
+        p, n = pad_rows(a, minimum)
+        return (np.concatenate([p[:n], np.full_like(p[n:], 1e3)]), n) if a.shape[1] == 2 else (p, n)
+    monkeypatch.setattr(E, "pad_rows", wild)
     rng = np.random.default_rng(0)
-    xs = rng.normal(size=(1500, 3)).astype(np.float32)
+    xs = rng.normal(size=(1500, 3)).astype(np.float32)      # padded to 2048: 548 wild targets
     ys = (xs @ np.ones((3, 2), np.float32)).astype(np.float32)
-    cfg = EnsembleConfig(num_members=2, d_in=3, d_out=2, hidden_mults=(1, 1, 1, 1), num_steps=300, chunk_steps=300,
+    cfg = EnsembleConfig(num_members=2, d_in=3, d_out=2, hidden_mults=(8, 8), num_steps=300, chunk_steps=300,
                          batch_size=64, lr=3e-3)
     params, metrics = train_ensemble(cfg, jax.random.PRNGKey(0), xs, ys, progress=False)
     mean, _ = ensemble_apply(params, cfg, xs[:200])
-    assert np.abs(np.asarray(mean) - ys[:200, None]).mean() < 0.5 * np.abs(ys).mean()   # mean (B, K, D)
+    assert np.abs(np.asarray(mean) - ys[:200, None]).mean() < 0.25 * np.abs(ys).mean()   # mean (B, K, D)

@@ -414,6 +414,25 @@ def make_dubins_dataset(setting: str, num_expert: int, num_random: int = 0, num_
     return out
 
 
+def policy_subset(traj: Trajectories, policy: str) -> Trajectories:
+    """The ``expert`` or ``random`` trajectories of a split made by :func:`make_dubins_dataset`
+    (its expert trajectories come first, then the random ones: ``meta["num_expert"]``,
+    ``meta["num_random"]``); ``all``: ``traj`` itself. Issue 29 trains on one policy's data to tell
+    what an action causes from what the expert's choice of it reveals."""
+    if policy == "all":
+        return traj
+    if policy not in ("expert", "random"):
+        raise ValueError(f"policy must be all, expert or random, got {policy!r}")
+    ne, nr = traj.meta.get("num_expert"), traj.meta.get("num_random")
+    if ne is None or nr is None or ne + nr != traj.num:
+        raise ValueError(f"policy_subset: the split's meta does not say which of its {traj.num} trajectories are "
+                         f"expert / random (num_expert {ne}, num_random {nr}): not a make_dubins_dataset split?")
+    idx = np.arange(ne) if policy == "expert" else np.arange(ne, ne + nr)
+    if not len(idx):
+        raise ValueError(f"policy_subset: the split has no {policy} trajectories")
+    return traj.select(idx)
+
+
 def dataset_stats(splits: dict[str, Trajectories], gt: GroundTruth) -> dict:
     """Counts and fractions for dataset.json (fractions over valid steps of the non-eval splits)."""
     traj = {k: v.num for k, v in splits.items()}

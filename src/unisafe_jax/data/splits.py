@@ -41,15 +41,19 @@ def stratified_holdout(train: Trajectories, eval_fraction: float, seed: int = 0)
 
 
 def world_model_split(data: Path, eval_fraction: float = 0.1, max_eval: int | None = None,
-                      eval_split: str = "auto") -> tuple[Trajectories, Trajectories, str]:
+                      eval_split: str = "auto", select=None) -> tuple[Trajectories, Trajectories, str]:
     """(train, held-out, description) from a dataset directory. ``eval_split``: ``calibration``
     (the calibration split), ``train`` (a stratified hold-out of train) or ``auto``: calibration
     when it holds both safe and failure steps, otherwise a hold-out of train when train has both,
-    otherwise calibration. ``max_eval`` keeps a seeded subset of the held-out trajectories."""
+    otherwise calibration. ``max_eval`` keeps a seeded subset of the held-out trajectories.
+    ``select``: a function of the loaded train split applied before any hold-out is taken from it
+    (e.g. :func:`unisafe_jax.data.dubins.policy_subset`)."""
     if eval_split not in EVAL_SPLITS:
         raise ValueError(f"eval_split must be auto, calibration or train, got {eval_split!r}")
     data = Path(data)
     train = load_trajectories(data / "train")
+    if select is not None:
+        train = select(train)
     has_cal = (data / "calibration").exists()
     if eval_split == "calibration" and not has_cal:
         raise FileNotFoundError(f"{data / 'calibration'}: missing (asked for --eval-split calibration)")

@@ -28,11 +28,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from unisafe_jax.data.dubins_pose import POSE_KEY   # the state-observation control's vector: (x, y, cos theta, sin theta)
 from unisafe_jax.envs import dubins
 from unisafe_jax.metrics import r_squared
 from unisafe_jax.world_model import decode, encode_trajectories, get_feat, imagine, observe
 
-POSE_KEY = "pose"          # the state-observation control's vector: (x, y, cos theta, sin theta)
 LEFT, STRAIGHT, RIGHT = 2, 1, 0   # indices into dubins.DISCRETE_ACTIONS = (-1.25, 0, +1.25): u > 0 turns left
 
 
