@@ -178,8 +178,7 @@ def parse_milestones(text: str | None, preset: str) -> list[int]:
     return check_milestones(ms)
 
 
-@with_devices
-def main(argv=None):
+def build_parser():
     p = base_parser(__doc__.splitlines()[0])
     p.add_argument("--milestones", default=None, help="comma-separated train steps to score at "
                    "(default: the preset's, " + "; ".join(f"{k}: {','.join(map(str, v))}" for k, v in MILESTONES.items()) + ")")
@@ -208,7 +207,12 @@ def main(argv=None):
     p.add_argument("--num-random", type=int, default=None, help="generated data: random-action training "
                    "trajectories (default: the preset's)")
     p.add_argument("--no-progress", action="store_true")
-    args = p.parse_args(argv)
+    return p
+
+
+def check_args(p, args) -> tuple[list[int], dict]:
+    """Every refusal of a bad call, before ``--out`` is claimed (a bad call leaves nothing behind)
+    -> (milestones, world-model overrides)."""
     try:
         milestones = parse_milestones(args.milestones, args.preset)
         sets = parse_sets(args.set)
@@ -239,15 +243,16 @@ def main(argv=None):
             p.error("--image-size applies to generated data, not to --data")
         if not (args.data / "train").is_dir() or not any((args.data / k).is_dir() for k in ("calibration", "id_eval")):
             p.error(f"--data {args.data}: needs train/ and calibration/ or id_eval/ (a Dubins dataset directory)")
-    from unisafe_jax.data.splits import world_model_split
-    from unisafe_jax.world_model import learning_curve, obs_spec_from_trajectories, train_preset, world_model_preset
+    return milestones, sets
 
-    # the milestones may grow between runs of one directory (the curve resumes); everything else may not
-    out = ensure_out_dir(args.out, {k: v for k, v in vars(args).items() if k not in ("milestones", "no_progress")})
-    sizes = select_preset(P.SIZES, args.preset, "pipeline preset")
-    if args.image_size is not None:
-        sizes = dataclasses.replace(sizes, image_size=args.image_size)
-    t0 = time.perf_counter()
+
+def load_data(p, args, out: Path, sizes):
+    """The curve's trajectories -> (data_dir, train, held, source, probe_data, model preset): the
+    given or generated Dubins dataset, one policy's training trajectories if asked, and (the
+    state-observation control) their state vectors in place of the images."""
+    from unisafe_jax.data.dubins import policy_subset
+    from unisafe_jax.data.splits import world_model_split
+
     if args.data is not None:
         data_dir = args.data
     else:
@@ -255,8 +260,6 @@ def main(argv=None):
         data_dir = Path(pipe.dataset("obstacle", pipe.groundtruth("obstacle"), args.seed, num_expert=args.num_expert,
                                      num_random=args.num_random)["dir"])
     mp = args.model_preset or sizes.stage_preset
-    from unisafe_jax.data.dubins import policy_subset
-
     max_eval = 100 if mp != "paper" else None
     if args.train_policy == "all":
         train, held, source = world_model_split(data_dir, 0.1, max_eval)
@@ -274,6 +277,23 @@ def main(argv=None):
                   heading=args.observation == "pose")
         train, held, probe_data = (pose_observations(t, seed=args.seed * 3 + i, **kw)
                                    for i, t in enumerate((train, held, probe_data)))
+    return data_dir, train, held, source, probe_data, mp
+
+
+@with_devices
+def main(argv=None):
+    p = build_parser()
+    args = p.parse_args(argv)
+    milestones, sets = check_args(p, args)
+    from unisafe_jax.world_model import learning_curve, obs_spec_from_trajectories, train_preset, world_model_preset
+
+    # the milestones may grow between runs of one directory (the curve resumes); everything else may not
+    out = ensure_out_dir(args.out, {k: v for k, v in vars(args).items() if k not in ("milestones", "no_progress")})
+    sizes = select_preset(P.SIZES, args.preset, "pipeline preset")
+    if args.image_size is not None:
+        sizes = dataclasses.replace(sizes, image_size=args.image_size)
+    t0 = time.perf_counter()
+    data_dir, train, held, source, probe_data, mp = load_data(p, args, out, sizes)
     config = world_model_preset(mp, obs_spec_from_trajectories(train), train.action.shape[-1], **sets)
     tcfg = train_preset(mp, **{k: v for k, v in dict(lr=args.lr, batch_size=args.batch_size,
                                                      seq_len=args.seq_len).items() if v is not None})
