@@ -75,24 +75,31 @@ class Sizes:
     delta: float = 0.1           # filter value margin (paper: 0.1 on the block task)
     wm_batch: int | None = None  # world-model batch (None: the preset's)
     num_id_eval: int = 0         # held-out ID trajectories for the ID FPR / filter checks (0: 20 % of calibration)
+    wm_overrides: tuple = ()     # (field, value) pairs replacing world-model config fields (--wm-set)
 
 
 # quick departs from the paper to run the whole path on a 2-core CPU in under 20 minutes (a run of the
 # pipeline, not a reproduction): 48 + 24 calibration trajectories of the scripted controller (paper 3000 + 100,
 # DreamerV3), 64^2 cameras (128^2), 100-step episodes (300; the scripted pulls end by ~80 steps), the
-# CPU-sized world model (the Dubins quick one: kernel-2 convs, lax.scan chunks) for 600 steps of batch 8 x 16
+# CPU-sized world model (the Dubins quick one: kernel-2 convs, lax.scan chunks) for 2000 steps of batch 8 x 16
 # (paper: blocks preset, 200k of 16 x 64), ensemble members of constant width for 600 steps (the quick
 # uncertainty preset), SAC 3000 updates (200k), 32 closed-loop initial conditions (1000), and three methods
-# (paper: all of METHODS).
+# (paper: all of METHODS). Two quick choices measured in RESULTS.md (issue 30, "Why block UNISafe halted"):
+# 2000 world-model steps, not 600 -- at 600 the failure head alarms on the success hold of every held-out
+# successful pull and LatentSafe turns 14 of No filter's 17 successes into failures; and eps_hat calibrated on
+# the maximum of u over 30-step windows (the SAC value's horizon), not per transition -- with the paper's
+# per-transition quantile 37-44 % of ID 30-step windows hold an exceedance and UNISafe halted in every
+# episode. The paper preset keeps the paper's calibration (W = 1): no paper-size block run exists.
 SIZES = {
     "smoke": Sizes("smoke", "smoke", num_train=8, num_calibration=8, num_safe=0, collect_batch=8, max_steps=80,
                    image_size=64, wm_steps=20, uq_steps=20, reach_updates=100, eval_envs=4, eval_batch=4, trace=2,
                    replay_failures=2, methods=("no_filter", "unisafe_jrd_abs"),
                    alpha_cal=0.25, alpha_trans=0.1, num_id_eval=2),
     "quick": Sizes("quick", "quick", num_train=48, num_calibration=24, num_safe=16, collect_batch=24,
-                   max_steps=100, image_size=64, wm_steps=600, uq_steps=600, reach_updates=3000, eval_envs=32,
+                   max_steps=100, image_size=64, wm_steps=2000, uq_steps=600, reach_updates=3000, eval_envs=32,
                    eval_batch=32, trace=6, replay_failures=12,
-                   methods=("no_filter", "latentsafe", "unisafe_jrd_abs"), alpha_cal=0.1, wm_batch=8, num_id_eval=8),
+                   methods=("no_filter", "latentsafe", "unisafe_jrd_abs"), alpha_cal=0.1, wm_batch=8, num_id_eval=8,
+                   calibration_window=30),
     # paper keeps the paper's counts and models but not its 128^2 cameras: 3000 padded 200-step trajectories
     # of two 128^2 cameras are 59 GB of uint8 (the sampler keeps the dataset on the device); at 64^2, 15 GB.
     "paper": Sizes("paper", "blocks", num_train=3000, num_calibration=100, num_safe=1500, collect_batch=500,
@@ -115,6 +122,9 @@ def add_args(parser) -> None:
     g.add_argument("--num-train", type=int, default=None, help="training trajectories")
     g.add_argument("--eval-envs", type=int, default=None, help="closed-loop initial conditions")
     g.add_argument("--image-size", type=int, choices=(64, 128), default=None)
+    g.add_argument("--wm-set", action="append", default=[], metavar="FIELD=VALUE",
+                   help="override a world-model config field of the preset (repeatable), e.g. "
+                        "failure_weighting=none (the paper's unweighted Bernoulli failure head)")
     g.add_argument("--num-id-eval", type=int, default=None,
                    help="held-out ID trajectories collected as their own split (0: hold 20 %% of calibration out)")
     h = parser.add_argument_group("value function (issue 30; defaults: the new behaviour)")
@@ -122,7 +132,8 @@ def add_args(parser) -> None:
                    help="imagined episodes end at their horizon (terminal, default) or bootstrap (the old time limit)")
     h.add_argument("--calibration-window", type=int, default=None, metavar="W",
                    help="calibrate eps_hat on the max of u over each W-step window (the value's horizon, 30, makes "
-                        "'at most alpha_trans of ID windows cross' what the value sees; default 1: the paper's)")
+                        "'at most alpha_trans of ID windows cross' what the value sees; default: the preset's -- quick 30, "
+                        "smoke and paper 1, the paper's per-transition calibration)")
     h.add_argument("--gamma-schedule", choices=("step", "loglinear"), default=None,
                    help="SAC's gamma: the authors' step schedule (default) or the old log-linear anneal to 0.9999")
     parser.add_argument("--methods", default=None,
@@ -142,6 +153,17 @@ def reach_overrides_from_args(args) -> dict:
     return {k: getattr(args, k) for k in ("time_limit", "gamma_schedule") if getattr(args, k, None) is not None}
 
 
+def overrides_tag(overrides) -> str:
+    """A stage-name suffix for world-model overrides, so a variant's stages sit beside the preset's in
+    one ``--out`` instead of replacing them: '' for none, else ``_wm-<field>-<value>_...`` (file-name safe)."""
+    import re
+
+    if not overrides:
+        return ""
+    clean = lambda x: re.sub(r"[^A-Za-z0-9.]+", "", str(x))
+    return "_wm-" + "_".join(f"{clean(k)}-{clean(v)}" for k, v in overrides)
+
+
 def sizes_from_args(args) -> Sizes:
     from unisafe_jax.cli import select_preset
 
@@ -159,6 +181,10 @@ def sizes_from_args(args) -> Sizes:
         over["eval_batch"] = min(sizes.eval_batch, over["eval_envs"])
     if getattr(args, "methods", None):
         over["methods"] = parse_methods(args.methods)
+    if getattr(args, "wm_set", None):
+        from unisafe_jax.world_model.config import parse_overrides
+
+        over["wm_overrides"] = tuple(sorted(parse_overrides(args.wm_set, "--wm-set").items()))
     return dataclasses.replace(sizes, **over) if over else sizes
 
 
@@ -263,7 +289,7 @@ class Pipeline(StageCache):
         )
 
         s = self.sizes
-        config = world_model_preset(s.wm_preset, _obs_spec(s.image_size), 7)
+        config = world_model_preset(s.wm_preset, _obs_spec(s.image_size), 7, **dict(s.wm_overrides))
         tcfg = train_preset(s.wm_preset, **({"steps": s.wm_steps} if s.wm_steps is not None else {}),
                             **({"batch_size": s.wm_batch} if s.wm_batch is not None else {}))
         if s.stage_preset == "smoke":
@@ -291,7 +317,7 @@ class Pipeline(StageCache):
             wm = dataclasses.replace(wm, metrics=summary)
             wm.save(d / "model")
             return summary, wm
-        return self._stage(f"world_model_{split}_{Path(data['dir']).name}", key_cfg, fn,
+        return self._stage(f"world_model_{split}_{Path(data['dir']).name}{overrides_tag(s.wm_overrides)}", key_cfg, fn,
                            load=lambda d: WorldModel.load(d / "model"))
 
     def uncertainty(self, wm: dict, data: dict, method: str, seed: int, split: str = "train",
@@ -347,8 +373,10 @@ class Pipeline(StageCache):
         s = self.sizes
         config = R.ReachabilityConfig(variant=variant, solver="sac", preset=s.stage_preset, updates=s.reach_updates,
                                       action_dims=FALLBACK_DIMS, max_action=MAX_ACTION, **self.reach_overrides)
+        # the resolved SAC config too, so a change of the solver's defaults (e.g. its target action) retrains
         key_cfg = {"wm": wm["hash"], "uq": uq["hash"] if uq else None, "seed": seed, "split": split,
-                   "data": data["hash"], "config": _key_of(config)}
+                   "data": data["hash"], "config": _key_of(config),
+                   "solver": _key_of(R.resolve_solver(config, False, FALLBACK_DIMS)[1])}
         model = self.obj(wm)
         u = self.obj(uq) if uq is not None else None
 

@@ -73,7 +73,7 @@ def _world_model_configs(sizes):
     from experiments._blocks_pipeline import _obs_spec
     from unisafe_jax.world_model import train_preset, world_model_preset
 
-    config = world_model_preset(sizes.wm_preset, _obs_spec(sizes.image_size), 7)
+    config = world_model_preset(sizes.wm_preset, _obs_spec(sizes.image_size), 7, **dict(sizes.wm_overrides))
     tcfg = train_preset(sizes.wm_preset, **({"steps": sizes.wm_steps} if sizes.wm_steps is not None else {}),
                         **({"batch_size": sizes.wm_batch} if sizes.wm_batch is not None else {}))
     if sizes.stage_preset == "smoke":

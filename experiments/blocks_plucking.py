@@ -57,7 +57,7 @@ def experiment(preset: str = "quick", out="runs/blocks_plucking", *, setting: st
     """The whole experiment as a function (what ``main`` runs) -> the results dict."""
     from unisafe_jax.cli import select_preset
     from unisafe_jax.envs.blocks.cpu import configure_mjx_cpu
-    from unisafe_jax.evaluation.blocks import outcome_rates
+    from unisafe_jax.evaluation.blocks import outcome_rates, paired_outcomes
 
     configure_mjx_cpu(log=P.log)
     sizes = sizes or select_preset(P.SIZES, preset)
@@ -87,6 +87,9 @@ def experiment(preset: str = "quick", out="runs/blocks_plucking", *, setting: st
                                   else L.calibration_check(part, id_held, L.method_delta(part, sizes)))
         steps = sizes.eval_envs * sizes.max_steps
         r["env_steps_per_second_incl_compile"] = steps / max(res["seconds"], 1e-9)
+        r["per_episode"] = {k: np.asarray(res[k]).tolist() for k in ("outcome", "length", "first_filter", "first_failure")}
+        if m != "no_filter" and "no_filter" in loops:     # same initial conditions: episode i against episode i
+            r["vs_no_filter"] = paired_outcomes(res, loops["no_filter"])
         rows[m] = r
     bad = T.check_rates(rows)
     if bad:
@@ -126,6 +129,10 @@ def _interesting_env(loops: dict) -> int:
     return 0
 
 
+def _steps(v) -> str:
+    return "–" if v is None else f"{v:g}"
+
+
 def markdown(results: dict) -> str:
     rows, paper = results["methods"], results["paper"]
     s = results["sizes"]
@@ -157,6 +164,17 @@ def markdown(results: dict) -> str:
             lines.append(f"| {T.md_cell(P.LABELS.get(m, m))} | {f(c.get('allow_future_safe'))} | {f(c.get('allow_doomed'))} | "
                          f"{f(c.get('balanced_accuracy'))} | {f(c.get('u_above_eps_data'))} | "
                          f"{f(c.get('u_above_eps_fallback'))} | {f(c.get('q_median'))} |")
+    paired = [(m, r["vs_no_filter"]) for m, r in rows.items() if r.get("vs_no_filter")]
+    if paired:
+        lines += ["", "What each filter changed, episode by episode against No filter from the same initial condition "
+                  "(counts), and for the successes it turned into failures how many steps before No filter's success "
+                  "it first intervened (median):", "",
+                  "| method | success → failure | success → incomplete | failure → success | failure → incomplete | "
+                  "first intervention, steps before the success |", "|---|---|---|---|---|---|"]
+        for m, v in paired:
+            lines.append(f"| {T.md_cell(P.LABELS.get(m, m))} | {v['success_to_failure']} | {v['success_to_incomplete']} | "
+                         f"{v['failure_to_success']} | {v['failure_to_incomplete']} | "
+                         f"{_steps(v['steps_before_reference_success_median'])} |")
     lines += ["", "Model error: the method's world-model training loss (failure term unweighted) on each traced "
               f"executed trajectory (the first {s.trace} episodes; the paper averages over its rollouts; the absolute "
               "scale depends on image size and architecture). Filtered % counts fallback and HALT steps; seq. length counts a latched HALT's "

@@ -147,23 +147,11 @@ def plot_curve(path: Path, rows: list[dict], title: str) -> Path:
 
 
 def parse_sets(items: list[str]) -> dict:
-    """``--set FIELD=VALUE`` pairs of :class:`~unisafe_jax.world_model.config.WorldModelConfig` fields,
-    each value converted to the field's type (int, float, bool or str)."""
-    from unisafe_jax.world_model.config import WorldModelConfig
+    """``--set FIELD=VALUE`` pairs of world-model config fields
+    (:func:`unisafe_jax.world_model.config.parse_overrides`)."""
+    from unisafe_jax.world_model.config import parse_overrides
 
-    fields = {f.name: f for f in dataclasses.fields(WorldModelConfig)}
-    out = {}
-    for item in items:
-        name, sep, text = item.partition("=")
-        if not sep or name not in fields or name in ("obs_spec", "action_dim"):
-            raise ValueError(f"--set {item!r}: expected FIELD=VALUE with FIELD a world-model config field "
-                             f"({', '.join(n for n in fields if n not in ('obs_spec', 'action_dim'))})")
-        kind = type(fields[name].default)
-        try:
-            out[name] = ({"true": True, "false": False}[text.lower()] if kind is bool else kind(text))
-        except (KeyError, ValueError):
-            raise ValueError(f"--set {item!r}: {text!r} is not a {kind.__name__}") from None
-    return out
+    return parse_overrides(items, "--set")
 
 
 def parse_milestones(text: str | None, preset: str) -> list[int]:

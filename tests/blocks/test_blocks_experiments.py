@@ -137,3 +137,52 @@ def test_calibration_window_option_reaches_the_threshold(plucking_run):
         assert u.report["calibration"]["window"] == w
         eps[w] = u.epsilon_hat
     assert eps[30] >= eps[1]
+
+
+def test_wm_set_option_reaches_the_world_model(plucking_run):
+    """``--wm-set FIELD=VALUE`` is parsed into the sizes (bad fields and values refused naming the flag)
+    and builds the world model with the field replaced, as its own stage beside the preset's."""
+    import argparse
+    import dataclasses
+
+    p = argparse.ArgumentParser()
+    P.add_args(p)
+    p.add_argument("--preset", default="smoke")
+    sizes = P.sizes_from_args(p.parse_args(["--wm-set", "failure_weighting=none", "--wm-set", "kl_free=0.5"]))
+    assert sizes.wm_overrides == (("failure_weighting", "none"), ("kl_free", 0.5))
+    assert P.sizes_from_args(p.parse_args([])).wm_overrides == ()
+    for bad, word in (("no_such_field=1", "no_such_field"), ("kl_free=abc", "not a float"), ("failure_weighting", "FIELD=VALUE")):
+        with pytest.raises(ValueError, match="--wm-set") as e:
+            P.sizes_from_args(p.parse_args(["--wm-set", bad]))
+        assert word in str(e.value)
+    out, _ = plucking_run
+    configs = {}
+    for over in ((), (("failure_weighting", "none"),)):
+        pipe = P.Pipeline(out, dataclasses.replace(P.SIZES["smoke"], wm_overrides=over), setting="normal",
+                          policy="scripted")
+        data = pipe.dataset(0)
+        wm = pipe.world_model(data, 0)
+        configs[over] = (pipe.obj(wm).config, wm["dir"])
+    (base, base_dir), (none, none_dir) = configs[()], configs[(("failure_weighting", "none"),)]
+    assert base.failure_weighting == "balanced" and none.failure_weighting == "none"
+    assert dataclasses.replace(base, failure_weighting="none") == none and base_dir != none_dir
+
+
+def test_reach_stage_key_follows_the_solver_defaults(plucking_run, monkeypatch):
+    """The SAC stage's cache key holds the resolved solver config, so changing a SAC default (here the
+    critic target's action) retrains the value instead of reusing a stale one."""
+    import dataclasses
+
+    from unisafe_jax.reachability import sac
+
+    out, _ = plucking_run
+    pipe = P.Pipeline(out, P.SIZES["smoke"], setting="normal", policy="scripted")
+    data = pipe.dataset(0)
+    wm = pipe.world_model(data, 0)
+    uq = pipe.uncertainty(wm, data, "jrd_abs", 0)
+    before = pipe.reachability(wm, data, "unisafe", 0, uq=uq)
+    assert before["cached"]
+    monkeypatch.setitem(sac.PRESETS, "smoke", dataclasses.replace(sac.PRESETS["smoke"], target_action="sample"))
+    after = pipe.reachability(wm, data, "unisafe", 0, uq=uq)
+    assert not after["cached"] and after["hash"] != before["hash"]
+    assert after["config"]["solver"]["target_action"] == "sample"

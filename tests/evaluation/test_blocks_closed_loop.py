@@ -17,6 +17,7 @@ from brax.envs.base import State
 from unisafe_jax.evaluation.blocks import (
     ReplayPolicy,
     lead_times,
+    paired_outcomes,
     make_closed_loop,
     outcome_rates,
     trace_trajectories,
@@ -144,6 +145,19 @@ def test_lead_times_by_hand():
     assert r["acted_before_failure_rate"] == 0.25        # only the first acted strictly before
     assert r["lead_steps_median"] == 0.0                   # leads 4, 0, -2
     assert r["lead_steps_mean"] == pytest.approx(2 / 3)
+
+
+def test_paired_outcomes_by_hand():
+    ref = {"outcome": np.array([1, 1, 1, -1, -1, 0, 1]), "length": np.array([60, 65, 70, 80, 75, 100, 62])}
+    out = {"outcome": np.array([-1, -1, 0, 1, -1, -1, 1]), "first_filter": np.array([55, 3, 10, 20, -1, 50, 40])}
+    r = paired_outcomes(out, ref)
+    assert (r["success_to_failure"], r["success_to_incomplete"], r["failure_to_success"],
+            r["incomplete_to_failure"], r["failure_to_incomplete"], r["incomplete_to_success"]) == (2, 1, 1, 1, 0, 0)
+    assert sum(v for k, v in r.items() if k.count("_to_") == 1 and isinstance(v, int)) == 5   # unchanged episodes not counted
+    assert r["steps_before_reference_success"] == [4, 61]                                     # 59 - 55, 64 - 3
+    assert r["steps_before_reference_success_median"] == 32.5
+    with pytest.raises(ValueError, match="reference"):
+        paired_outcomes({"outcome": np.zeros(3), "first_filter": np.zeros(3)}, ref)
 
 
 def test_trace_trajectories_lengths():

@@ -104,3 +104,35 @@ def test_sac_safety_target_has_no_entropy_bonus_by_default():
     s1, _ = sac.critic_loss(soft, *args[1:], 0.01, batch, 0.9, jax.random.PRNGKey(2))
     s2, _ = sac.critic_loss(soft, *args[1:], 100.0, batch, 0.9, jax.random.PRNGKey(2))
     assert float(s1) != pytest.approx(float(s2))
+
+
+def test_sac_safety_target_bootstraps_on_the_fallback_action_not_a_sample():
+    """Default (issue 30): the critic's next action is pi_safe(z') = max_action tanh(mean), the action
+    the filter executes, so the target is the same for every sampling key and equals the safety target
+    computed by hand from the target critics at pi_safe(z'); ``target_action="sample"`` (standard SAC)
+    depends on the key. The return target (LOMPO) keeps the sample by default."""
+    from unisafe_jax.reachability.bellman import safety_target
+    from unisafe_jax.reachability.replay import replay_sample
+
+    env = privileged.dubins_env("obstacle", discrete=False, horizon=30)
+    cfg = dataclasses.replace(sac.PRESETS["smoke"], max_action=0.5)
+    assert sac.target_action(cfg) == "mean"
+    assert sac.target_action(dataclasses.replace(cfg, target="return")) == "sample"
+    with pytest.raises(ValueError, match="target_action"):
+        dataclasses.replace(cfg, target_action="max")
+    state = sac.sac_init(cfg, env, jax.random.PRNGKey(0))
+    # a random, clearly non-zero target critic and a wide policy, so a sampled a' differs from the mean
+    tc = jax.tree_util.tree_map(lambda x: x + 0.3 * jax.random.normal(jax.random.PRNGKey(5), x.shape),
+                                state.target_critic_params)
+    batch = replay_sample(state.replay, jax.random.PRNGKey(1), 64)
+    args = (env, state.critic_params, tc, state.actor_params, 0.1, batch, 0.9)
+    losses = [float(sac.critic_loss(cfg, *args, jax.random.PRNGKey(k))[0]) for k in (2, 3)]
+    assert losses[0] == pytest.approx(losses[1], rel=1e-6)
+    a_next = sac.safe_action(state.actor_params, cfg, env, batch.next_obs)
+    assert float(jnp.max(jnp.abs(a_next))) < 0.5
+    y = safety_target(batch.margin, jnp.min(sac.twin_q(tc, cfg, batch.next_obs, a_next), 0), 0.9, batch.terminal)
+    q = sac.twin_q(state.critic_params, cfg, batch.obs, batch.action)
+    assert losses[0] == pytest.approx(float(jnp.sum(jnp.mean((q - y[None]) ** 2, 1))), rel=1e-5)
+    samp = dataclasses.replace(cfg, target_action="sample")
+    s = [float(sac.critic_loss(samp, *args, jax.random.PRNGKey(k))[0]) for k in (2, 3)]
+    assert s[0] != pytest.approx(s[1], rel=1e-4)

@@ -46,3 +46,23 @@ def test_paper_presets_train_in_bf16_on_gpu_only(monkeypatch):
     assert wm.world_model_preset("quick", (("image", (32, 32, 3), "uint8"),), 3).compute_dtype == "float32"
     assert wm.world_model_preset("paper", spec, 3, compute_dtype="float32").compute_dtype == "float32"
     assert default_compute_dtype("paper", "tpu") == "float32" and default_compute_dtype("smoke", "gpu") == "float32"
+
+
+def test_parse_overrides_converts_to_the_field_types_and_names_bad_items():
+    import dataclasses
+
+    from unisafe_jax.world_model.config import WorldModelConfig, parse_overrides
+
+    got = parse_overrides(["deter=64", "kl_free=0.5", "failure_grad_to_model=False", "failure_weighting=none"], "--x")
+    assert got == {"deter": 64, "kl_free": 0.5, "failure_grad_to_model": False, "failure_weighting": "none"}
+    assert [type(v) for v in got.values()] == [int, float, bool, str]
+    assert parse_overrides([]) == {}
+    for bad, word in (("deter=6.5", "not a int"), ("obs_spec=1", "FIELD=VALUE"), ("action_dim=3", "FIELD=VALUE"),
+                      ("nope=1", "FIELD=VALUE"), ("deter", "FIELD=VALUE"), ("failure_grad_to_model=yes", "not a bool")):
+        with pytest.raises(ValueError, match="--x") as e:
+            parse_overrides([bad], "--x")
+        assert word in str(e.value), (bad, str(e.value))
+    # the values are checked where the config is built
+    base = WorldModelConfig(obs_spec=(("image", (8, 8, 3), "uint8"),), action_dim=3)
+    with pytest.raises(ValueError, match="failure_weighting"):
+        dataclasses.replace(base, **parse_overrides(["failure_weighting=sometimes"]))

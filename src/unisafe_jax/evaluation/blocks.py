@@ -186,6 +186,27 @@ def lead_times(out: dict) -> dict:
             "lead_steps_mean": float(np.nanmean(lead)) if acted.any() else None}
 
 
+def paired_outcomes(out: dict, reference: dict) -> dict:
+    """A filter's episodes against the unfiltered ones from the same initial conditions (common
+    random numbers: episode i of both started from the same key) -> counts of each
+    ``reference outcome -> filtered outcome`` change (``success_to_failure``, ``success_to_incomplete``,
+    ``failure_to_success``, ``failure_to_incomplete``, ``incomplete_to_failure``, ...) and, for the
+    episodes the filter turned from a success into a failure, where its first intervention came:
+    ``steps_before_reference_success`` (the unfiltered episode's last step minus the filter's first
+    fallback / HALT step; median, and every value) -- a filter that acts only as the pull completes
+    reads as a few steps."""
+    names = {1: "success", -1: "failure", 0: "incomplete"}
+    ref, got = np.asarray(reference["outcome"]), np.asarray(out["outcome"])
+    if ref.shape != got.shape:
+        raise ValueError(f"paired_outcomes: {got.shape[0]} filtered vs {ref.shape[0]} reference episodes")
+    res = {f"{names[a]}_to_{names[b]}": int(np.sum((ref == a) & (got == b))) for a in names for b in names if a != b}
+    lost = (ref == 1) & (got == -1) & (np.asarray(out["first_filter"]) >= 0)
+    before = (np.asarray(reference["length"]) - 1 - np.asarray(out["first_filter"]))[lost]
+    res["steps_before_reference_success"] = [int(x) for x in before]
+    res["steps_before_reference_success_median"] = float(np.median(before)) if before.size else None
+    return res
+
+
 def trace_trajectories(trace: dict, meta: dict | None = None):
     """The traced environments' executed trajectories as Trajectories (for the world model's error
     along them): obs front / wrist / ee_pose, executed actions, labels, valid while ``live``."""

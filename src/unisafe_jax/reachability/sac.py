@@ -7,9 +7,20 @@ gamma 0.85 -> goal 0.9999 on the authors' step schedule (0.988 after 200k update
 vmapped -- two independent trunks, initialised with different keys (the authors' code shares one
 trunk; we do not).
 
-Critic target: ``a' ~ pi(.|z')``, ``V' = min_i Q_targ_i(z', a')`` -- the paper's safety target
+Critic target: ``V' = min_i Q_targ_i(z', a')`` with ``a' = pi_safe(z') = max_action tanh(mean(z'))``,
+the deterministic action the filter executes -- the paper's safety target
 ``y = (1 - gamma) l' + gamma min(l', max_a' Q(z', a'))`` with the actor standing in for the max --
-``y = safety_target(l', V', gamma_t, terminal)``; loss = sum_i mean (Q_i(z, a) - y)^2. The
+``y = safety_target(l', V', gamma_t, terminal)``; loss = sum_i mean (Q_i(z, a) - y)^2.
+**Why the mean and not a sample** (``target_action``, issue 30): standard SAC bootstraps on
+``a' ~ pi(.|z')``, i.e. learns the value of the *exploring* policy. Where the data's actions occupy a
+narrow band of the action box (the block task's scripted controller: median |a| 0.006, 90 % within
+0.02-0.3 per dimension, against a policy noise the entropy target keeps near -1 nat per dimension),
+that noise alone takes imagined transitions above eps_hat, so the critic learns a value far below
+the fallback's own: measured on the block quick model, imagined 30-step rollouts of the sampled
+policy from held-out ID posteriors cross eps_hat in 79-100 % of starts (discounted-min value
+-0.11 / -0.20) while the deterministic fallback's never do (0.72 / 0.53), and the trained critic
+reads -0.02 / -0.04 there -- the noisy policy's value, below delta, so UNISafe halts every episode.
+``"sample"`` (standard SAC) stays an option and is the return target's default (LOMPO). The
 soft-value backup ``V' - alpha log pi(a'|z')`` of standard SAC is opt-in (``entropy_in_target``):
 its entropy bonus is not a safety margin and biases V upwards, off the paper's fixed point.
 Actor: minimise ``alpha * log pi(a|z) - min_i Q_i(z, a)`` (reparameterised, tanh-squashed Gaussian
@@ -96,6 +107,9 @@ class SACConfig:
     combo_real_ratio: float = 0.5            # COMBO: fraction of each batch drawn from the dataset
     cql_num_actions: int = 10                # uniform actions for the log-integral estimate
     target: str = "safety"                   # "safety" (the paper's) | "return" (r + gamma V', task policies)
+    target_action: str | None = None         # the next action a' of the critic target: "mean" (pi_safe(z'), the
+                                             # executed fallback) | "sample" (a' ~ pi, standard SAC); None: "mean" for
+                                             # the safety target, "sample" for the return target (module docstring)
 
     def __post_init__(self):
         if self.target not in ("safety", "return"):
@@ -119,6 +133,8 @@ class SACConfig:
             raise ValueError(f"conservative must be one of {CONSERVATIVE}, got {self.conservative!r}")
         if self.conservative == "combo":
             split_batch(self.batch_size, self.combo_real_ratio)
+        if self.target_action not in (None, "mean", "sample"):
+            raise ValueError(f"target_action must be 'mean', 'sample' or None, got {self.target_action!r}")
 
 
 PRESETS = {
@@ -194,6 +210,14 @@ def safe_action(actor_params, config: SACConfig, env: ImaginationEnv, obs) -> ja
     return config.max_action * jnp.tanh(mean)
 
 
+def target_action(config: SACConfig) -> str:
+    """The critic target's next action: ``config.target_action``, or by default ``"mean"`` for the
+    safety target and ``"sample"`` for the return target."""
+    if config.target_action is not None:
+        return config.target_action
+    return "sample" if config.target == "return" else "mean"
+
+
 def _sample(config: SACConfig, mean, log_std, key):
     a, logp = sample_action(mean, log_std, key)
     return config.max_action * a, logp
@@ -245,6 +269,8 @@ def critic_loss(config, env, critic_params, target_critic_params, actor_params, 
                 gamma, key, n_real: int | None = None):
     mean, log_std = policy_params(actor_params, config, env, batch.next_obs)
     a_next, logp_next = _sample(config, mean, log_std, key)
+    if target_action(config) == "mean":
+        a_next = config.max_action * jnp.tanh(mean)
     q_next = jnp.min(twin_q(target_critic_params, config, batch.next_obs, a_next), axis=0)
     v_next = q_next - alpha * logp_next if config.entropy_in_target else q_next
     bellman = return_target if config.target == "return" else safety_target

@@ -174,6 +174,27 @@ def obs_spec_from_trajectories(traj, keys=None) -> ObsSpec:
     return tuple(spec)
 
 
+def parse_overrides(items, flag: str = "--set") -> dict[str, Any]:
+    """``FIELD=VALUE`` strings (a CLI's repeatable ``flag``) -> {field: value} of
+    :class:`WorldModelConfig` fields, each value converted to the field's type (int, float, bool or
+    str); ``obs_spec`` and ``action_dim`` come from the data and cannot be set. Raises ``ValueError``
+    naming the flag, the item and the settable fields. The values are checked when the config is
+    built (``dataclasses.replace(config, **overrides)`` runs its checks)."""
+    fields = {f.name: f for f in dataclasses.fields(WorldModelConfig) if f.name not in ("obs_spec", "action_dim")}
+    out: dict[str, Any] = {}
+    for item in items:
+        name, sep, text = str(item).partition("=")
+        if not sep or name not in fields:
+            raise ValueError(f"{flag} {item!r}: expected FIELD=VALUE with FIELD a world-model config field "
+                             f"({', '.join(fields)})")
+        kind = type(fields[name].default)
+        try:
+            out[name] = ({"true": True, "false": False}[text.lower()] if kind is bool else kind(text))
+        except (KeyError, ValueError):
+            raise ValueError(f"{flag} {item!r}: {text!r} is not a {kind.__name__}") from None
+    return out
+
+
 def config_to_dict(config: WorldModelConfig) -> dict[str, Any]:
     """A world-model config as JSON types (``obs_spec`` as nested lists; :mod:`unisafe_jax.config_io`)."""
     from unisafe_jax.config_io import config_to_dict as to_dict
