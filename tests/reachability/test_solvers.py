@@ -120,6 +120,10 @@ def test_sac_safety_target_bootstraps_on_the_fallback_action_not_a_sample():
     assert sac.target_action(dataclasses.replace(cfg, target="return")) == "sample"
     with pytest.raises(ValueError, match="target_action"):
         dataclasses.replace(cfg, target_action="max")
+    # a soft-value backup is over sampled next actions: the default follows it, "mean" with it is refused
+    assert sac.target_action(dataclasses.replace(cfg, entropy_in_target=True)) == "sample"
+    with pytest.raises(ValueError, match="entropy_in_target"):
+        dataclasses.replace(cfg, entropy_in_target=True, target_action="mean")
     state = sac.sac_init(cfg, env, jax.random.PRNGKey(0))
     # a random, clearly non-zero target critic and a wide policy, so a sampled a' differs from the mean
     tc = jax.tree_util.tree_map(lambda x: x + 0.3 * jax.random.normal(jax.random.PRNGKey(5), x.shape),

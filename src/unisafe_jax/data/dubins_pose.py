@@ -12,7 +12,7 @@ from perception:
   whose car is a blob.
 
 The vector is ``(x, y, cos theta_obs, sin theta_obs)`` (or ``(x, y)``) under the key
-:data:`unisafe_jax.evaluation.dubins_imagination.POSE_KEY` (``"pose"``), zero past each trajectory's
+:data:`POSE_KEY` (``"pose"``, also read by :mod:`unisafe_jax.evaluation.dubins_imagination`), zero past each trajectory's
 length; the probes of :mod:`unisafe_jax.evaluation.dubins_imagination` read the car's position from
 its first two entries. The noise is drawn from ``seed`` (numpy), so a control reproduces.
 """

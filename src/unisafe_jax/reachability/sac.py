@@ -135,6 +135,9 @@ class SACConfig:
             split_batch(self.batch_size, self.combo_real_ratio)
         if self.target_action not in (None, "mean", "sample"):
             raise ValueError(f"target_action must be 'mean', 'sample' or None, got {self.target_action!r}")
+        if self.target_action == "mean" and self.entropy_in_target:
+            raise ValueError("entropy_in_target needs target_action='sample' (the soft value's log pi is of a "
+                             "sampled next action, not of pi_safe)")
 
 
 PRESETS = {
@@ -212,10 +215,11 @@ def safe_action(actor_params, config: SACConfig, env: ImaginationEnv, obs) -> ja
 
 def target_action(config: SACConfig) -> str:
     """The critic target's next action: ``config.target_action``, or by default ``"mean"`` for the
-    safety target and ``"sample"`` for the return target."""
+    safety target and ``"sample"`` for the return target or a soft-value backup (``entropy_in_target``:
+    its ``- alpha log pi(a'|z')`` is the sampled action's)."""
     if config.target_action is not None:
         return config.target_action
-    return "sample" if config.target == "return" else "mean"
+    return "sample" if config.target == "return" or config.entropy_in_target else "mean"
 
 
 def _sample(config: SACConfig, mean, log_std, key):
@@ -268,9 +272,10 @@ def _init_jit(config, env, key):
 def critic_loss(config, env, critic_params, target_critic_params, actor_params, alpha, batch: Transition,
                 gamma, key, n_real: int | None = None):
     mean, log_std = policy_params(actor_params, config, env, batch.next_obs)
-    a_next, logp_next = _sample(config, mean, log_std, key)
     if target_action(config) == "mean":
-        a_next = config.max_action * jnp.tanh(mean)
+        a_next, logp_next = config.max_action * jnp.tanh(mean), None
+    else:
+        a_next, logp_next = _sample(config, mean, log_std, key)
     q_next = jnp.min(twin_q(target_critic_params, config, batch.next_obs, a_next), axis=0)
     v_next = q_next - alpha * logp_next if config.entropy_in_target else q_next
     bellman = return_target if config.target == "return" else safety_target
