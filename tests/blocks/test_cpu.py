@@ -23,6 +23,22 @@ def test_sets_missing_settings(monkeypatch, fresh):
     assert msgs and "PJRT_NPROC=1" in msgs[0]
 
 
+def test_fusion_flag_left_out_where_jaxlib_does_not_know_it(monkeypatch, fresh):
+    """jaxlib 0.11.2 (CUDA) aborts on the unknown flag: from 0.11 on only PJRT_NPROC is set."""
+    import unisafe_jax.envs.blocks.cpu as cpu
+
+    monkeypatch.delenv("PJRT_NPROC", raising=False)
+    monkeypatch.delenv("XLA_FLAGS", raising=False)
+    monkeypatch.setattr(cpu, "_jaxlib_version", lambda: (0, 11, 2))
+    msgs = []
+    got = configure_mjx_cpu(log=msgs.append)
+    assert got["PJRT_NPROC"] == "1" and "xla_cpu_use_fusion_emitters" not in got["XLA_FLAGS"]
+    assert "does not know it" in msgs[0]
+    monkeypatch.delenv("XLA_FLAGS")
+    monkeypatch.setattr(cpu, "_jaxlib_version", lambda: (0, 10, 2))
+    assert configure_mjx_cpu(log=msgs.append)["XLA_FLAGS"] == FUSION_FLAG
+
+
 def test_keeps_user_settings(monkeypatch, fresh):
     monkeypatch.setenv("PJRT_NPROC", "2")
     monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_use_fusion_emitters=true")
