@@ -110,6 +110,39 @@ def test_window_sampler_respects_episode_ends(dot_train):
     assert not all((img[i] == dot_train.obs["image"][:, 0]).all((1, 2, 3)).any() for i in range(len(img)))
 
 
+def test_failure_lead_labels_the_steps_before_a_failure_by_hand(cfg, dot_train):
+    """failure_lead = k marks the k valid steps before each failure label of the same trajectory (the
+    authors' k = 3); padding stays 0, other trajectories and the recorded labels are untouched; the
+    device dataset and the class weights train on these targets."""
+    from unisafe_jax.data.trajectories import Trajectories
+    from unisafe_jax.world_model.model import failure_class_weights
+
+    label = np.array([[1, 1, 1, 1, -1, -1, 0, 0],        # length 6, fails at 4
+                      [1, -1, 1, 1, 1, 1, 1, 1],         # length 8, one failure step at 1
+                      [1, 1, 1, 1, 1, 0, 0, 0]], np.int8)  # length 5, never fails
+    length = np.array([6, 8, 5], np.int32)
+    n, t = label.shape
+    traj = Trajectories(obs={"image": np.zeros((n, t, 16, 16, 3), np.uint8)}, action=np.zeros((n, t, 2), np.float32),
+                        label=label, state=np.zeros((n, t, 2), np.float32),
+                        is_first=np.arange(t)[None].repeat(n, 0) == 0, is_last=np.arange(t)[None] == (length[:, None] - 1),
+                        length=length)
+    lead = lambda k: sampler.failure_targets(dataclasses.replace(cfg, failure_lead=k), traj)
+    np.testing.assert_array_equal(lead(0), label)
+    np.testing.assert_array_equal(lead(2), [[1, 1, -1, -1, -1, -1, 0, 0],
+                                            [-1, -1, 1, 1, 1, 1, 1, 1],
+                                            [1, 1, 1, 1, 1, 0, 0, 0]])
+    np.testing.assert_array_equal(lead(10)[0], [-1, -1, -1, -1, -1, -1, 0, 0])
+    assert (traj.label == label).all()                                   # not modified in place
+    c3 = dataclasses.replace(cfg, failure_lead=3)
+    np.testing.assert_array_equal(np.asarray(sampler.device_dataset(c3, dot_train)["label"]),
+                                  sampler.failure_targets(c3, dot_train))
+    w0 = failure_class_weights(cfg, lead(0), traj.valid_mask())
+    w3 = failure_class_weights(cfg, lead(3), traj.valid_mask())
+    assert w3[0] < w0[0]                                                 # more failure targets, less weight each
+    with pytest.raises(ValueError, match="failure_lead"):
+        dataclasses.replace(cfg, failure_lead=-1)
+
+
 def test_bad_datasets_are_rejected(cfg, dot_train):
     key = jax.random.PRNGKey(0)
     big = moving_dot(4, t=16, size=32)

@@ -51,6 +51,9 @@ class WorldModelConfig:
     failure_scale: float = 1.0
     failure_weighting: str = "balanced"   # "balanced": each class weighs half; "none"
     failure_max_weight: float = 50.0  # cap on the class weight of the rare class
+    failure_lead: int = 0             # train the head to call a step failure when a failure label lies within
+                                      # the next failure_lead steps of its trajectory (the authors: 3); 0: the
+                                      # labels as recorded. Held-out figures score the recorded labels
     failure_grad_to_model: bool = True    # failure loss shapes the representation (Dreamer heads)
     # Latent overshooting (PlaNet, Hafner et al. 2019): K > 1 adds, for every window step t and every
     # distance j = 2..K, the dynamics KL between the posterior at t + j and the prior imagined j steps
@@ -86,6 +89,8 @@ class WorldModelConfig:
             raise ValueError("obs_spec is empty: the model needs at least one observation key")
         if self.failure_weighting not in ("balanced", "none"):
             raise ValueError(f"failure_weighting must be 'balanced' or 'none', got {self.failure_weighting!r}")
+        if self.failure_lead < 0:
+            raise ValueError(f"failure_lead must be >= 0 steps, got {self.failure_lead}")
         if self.compute_dtype not in ("float32", "bfloat16"):
             raise ValueError(f"compute_dtype must be 'float32' or 'bfloat16', got {self.compute_dtype!r}")
         if self.overshoot < 0 or not self.overshoot_scale >= 0:

@@ -38,13 +38,29 @@ def check_dataset(config: WorldModelConfig, traj: Trajectories, where: str = "da
         raise ValueError(f"{where}: action dim {traj.action.shape[-1]} != config.action_dim {config.action_dim}")
 
 
+def failure_targets(config: WorldModelConfig, traj: Trajectories) -> np.ndarray:
+    """The failure head's training labels (N, T) int8 (+1 safe / -1 failure, 0 padding): the recorded
+    labels, with ``config.failure_lead = k > 0`` also -1 on every valid step that has a failure label
+    within its next k steps of the same trajectory (the authors label the 3 steps before a failure)."""
+    label = np.asarray(traj.label)
+    k = int(config.failure_lead)
+    if k == 0:
+        return label
+    valid = traj.valid_mask()
+    bad = (label < 0) & valid
+    ahead = bad.copy()
+    for j in range(1, k + 1):               # failure at t + j  ->  target failure at t
+        ahead[:, :-j] |= bad[:, j:]
+    return np.where(valid, np.where(ahead, -1, label), label).astype(label.dtype)
+
+
 def device_dataset(config: WorldModelConfig, traj: Trajectories) -> dict:
-    """The arrays the sampler needs, as device arrays (images stay uint8)."""
+    """The arrays the sampler needs, as device arrays (images stay uint8; labels :func:`failure_targets`)."""
     check_dataset(config, traj)
     return {
         "obs": {k: jnp.asarray(np.asarray(traj.obs[k])) for k in (k for k, _, _ in config.obs_spec)},
         "action": jnp.asarray(np.asarray(traj.action)),
-        "label": jnp.asarray(np.asarray(traj.label)),
+        "label": jnp.asarray(failure_targets(config, traj)),
         "length": jnp.asarray(np.asarray(traj.length)),
     }
 

@@ -140,7 +140,8 @@ def stack_datasets(config: WorldModelConfig, trajectories) -> tuple[dict, jax.Ar
     starts = jnp.stack([sampler.valid_starts(t.length, pad_to=max(counts)) for t in trajectories])
     data = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *datas)
     data["num_starts"] = jnp.asarray(counts, jnp.int32)
-    weights = jnp.stack([jnp.asarray(failure_class_weights(config, t.label, t.valid_mask())) for t in trajectories])
+    weights = jnp.stack([jnp.asarray(failure_class_weights(config, sampler.failure_targets(config, t), t.valid_mask()))
+                           for t in trajectories])
     return data, starts, weights
 
 
@@ -190,7 +191,7 @@ def train_world_model(config: WorldModelConfig, train_config: TrainConfig, key, 
     data = sampler.device_dataset(config, train)
     if eval is not None:
         sampler.check_dataset(config, eval, "eval dataset")
-    weights = jnp.asarray(failure_class_weights(config, train.label, train.valid_mask()))
+    weights = jnp.asarray(failure_class_weights(config, sampler.failure_targets(config, train), train.valid_mask()))
     state, loop = _train(config, train_config, init_train_state(config, train_config, key), data,
                          sampler.valid_starts(train.length), weights, False, out_dir, progress, progress_fn,
                          stop_after, "world model")
