@@ -104,7 +104,8 @@ def test_every_mjx_launcher_applies_the_cpu_settings_before_jax():
     """Each launcher that runs MJX sets configure_mjx_cpu as with_devices' setup (or before its first JAX
     call); a source check, since the settings cannot be observed once a backend runs."""
     root = Path(__file__).resolve().parents[1]
-    for rel in ("experiments/blocks_dataset.py", "experiments/blocks_plucking.py", "experiments/blocks_replay.py",
+    for rel in ("experiments/blocks_dataset.py", "experiments/blocks_plucking.py", "experiments/block_foresight.py",
+                "experiments/blocks_replay.py",
                 "experiments/blocks_train_policy.py", "benchmarks/bench_blocks_env.py",
                 "benchmarks/bench_blocks_filter.py"):
         assert "@with_devices(setup=configure_mjx_cpu)" in (root / rel).read_text(), rel

@@ -186,3 +186,21 @@ def test_reach_stage_key_follows_the_solver_defaults(plucking_run, monkeypatch):
     after = pipe.reachability(wm, data, "unisafe", 0, uq=uq)
     assert not after["cached"] and after["hash"] != before["hash"]
     assert after["config"]["solver"]["target_action"] == "sample"
+
+
+def test_foresight_reuses_the_plucking_stages_and_writes_its_curve(plucking_run):
+    from experiments import block_foresight
+
+    out, _ = plucking_run
+    before = sorted(p.name for p in (out / "stages").iterdir())
+    res = block_foresight.main(["--preset", "smoke", "--out", str(out), "--steps", "1,3,5,70"])
+    assert sorted(p.name for p in (out / "stages").iterdir()) == before          # nothing retrained
+    for f in ("foresight.json", "foresight.md", "foresight.png"):
+        assert (out / f).stat().st_size > 100, f
+    assert {r["t"] for r in res["rows"]} <= {1, 3, 5, 70}
+    for r in res["rows"]:
+        assert set(r["auroc"]) >= set(block_foresight.PROBES) | {"failure head now"}
+        assert any(k.startswith("critic Q") for k in r["auroc"])
+        assert all(np.isnan(v) or 0.0 <= v <= 1.0 for v in r["auroc"].values())
+        assert 0 < r["scored"] <= res["scored_trajectories"] and 0.0 < r["doomed_share"] < 1.0
+    assert "When is a failing pull foreseeable" in (out / "foresight.md").read_text()
