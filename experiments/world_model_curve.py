@@ -116,6 +116,7 @@ def markdown(rows: list[dict], meta: dict) -> str:
 
 def plot_curve(path: Path, rows: list[dict], title: str) -> Path:
     import matplotlib
+    import matplotlib.ticker
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
@@ -127,6 +128,9 @@ def plot_curve(path: Path, rows: list[dict], title: str) -> Path:
             y = [np.nan if r.get(k) is None else r[k] for r in rows]
             ax.plot(steps, y, "o-", label=dict(COLUMNS)[k])
         ax.set_xscale("log")
+        ax.xaxis.set_minor_locator(matplotlib.ticker.NullLocator())      # the milestones label the axis
+        ax.set_xticks(steps, [f"{s // 1000}k" if s >= 1000 and s % 1000 == 0 else str(s) for s in steps],
+                      fontsize=7)
         ax.set_xlabel("world-model train steps")
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
