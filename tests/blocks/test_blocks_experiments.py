@@ -188,19 +188,22 @@ def test_reach_stage_key_follows_the_solver_defaults(plucking_run, monkeypatch):
     assert after["config"]["solver"]["target_action"] == "sample"
 
 
-def test_foresight_reuses_the_plucking_stages_and_writes_its_curve(plucking_run):
+def test_foresight_reuses_the_plucking_stages_and_writes_its_curve(plucking_run, capsys):
+    """--no-value: the critics' read-outs and intervention_lead are tested in tests/evaluation (the smoke
+    preset trains no LatentSafe value, and SAC here would add a minute)."""
     from experiments import block_foresight
 
     out, _ = plucking_run
-    before = sorted(p.name for p in (out / "stages").iterdir())
-    res = block_foresight.main(["--preset", "smoke", "--out", str(out), "--steps", "1,3,5,70"])
-    assert sorted(p.name for p in (out / "stages").iterdir()) == before          # nothing retrained
+    res = block_foresight.main(["--preset", "smoke", "--out", str(out), "--steps", "1,3,5,70", "--no-value"])
+    log = capsys.readouterr().out
+    for stage in ("dataset_normal_scripted_s0", "world_model_train_dataset_normal_scripted_s0"):
+        assert f"[{stage}] cached" in log, log                                      # reused, not retrained
     for f in ("foresight.json", "foresight.md", "foresight.png"):
         assert (out / f).stat().st_size > 100, f
-    assert {r["t"] for r in res["rows"]} <= {1, 3, 5, 70}
+    assert res["rows"] and {r["t"] for r in res["rows"]} <= {1, 3, 5, 70} and res["intervention"] == {}
     for r in res["rows"]:
-        assert set(r["auroc"]) >= set(block_foresight.PROBES) | {"failure head now"}
-        assert any(k.startswith("critic Q") for k in r["auroc"])
+        assert set(r["auroc"]) == set(block_foresight.PROBES) | {"failure head now",
+                                                                  "imagined min l_z (30 steps, data actions)"}
         assert all(np.isnan(v) or 0.0 <= v <= 1.0 for v in r["auroc"].values())
         assert 0 < r["scored"] <= res["scored_trajectories"] and 0.0 < r["doomed_share"] < 1.0
     assert "When is a failing pull foreseeable" in (out / "foresight.md").read_text()
