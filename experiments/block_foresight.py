@@ -12,16 +12,19 @@ ones by
   positions) with the proprioception, the proprioception alone (end-effector pose and its 2-step
   change), the posterior latent -- *is the information there?*;
 * the model's own read-outs: minus the failure head's margin now, minus the lowest margin imagined over
-  the next ``--horizon`` steps under the trajectory's own actions (prior means), minus each trained
-  value's Q(z_t, a_t) (LatentSafe, UNISafe) -- *does the filter use it?*
+  the next ``--horizon`` steps under the trajectory's own next actions (prior means; the plan carries the
+  pull's speed, so this one is told more than the state at t holds; the last recorded action is held past
+  an episode's end), minus each trained value's Q(z_t, a_t) (LatentSafe, UNISafe) -- *does the filter use
+  it?* (The scored trajectories include the calibration split eps_hat was fitted on; no value trains on it.)
 
 and, per trained value, when a filter ``Q(z_t, a_t) > delta`` on the data's own actions would first
-intervene (:func:`unisafe_jax.evaluation.foresight.intervention_lead`): on how many doomed pulls before
-the failure and how many steps ahead, and on how many future-safe ones at all.
+intervene (:func:`unisafe_jax.evaluation.foresight.intervention_lead`; any step before the failure counts,
+however early): on how many doomed pulls before the failure and how many steps ahead, and on how many
+future-safe ones at all.
 
 Writes ``foresight.json``, ``foresight.md`` and ``foresight.png`` into ``--out``. The scripted task
-policy starts pulling at step ``ScriptedRanges.t_pull`` (55): before it no signal can know the pull's
-speed, which decides the episode.
+policy starts pulling at step ``ScriptedRanges.t_pull`` (55): before it nothing in the state can know the
+pull's speed, which decides the episode (only the imagined score, told the plan, can).
 """
 
 from __future__ import annotations
@@ -72,17 +75,20 @@ def signals(world_model, values: dict, horizon: int):
         return -np.asarray(world_model.failure_margin(jnp.asarray(np.asarray(enc(traj)["feat"])[:, t])))[idx]
 
     def imagined_min(traj, idx, t):
+        # the next `horizon` actions of the pull's own plan (they carry its speed: a model told the plan),
+        # each trajectory's last recorded action held past its end, every step scored: where an episode
+        # ends (at a success or after a failure) says nothing here
         e = enc(traj)
         n = traj.num
         start = initial_state(world_model.config, (n,)).replace(
             stoch=jnp.asarray(np.asarray(e["stoch"])[:, t]), deter=jnp.asarray(np.asarray(e["deter"])[:, t]))
         act = np.asarray(traj.action, np.float32)
-        pad = np.concatenate([act, np.repeat(act[:, -1:], horizon + 1, 1)], 1)[:, t:t + horizon]
-        img, _ = world_model.imagine(start, jax.random.PRNGKey(0), sample=False, actions=jnp.asarray(pad))
-        lz = np.asarray(world_model.failure_margin(get_feat(img)))            # (N, H): margin after each action
-        left = np.asarray(traj.length) - t - 1                               # transitions the data still has
-        lz = np.where(np.arange(horizon)[None] < left[:, None], lz, np.inf)
-        return -lz.min(1)[idx]
+        last = act[np.arange(n), np.maximum(np.asarray(traj.length) - 2, 0)]           # (N, A): last transition's
+        steps = np.arange(t, t + horizon)[None]
+        plan = np.where((steps < np.asarray(traj.length)[:, None] - 1)[..., None],
+                        act[:, np.minimum(steps[0], act.shape[1] - 1)], last[:, None])
+        img, _ = world_model.imagine(start, jax.random.PRNGKey(0), sample=False, actions=jnp.asarray(plan))
+        return -np.asarray(world_model.failure_margin(get_feat(img))).min(1)[idx]   # (N, H) margins -> min
 
     def q_of(value):
         def q(traj, idx, t):

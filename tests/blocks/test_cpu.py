@@ -58,3 +58,21 @@ def test_after_jax_started_changes_nothing_and_warns(monkeypatch):
     assert not got["applied"] and got["PJRT_NPROC"] is None
     import os
     assert "PJRT_NPROC" not in os.environ and os.environ["XLA_FLAGS"] == ""
+
+
+def test_after_jax_started_no_flag_is_needed_from_jaxlib_011(monkeypatch):
+    """From jaxlib 0.11 the fusion flag is never added, so PJRT_NPROC set before JAX is all it takes:
+    a second call after the backend started reports the settings in effect and does not warn."""
+    import warnings
+
+    import jax
+
+    import unisafe_jax.envs.blocks.cpu as cpu
+
+    jax.devices()
+    monkeypatch.setattr(cpu, "_jaxlib_version", lambda: (0, 11, 2))
+    monkeypatch.setenv("PJRT_NPROC", "1")
+    monkeypatch.setenv("XLA_FLAGS", "")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert configure_mjx_cpu(log=lambda m: None)["applied"]

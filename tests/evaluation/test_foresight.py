@@ -87,6 +87,16 @@ def test_curve_sees_the_signal_only_from_the_step_it_appears():
         assert by_t[t]["auroc"]["state"] > 0.99 and by_t[t]["auroc"]["x0"] > 0.99
         assert by_t[t]["auroc"]["minus"] < 0.01             # a read-out of the right sign, inverted
     assert by_t[5]["scored"] == 200 and 0.35 < by_t[5]["doomed_share"] < 0.65
+    # the probe is fitted on fit_traj and scored on score_traj: a fit set with the sign flipped inverts it
+    flipped = make(200)
+    flipped.state[:, 4:, 0] *= -1.0
+    rows = foresight_curve([5], flipped, score, probes={"state": feat}, min_fit=6)
+    assert rows[0]["auroc"]["state"] < 0.01
+    # too few alive fitting trajectories: the step is left out; a one-class fit set gives NaN
+    assert foresight_curve([5], fit.select(np.arange(5)), score, probes={"state": feat}) == []
+    d_fit = np.asarray(fit.label)[:, -1] < 0
+    one_class = fit.select(np.nonzero(~d_fit)[0])
+    assert np.isnan(foresight_curve([5], one_class, score, probes={"state": feat})[0]["auroc"]["state"])
 
 
 def test_intervention_lead_by_hand():

@@ -134,6 +134,7 @@ def test_failure_lead_labels_the_steps_before_a_failure_by_hand(cfg, dot_train):
     np.testing.assert_array_equal(lead(10)[0], [-1, -1, -1, -1, -1, -1, 0, 0])
     assert (traj.label == label).all()                                   # not modified in place
     c3 = dataclasses.replace(cfg, failure_lead=3)
+    assert (sampler.failure_targets(c3, dot_train) != dot_train.label).any()       # the dot data do change
     np.testing.assert_array_equal(np.asarray(sampler.device_dataset(c3, dot_train)["label"]),
                                   sampler.failure_targets(c3, dot_train))
     w0 = failure_class_weights(cfg, lead(0), traj.valid_mask())

@@ -42,7 +42,8 @@ def configure_mjx_cpu(log: Callable[[str], None] = print) -> dict:
 
     if xla_bridge.backends_are_initialized():
         flags = os.environ.get("XLA_FLAGS", "")
-        in_effect = "PJRT_NPROC" in os.environ and "xla_cpu_use_fusion_emitters" in flags   # set before JAX started
+        needs_flag = _jaxlib_version() < FUSION_FLAG_BEFORE
+        in_effect = "PJRT_NPROC" in os.environ and (not needs_flag or "xla_cpu_use_fusion_emitters" in flags)
         if not in_effect:
             import warnings
 
