@@ -53,7 +53,8 @@ def _privileged(traj, idx, t):
 
 
 def signals(world_model, values: dict, horizon: int):
-    """(probes, scores) for :func:`foresight_curve`, encoding each trajectory set once."""
+    """(probes, scores, encode) for :func:`foresight_curve`; ``encode(traj)`` is the posterior of a
+    trajectory set, computed once per set and shared by every signal."""
     import jax
     import jax.numpy as jnp
 
@@ -99,7 +100,7 @@ def signals(world_model, values: dict, horizon: int):
     probes = {PROBES[0]: _privileged, PROBES[1]: _proprio, PROBES[2]: latent}
     scores = {"failure head now": head_now, f"imagined min l_z ({horizon} steps, data actions)": imagined_min}
     scores.update({f"critic Q(z, a_data), {name}": q_of(v) for name, v in values.items()})
-    return probes, scores
+    return probes, scores, enc
 
 
 def run(args, sizes=None) -> dict:
@@ -125,7 +126,7 @@ def run(args, sizes=None) -> dict:
     cal, held = P.calibration_split(data)
     scored = concatenate([cal, held])
     steps = [int(s) for s in args.steps.split(",") if s.strip()]
-    probes, scores = signals(pipe.obj(wm), values, args.horizon)
+    probes, scores, encode = signals(pipe.obj(wm), values, args.horizon)
     rows = foresight_curve(steps, fit, scored, probes, scores)
     leads = {}
     if values:
@@ -133,7 +134,7 @@ def run(args, sizes=None) -> dict:
 
         from unisafe_jax.evaluation.foresight import intervention_lead
 
-        feat = np.asarray(pipe.obj(wm).encode(scored)["feat"])
+        feat = np.asarray(encode(scored)["feat"])             # the posterior the curve already computed
         act = np.asarray(scored.action, np.float32)
         for name, v in values.items():
             q = np.asarray(v.q(jnp.asarray(feat.reshape(-1, feat.shape[-1])), jnp.asarray(act.reshape(-1, act.shape[-1]))))
