@@ -62,3 +62,26 @@ def test_r_squared_is_the_squared_correlation_of_a_least_squares_line_and_nan_on
     assert cols[0] == pytest.approx(np.corrcoef(x, y)[0, 1] ** 2) and np.isnan(cols[1])
     with pytest.raises(ValueError, match="must be equal"):
         r_squared(np.zeros(3), np.zeros(4))
+
+
+def test_ridge_fit_is_least_squares_at_zero_penalty_and_shrinks_to_the_mean():
+    """Against numpy's least squares (an independent solver): with ridge 0 the fit is the OLS line;
+    a huge penalty leaves only the unpenalised bias, i.e. the targets' mean; bad shapes are named."""
+    from unisafe_jax.metrics import ridge_fit
+
+    rng = np.random.default_rng(3)
+    x = rng.normal(size=(200, 5)) * np.array([1.0, 10.0, 0.1, 3.0, 1.0]) + 2.0
+    y = np.stack([x @ rng.normal(size=5) + 1.5, np.sin(x[:, 0])], 1) + 0.1 * rng.normal(size=(200, 2))
+    xt = rng.normal(size=(30, 5))
+    a = np.concatenate([x, np.ones((200, 1))], 1)
+    w, *_ = np.linalg.lstsq(a, y, rcond=None)
+    np.testing.assert_allclose(ridge_fit(x, y, 0.0)(xt), np.concatenate([xt, np.ones((30, 1))], 1) @ w,
+                               rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(ridge_fit(x, y, 1e9)(xt), np.broadcast_to(y.mean(0), (30, 2)), atol=1e-5)
+    assert ridge_fit(x, y[:, 0], 0.0)(xt).shape == (30,)
+    with pytest.raises(ValueError, match="same n"):
+        ridge_fit(x, y[:10])
+    with pytest.raises(ValueError, match=r"\(m, 5\)"):
+        ridge_fit(x, y)(xt[:, :3])
+    with pytest.raises(ValueError, match="ridge must be"):
+        ridge_fit(x, y, -1.0)

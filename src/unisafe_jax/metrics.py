@@ -96,3 +96,32 @@ def r_squared(pred, target):
     with np.errstate(divide="ignore", invalid="ignore"):
         r2 = np.where(sst > 0, 1.0 - sse / np.where(sst > 0, sst, 1.0), np.nan)
     return float(r2) if pred.ndim == 1 else r2
+
+
+def ridge_fit(x, y, ridge: float = 1e-2):
+    """Ridge regression of ``y`` (n,) or (n, K) on the standardised features ``x`` (n, F): the bias is not
+    penalised, the weights by ``ridge * n``. Returns the predictor (m, F) -> (m,) or (m, K).
+
+    The linear probe of the latent pose (:func:`unisafe_jax.evaluation.dubins_imagination.latent_pose_probe`)
+    and of a pull's doom (:func:`unisafe_jax.evaluation.foresight.ridge_direction`)."""
+    x = np.asarray(x, np.float64)
+    y = np.asarray(y, np.float64)
+    if x.ndim != 2 or y.ndim not in (1, 2) or x.shape[0] != y.shape[0] or x.shape[0] < 1:
+        raise ValueError(f"ridge_fit: features must be (n, F) and targets (n,) or (n, K) with the same n >= 1, "
+                         f"got {x.shape} and {y.shape}")
+    if not (np.isfinite(ridge) and ridge >= 0):
+        raise ValueError(f"ridge_fit: ridge must be a finite number >= 0, got {ridge!r}")
+    mu, sd = x.mean(0), x.std(0) + 1e-6
+    f = x.shape[1]
+
+    def design(v):
+        v = np.asarray(v, np.float64)
+        if v.ndim != 2 or v.shape[1] != f:
+            raise ValueError(f"ridge_fit: the predictor takes (m, {f}) features, got {v.shape}")
+        return np.concatenate([(v - mu) / sd, np.ones((len(v), 1))], 1)
+
+    a = design(x)
+    pen = ridge * len(a) * np.eye(a.shape[1])
+    pen[-1, -1] = 0.0                                                           # the bias is not penalised
+    w = np.linalg.solve(a.T @ a + pen, a.T @ y)
+    return lambda v: design(v) @ w

@@ -30,7 +30,7 @@ import numpy as np
 
 from unisafe_jax.data.dubins_pose import POSE_KEY   # the state-observation control's vector: (x, y, cos theta, sin theta)
 from unisafe_jax.envs import dubins
-from unisafe_jax.metrics import r_squared
+from unisafe_jax.metrics import r_squared, ridge_fit
 from unisafe_jax.world_model import decode, encode_trajectories, get_feat, imagine, observe
 
 LEFT, STRAIGHT, RIGHT = 2, 1, 0   # indices into dubins.DISCRETE_ACTIONS = (-1.25, 0, +1.25): u > 0 turns left
@@ -265,13 +265,7 @@ def latent_pose_probe(wm_params, wm_config, traj, key, *, fit_traj=None, fit_fra
         fit_traj, traj = traj.select(np.arange(n_fit)), traj.select(np.arange(n_fit, traj.num))
     xf, yf = _features_and_pose(wm_params, wm_config, fit_traj, key, batch_size)
     xs, ys = _features_and_pose(wm_params, wm_config, traj, jax.random.fold_in(key, 1), batch_size)
-    mu, sd = xf.mean(0), xf.std(0) + 1e-6
-    z = lambda x: np.concatenate([(x - mu) / sd, np.ones((len(x), 1))], 1)
-    a = z(xf)
-    pen = ridge * len(a) * np.eye(a.shape[1])
-    pen[-1, -1] = 0.0                                                           # the bias is not penalised
-    w = np.linalg.solve(a.T @ a + pen, a.T @ yf)
-    r2 = r_squared(z(xs) @ w, ys)
+    r2 = r_squared(ridge_fit(xf, yf, ridge)(xs), ys)
     names = ("x", "y", "cos", "sin")
     return {"r2": {k: float(v) for k, v in zip(names, r2)}, "position_r2": float(np.mean(r2[:2])),
             "heading_r2": float(np.mean(r2[2:])), "fit_steps": int(len(xf)), "score_steps": int(len(xs))}

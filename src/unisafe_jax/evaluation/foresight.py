@@ -23,7 +23,7 @@ from typing import Callable, Mapping
 
 import numpy as np
 
-from unisafe_jax.metrics import auroc
+from unisafe_jax.metrics import auroc, ridge_fit
 
 Features = Callable[[object, np.ndarray, int], np.ndarray]   # (traj, indices (n,), t) -> (n, F)
 Score = Callable[[object, np.ndarray, int], np.ndarray]      # (traj, indices (n,), t) -> (n,), larger = doomed
@@ -58,13 +58,7 @@ def ridge_direction(x: np.ndarray, doomed: np.ndarray, ridge: float = 1e-2) -> C
     if x.ndim != 2 or x.shape[0] != np.asarray(doomed).shape[0]:
         raise ValueError(f"ridge_direction: features must be (n, F) with n = {np.asarray(doomed).shape[0]} labels, "
                          f"got {x.shape}")
-    mu, sd = x.mean(0), x.std(0) + 1e-6
-    z = lambda v: np.concatenate([(np.asarray(v, np.float64) - mu) / sd, np.ones((len(v), 1))], 1)
-    a = z(x)
-    pen = ridge * len(a) * np.eye(a.shape[1])
-    pen[-1, -1] = 0.0
-    w = np.linalg.solve(a.T @ a + pen, a.T @ (2.0 * np.asarray(doomed, np.float64) - 1.0))
-    return lambda v: z(v) @ w
+    return ridge_fit(x, 2.0 * np.asarray(doomed, np.float64) - 1.0, ridge)
 
 
 def foresight_curve(steps, fit_traj, score_traj, probes: Mapping[str, Features] | None = None,
