@@ -25,6 +25,10 @@ No open-loop strips then (nothing to draw). ``--train-policy expert`` / ``random
 trajectories of the training split only (the probes unchanged) -- the expert's choice of an action reveals
 the state it was chosen in, random actions do not; ``--num-expert`` / ``--num-random`` set the generated
 data's mix (calibration and id_eval follow it).
+
+**Perception ceiling** (``--perception-steps N``): the same encoder architecture trained *supervised* on the
+true pose of the training frames (``perception.json`` / ``perception.md``) -- can these frames teach it the
+heading at all? (:mod:`unisafe_jax.evaluation.perception`).
 """
 
 from __future__ import annotations
@@ -198,6 +202,10 @@ def build_parser():
                    "(default: the preset's)")
     p.add_argument("--num-random", type=int, default=None, help="generated data: random-action training "
                    "trajectories (default: the preset's)")
+    p.add_argument("--perception-steps", type=int, default=0, metavar="N",
+                   help="also train the world model's encoder architecture *supervised* on the true pose of the "
+                        "training frames for N Adam steps and score held-out R² at N/4, N/2, N (the perception "
+                        "ceiling, unisafe_jax.evaluation.perception; image observations only; 0 = off)")
     p.add_argument("--no-progress", action="store_true")
     return p
 
@@ -226,6 +234,10 @@ def check_args(p, args) -> tuple[list[int], dict]:
         p.error(f"--num-random must be >= 0, got {args.num_random}")
     if args.data is not None and (args.num_expert is not None or args.num_random is not None):
         p.error("--num-expert / --num-random apply to generated data, not to --data")
+    if args.perception_steps < 0:
+        p.error(f"--perception-steps must be >= 0, got {args.perception_steps}")
+    if args.perception_steps and args.observation != "image":
+        p.error("--perception-steps applies to --observation image (the encoder's view of the frames)")
     if args.image_size is not None and args.observation != "image":
         p.error("--image-size applies to --observation image")
     if args.heading_noise and args.observation == "xy":
@@ -272,6 +284,38 @@ def load_data(p, args, out: Path, sizes):
     return data_dir, train, held, source, probe_data, mp
 
 
+def perception_ceiling_of(config, train, probe_data, steps: int, key, out: Path) -> dict:
+    """The supervised perception ceiling (:func:`unisafe_jax.evaluation.perception.perception_ceiling`) of the
+    curve's encoder architecture: fitted on the training frames, scored on the probe trajectories' frames;
+    writes ``perception.json`` and ``perception.md``."""
+    from unisafe_jax.evaluation.perception import (PerceptionConfig, dubins_pose_frames, perception_ceiling,
+                                                   pose_ceiling_summary)
+
+    if (out / "perception.json").exists():
+        old = read_json(out / "perception.json")
+        if old.get("config", {}).get("steps") == steps:
+            return old                                   # a resumed curve keeps its measured ceiling
+    t = time.perf_counter()
+    (obs, y), (obs_e, y_e) = dubins_pose_frames(train), dubins_pose_frames(probe_data)
+    marks = tuple(sorted({max(1, steps // 4), max(1, steps // 2)} - {steps}))
+    res = perception_ceiling(config, key, obs, y, obs_e, y_e, PerceptionConfig(steps=steps, milestones=marks),
+                             names=("x", "y", "cos", "sin"))
+    res["summary"] = pose_ceiling_summary(res)
+    write_json(out / "perception.json", res)
+    lines = ["# Perception ceiling: the world model's encoder trained supervised on the true pose", "",
+             f"{res['train_frames']} training frames, {res['eval_frames']} held-out frames (the probe trajectories); "
+             f"batch {res['config']['batch_size']}, Adam {res['config']['lr']:g}. A held-out R² far below the "
+             "training fit means these frames do not teach this encoder the variable.", "",
+             "| step | train MSE (standardised) | held-out position R² | held-out heading R² |", "|---|---|---|---|"]
+    lines += [f"| {r['step']} | {r['train_mse']:.3f} | {r['position_r2']:.2f} | {r['heading_r2']:.2f} |"
+              for r in res["summary"]]
+    (out / "perception.md").write_text("\n".join(lines) + "\n")
+    last = res["summary"][-1]
+    P.log(f"perception ceiling ({time.perf_counter() - t:.0f} s, {res['train_frames']} frames): step {last['step']}: "
+          f"position R² {last['position_r2']:.2f}, heading R² {last['heading_r2']:.2f}")
+    return res
+
+
 @with_devices
 def main(argv=None):
     p = build_parser()
@@ -280,7 +324,7 @@ def main(argv=None):
     from unisafe_jax.world_model import learning_curve, obs_spec_from_trajectories, train_preset, world_model_preset
 
     # the milestones may grow between runs of one directory (the curve resumes); everything else may not
-    out = ensure_out_dir(args.out, {k: v for k, v in vars(args).items() if k not in ("milestones", "no_progress")})
+    out = ensure_out_dir(args.out, {k: v for k, v in vars(args).items() if k not in ("milestones", "no_progress", "perception_steps")})
     sizes = select_preset(P.SIZES, args.preset, "pipeline preset")
     if args.image_size is not None:
         sizes = dataclasses.replace(sizes, image_size=args.image_size)
@@ -330,6 +374,8 @@ def main(argv=None):
         measured[row["step"]] = row
         write([measured[m] for m in sorted(measured)])
 
+    if args.perception_steps:
+        perception_ceiling_of(config, train, probe_data, args.perception_steps, jax.random.fold_in(key, 7), out)
     rows = learning_curve(config, tcfg, key, train, milestones, evaluate, workdir=out / "world_model",
                           progress=not args.no_progress, done=done, on_row=on_row)
     write(rows)

@@ -11,6 +11,7 @@ import pytest
 
 from experiments import _dubins_pipeline as P
 from experiments import _dubins_tables as T
+from unisafe_jax.io import read_json
 
 
 @pytest.fixture(scope="module")
@@ -178,9 +179,16 @@ def test_world_model_curve_on_the_obstacle_runs_data(obstacle_run, tmp_path):
 
     out, _ = obstacle_run
     data = next((out / "stages").glob("dataset_obstacle_*"))
-    argv = ["--preset", "smoke", "--data", str(data), "--milestones", "5", "--out", str(tmp_path / "c"), "--no-progress"]
+    argv = ["--preset", "smoke", "--data", str(data), "--milestones", "5", "--out", str(tmp_path / "c"), "--no-progress",
+            "--perception-steps", "8"]
     res = C.main(argv)
+    stamp = (tmp_path / "c" / "perception.json").stat().st_mtime_ns
     again = C.main(argv)
+    assert (tmp_path / "c" / "perception.json").stat().st_mtime_ns == stamp      # the rerun keeps the ceiling
+    ceiling = read_json(tmp_path / "c" / "perception.json")
+    assert [r["step"] for r in ceiling["summary"]] == [2, 4, 8] and ceiling["train_frames"] > 0
+    assert all(r["heading_r2"] <= 1.0 and r["position_r2"] <= 1.0 for r in ceiling["summary"])
+    assert "| 8 |" in (tmp_path / "c" / "perception.md").read_text()
     assert [r["step"] for r in res["rows"]] == [5] == [r["step"] for r in again["rows"]]
     kept = ("train_seconds", "sign_acc_10", "position_r2", "heading_r2", "kl")
     assert [again["rows"][0][k] for k in kept] == [res["rows"][0][k] for k in kept]
@@ -222,7 +230,8 @@ def test_world_model_curve_state_observation_control(obstacle_run, tmp_path):
     for i, bad in enumerate((["--heading-noise", "5"], ["--observation", "xy", "--heading-noise", "5"],
                              ["--observation", "pose", "--position-noise", "-1"],
                              ["--observation", "pose", "--heading-noise", "nan"],
-                             ["--observation", "xy", "--image-size", "32"], ["--num-random", "3"])):
+                             ["--observation", "xy", "--image-size", "32"], ["--num-random", "3"],
+                             ["--observation", "pose", "--perception-steps", "4"], ["--perception-steps", "-1"])):
         with pytest.raises(SystemExit):
             C.main(base + bad + ["--out", str(tmp_path / f"bad{i}")])
         assert not (tmp_path / f"bad{i}").exists()
