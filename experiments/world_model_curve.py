@@ -34,6 +34,7 @@ heading at all? (:mod:`unisafe_jax.evaluation.perception`).
 from __future__ import annotations
 
 import dataclasses
+import json
 import time
 from pathlib import Path
 
@@ -291,15 +292,16 @@ def perception_ceiling_of(config, train, probe_data, steps: int, key, out: Path)
     from unisafe_jax.evaluation.perception import (PerceptionConfig, dubins_pose_frames, perception_ceiling,
                                                    pose_ceiling_summary)
 
-    if (out / "perception.json").exists():
-        old = read_json(out / "perception.json")
-        if old.get("config", {}).get("steps") == steps:
-            return old                                   # a resumed curve keeps its measured ceiling
-    t = time.perf_counter()
     (obs, y), (obs_e, y_e) = dubins_pose_frames(train), dubins_pose_frames(probe_data)
     marks = tuple(sorted({max(1, steps // 4), max(1, steps // 2)} - {steps}))
-    res = perception_ceiling(config, key, obs, y, obs_e, y_e, PerceptionConfig(steps=steps, milestones=marks),
-                             names=("x", "y", "cos", "sin"))
+    pconfig = PerceptionConfig(steps=steps, milestones=marks)
+    if (out / "perception.json").exists():             # a resumed curve keeps a ceiling measured the same way
+        old = read_json(out / "perception.json")
+        same = {"config": dataclasses.asdict(pconfig), "train_frames": len(y), "eval_frames": len(y_e)}
+        if {k: old.get(k) for k in same} == json.loads(json.dumps(same)):
+            return old
+    t = time.perf_counter()
+    res = perception_ceiling(config, key, obs, y, obs_e, y_e, pconfig, names=("x", "y", "cos", "sin"))
     res["summary"] = pose_ceiling_summary(res)
     write_json(out / "perception.json", res)
     lines = ["# Perception ceiling: the world model's encoder trained supervised on the true pose", "",

@@ -78,6 +78,14 @@ def test_ridge_fit_is_least_squares_at_zero_penalty_and_shrinks_to_the_mean():
     np.testing.assert_allclose(ridge_fit(x, y, 0.0)(xt), np.concatenate([xt, np.ones((30, 1))], 1) @ w,
                                rtol=1e-6, atol=1e-6)
     np.testing.assert_allclose(ridge_fit(x, y, 1e9)(xt), np.broadcast_to(y.mean(0), (30, 2)), atol=1e-5)
+    # a moderate penalty: least squares on the standardised design with sqrt(ridge * n) I rows appended
+    # (the data-augmentation form of ridge; the bias column is zero there, so it is not penalised)
+    lam = 0.3
+    mu, sd = x.mean(0), x.std(0) + 1e-6
+    design = lambda v: np.concatenate([(v - mu) / sd, np.ones((len(v), 1))], 1)
+    aug = np.concatenate([design(x), np.concatenate([np.sqrt(lam * 200) * np.eye(5), np.zeros((5, 1))], 1)])
+    w_aug, *_ = np.linalg.lstsq(aug, np.concatenate([y, np.zeros((5, 2))]), rcond=None)
+    np.testing.assert_allclose(ridge_fit(x, y, lam)(xt), design(xt) @ w_aug, rtol=1e-8, atol=1e-8)
     assert ridge_fit(x, y[:, 0], 0.0)(xt).shape == (30,)
     with pytest.raises(ValueError, match="same n"):
         ridge_fit(x, y[:10])

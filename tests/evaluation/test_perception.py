@@ -49,6 +49,8 @@ def test_bad_inputs_are_named():
         perception_ceiling(CFG, jax.random.PRNGKey(0), obs, y, obs, y[:, :2])
     with pytest.raises(ValueError, match="milestones"):
         PerceptionConfig(steps=10, milestones=(20,))
+    with pytest.raises(ValueError, match="milestones"):
+        PerceptionConfig(steps=10, milestones=(1.5,))
     with pytest.raises(ValueError, match="lr"):
         PerceptionConfig(lr=0.0)
 

@@ -189,6 +189,9 @@ def test_world_model_curve_on_the_obstacle_runs_data(obstacle_run, tmp_path):
     assert [r["step"] for r in ceiling["summary"]] == [2, 4, 8] and ceiling["train_frames"] > 0
     assert all(r["heading_r2"] <= 1.0 and r["position_r2"] <= 1.0 for r in ceiling["summary"])
     assert "| 8 |" in (tmp_path / "c" / "perception.md").read_text()
+    other = C.main(argv[:-1] + ["4"])                          # another ceiling budget: remeasured, not refused
+    assert [r["step"] for r in read_json(tmp_path / "c" / "perception.json")["summary"]] == [1, 2, 4]
+    assert [r["heading_r2"] for r in other["rows"]] == [r["heading_r2"] for r in res["rows"]]
     assert [r["step"] for r in res["rows"]] == [5] == [r["step"] for r in again["rows"]]
     kept = ("train_seconds", "sign_acc_10", "position_r2", "heading_r2", "kl")
     assert [again["rows"][0][k] for k in kept] == [res["rows"][0][k] for k in kept]

@@ -7,8 +7,9 @@ them apart: it trains **the world model's own encoder architecture** (``config``
 :class:`~unisafe_jax.world_model.networks.MultiEncoder`, fresh weights) plus a one-hidden-layer head,
 *supervised* on the privileged target, with Adam on the mean squared error, and scores R² on held-out
 frames at a list of train steps. A held-out R² near 0 while the training loss falls means the encoder
-memorises these frames without reading the variable (issue 29: heading R² 0.07 from 3 200 quick 32²
-frames, 0.65 from 24 000): no unsupervised loss on the same data can put it in the latent either.
+memorises these frames without reading the variable (issue 29: the quick encoder reads the heading of a held-out
+32² frame at R² −0.01 after training on 3 200 quick frames, at 0.83 on 24 000): then an unsupervised loss on the same
+data is unlikely to put it in the latent either.
 
 Single frames only (no recurrence), so what it measures is perception, not the integration of motion
 the posterior can add (:func:`~unisafe_jax.evaluation.dubins_imagination.latent_pose_probe` reads both).
@@ -49,7 +50,7 @@ class PerceptionConfig:
                 raise ValueError(f"PerceptionConfig.{name} must be an int >= 1, got {v!r}")
         if not (np.isfinite(self.lr) and self.lr > 0):
             raise ValueError(f"PerceptionConfig.lr must be a finite number > 0, got {self.lr!r}")
-        if any(not 1 <= int(m) <= self.steps for m in self.milestones):
+        if any(not isinstance(m, (int, np.integer)) or not 1 <= m <= self.steps for m in self.milestones):
             raise ValueError(f"PerceptionConfig.milestones must lie in [1, steps = {self.steps}], got "
                              f"{self.milestones}")
 
@@ -88,7 +89,7 @@ def perception_ceiling(config: WorldModelConfig, key, train_obs: dict, train_tar
 
     ``train_obs`` / ``eval_obs``: observation dicts of single frames ``{key: (M, *shape)}`` as in
     ``config.obs_spec``; targets ``(M, K)`` float. Returns ``rows``: one per milestone with ``step``,
-    ``train_mse`` (the last batch's), ``r2`` {name: held-out R²} (``names`` default ``t0 … t{K-1}``),
+    ``train_mse`` (standardised units, the mean of the chunk's last 50 batches), ``r2`` {name: held-out R²} (``names`` default ``t0 … t{K-1}``),
     and the counts ``train_frames`` / ``eval_frames``. Deterministic given ``key``."""
     train_obs, y = _check(train_obs, train_target, config, "train")
     eval_obs, y_eval = _check(eval_obs, eval_target, config, "eval")
@@ -109,16 +110,17 @@ def perception_ceiling(config: WorldModelConfig, key, train_obs: dict, train_tar
     n = y.shape[0]
 
     @jax.jit
-    def chunk(params, opt_state, keys):
+    def chunk(params, opt_state, keys, frames, targets):
+        # the frames are arguments, not closed-over constants: XLA would embed them in the program
         def step(carry, k):
             p, s = carry
             i = jax.random.randint(k, (pconfig.batch_size,), 0, n)
-            batch = jax.tree.map(lambda v: v[i], train_obs)
-            loss, g = jax.value_and_grad(lambda p: jnp.mean((net.apply(p, batch) - y_std[i]) ** 2))(p)
+            batch = jax.tree.map(lambda v: v[i], frames)
+            loss, g = jax.value_and_grad(lambda p: jnp.mean((net.apply(p, batch) - targets[i]) ** 2))(p)
             u, s = opt.update(g, s, p)
             return (optax.apply_updates(p, u), s), loss
         (params, opt_state), losses = jax.lax.scan(step, (params, opt_state), keys)
-        return params, opt_state, losses[-1]
+        return params, opt_state, jnp.mean(losses[-min(50, keys.shape[0]):])
 
     predict = jax.jit(lambda p, o: net.apply(p, o))
 
@@ -133,7 +135,7 @@ def perception_ceiling(config: WorldModelConfig, key, train_obs: dict, train_tar
     keys = jax.random.split(k_batch, pconfig.steps)
     rows, done = [], 0
     for m in marks:
-        params, opt_state, loss = chunk(params, opt_state, keys[done:m])
+        params, opt_state, loss = chunk(params, opt_state, keys[done:m], train_obs, y_std)
         done = m
         rows.append({"step": m, "train_mse": float(loss), "r2": score(params)})
     return {"rows": rows, "train_frames": int(n), "eval_frames": int(y_eval.shape[0]), "names": list(names),
