@@ -28,6 +28,15 @@ from unisafe_jax.data.trajectories import Trajectories
 POSE_KEY = "pose"
 
 
+def pose_target(state, where: str = "pose_target") -> np.ndarray:
+    """The pose a probe regresses on: Dubins states (..., 3) = (x, y, theta) -> (..., 4) float64
+    ``(x, y, cos theta, sin theta)``."""
+    st = np.asarray(state, np.float64)
+    if st.ndim < 1 or st.shape[-1] != 3:
+        raise ValueError(f"{where}: needs a Dubins state (..., 3) = (x, y, theta), got {st.shape}")
+    return np.concatenate([st[..., :2], np.cos(st[..., 2:3]), np.sin(st[..., 2:3])], -1)
+
+
 def pose_observations(traj: Trajectories, *, heading_noise: float = 0.0, position_noise: float = 0.0,
                       heading: bool = True, seed: int = 0) -> Trajectories:
     """``traj`` with ``obs = {"pose": (N, T, 4) or (N, T, 2) float32}`` from ``traj.state`` (N, T, 3).
@@ -54,4 +63,4 @@ def pose_observations(traj: Trajectories, *, heading_noise: float = 0.0, positio
     return dataclasses.replace(traj, obs={POSE_KEY: vec}, meta=meta)
 
 
-__all__ = ["pose_observations", "POSE_KEY"]
+__all__ = ["pose_observations", "pose_target", "POSE_KEY"]

@@ -28,7 +28,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from unisafe_jax.data.dubins_pose import POSE_KEY   # the state-observation control's vector: (x, y, cos theta, sin theta)
+from unisafe_jax.data.dubins_pose import POSE_KEY, pose_target   # the state-observation control's vector: (x, y, cos theta, sin theta)
 from unisafe_jax.envs import dubins
 from unisafe_jax.metrics import r_squared, ridge_fit
 from unisafe_jax.world_model import decode, encode_trajectories, get_feat, imagine, observe
@@ -240,7 +240,7 @@ def _features_and_pose(wm_params, wm_config, traj, key, batch_size: int):
         raise ValueError(f"latent_pose_probe: trajectories need a Dubins state (N, T, 3) = (x, y, theta), "
                          f"got state of shape {state.shape}")
     feat = encode_trajectories(wm_params, wm_config, traj, batch_size, key, sample=False)["feat"]   # (N, T, F)
-    target = np.concatenate([state[..., :2], np.cos(state[..., 2:3]), np.sin(state[..., 2:3])], -1)
+    target = pose_target(state)
     valid = np.asarray(traj.valid_mask(), bool)
     return np.asarray(feat, np.float64)[valid], target[valid]
 

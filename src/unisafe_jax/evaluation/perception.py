@@ -28,7 +28,8 @@ import optax
 
 from unisafe_jax.metrics import r_squared
 from unisafe_jax.world_model.config import WorldModelConfig
-from unisafe_jax.world_model.model import _encoder
+from unisafe_jax.data.dubins_pose import pose_target
+from unisafe_jax.world_model.model import encoder_module
 
 
 @dataclasses.dataclass(frozen=True)
@@ -64,7 +65,7 @@ class _Reader(nn.Module):
 
     @nn.compact
     def __call__(self, obs):
-        e = _encoder(self.config)(obs)
+        e = encoder_module(self.config)(obs)
         return nn.Dense(self.out)(nn.silu(nn.Dense(self.hidden)(e)))
 
 
@@ -145,16 +146,12 @@ def perception_ceiling(config: WorldModelConfig, key, train_obs: dict, train_tar
 def dubins_pose_frames(traj, image_key: str = "image") -> tuple[dict, np.ndarray]:
     """Every valid frame of Dubins trajectories and its pose: ``({image_key: (M, S, S, 3)}, (M, 4))``
     with the target ``(x, y, cos theta, sin theta)``."""
-    state = np.asarray(traj.state, np.float64)
-    if state.ndim != 3 or state.shape[-1] != 3:
-        raise ValueError(f"dubins_pose_frames: needs a Dubins state (N, T, 3), got {state.shape}")
+    target = pose_target(traj.state, "dubins_pose_frames")                       # (N, T, 4)
     if image_key not in traj.obs:
         raise ValueError(f"dubins_pose_frames: trajectories have no {image_key!r} observation "
                          f"(keys {sorted(traj.obs)})")
     valid = np.asarray(traj.valid_mask(), bool)
-    img = np.asarray(traj.obs[image_key])[valid]
-    st = state[valid]
-    return {image_key: img}, np.concatenate([st[:, :2], np.cos(st[:, 2:3]), np.sin(st[:, 2:3])], 1).astype(np.float32)
+    return {image_key: np.asarray(traj.obs[image_key])[valid]}, target[valid].astype(np.float32)
 
 
 def pose_ceiling_summary(result: dict) -> list[dict]:

@@ -33,7 +33,9 @@ def _dtype(config: WorldModelConfig):
     return jnp.bfloat16 if config.compute_dtype == "bfloat16" else jnp.float32
 
 
-def _encoder(config: WorldModelConfig) -> MultiEncoder:
+def encoder_module(config: WorldModelConfig) -> MultiEncoder:
+    """The (unbound) Flax encoder of ``config``: observation dict (..., per-key shape) -> embedding (..., E).
+    :func:`encode` applies it with a world model's parameters; a caller may compose it with fresh ones."""
     return MultiEncoder(config.image_keys, config.vector_keys, config.cnn_depth, config.cnn_kernel,
                         config.cnn_min_res, config.mlp_layers, config.mlp_units, _dtype(config), conv_impl(config))
 
@@ -66,7 +68,7 @@ def _init_world_model(config: WorldModelConfig, key) -> dict:
     # same backend -> same params.
     key = jax.random.wrap_key_data(jax.random.bits(key, (4,), jnp.uint32), impl="rbg")
     keys = jax.random.split(key, 8)
-    enc = _encoder(config)
+    enc = encoder_module(config)
     enc_params = enc.init(keys[0], dummy_obs(config))["params"]
     embed_dim = jax.eval_shape(lambda p: enc.apply({"params": p}, dummy_obs(config)), enc_params).shape[-1]
     s, f = stoch_dim(config), stoch_dim(config) + config.deter
@@ -99,7 +101,7 @@ def check_obs(config: WorldModelConfig, obs: dict, lead: int, where: str = "obs"
 
 def encode(params, config: WorldModelConfig, obs: dict) -> jax.Array:
     """Observation dict (..., per-key shape) -> embedding (..., E)."""
-    return _encoder(config).apply({"params": params["encoder"]}, obs)
+    return encoder_module(config).apply({"params": params["encoder"]}, obs)
 
 
 def decode(params, config: WorldModelConfig, feat) -> dict:
