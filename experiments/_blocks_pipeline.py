@@ -78,13 +78,16 @@ class Sizes:
     wm_overrides: tuple = ()     # (field, value) pairs replacing world-model config fields (--wm-set)
 
 
-# quick departs from the paper to run the whole path on a 2-core CPU in under 20 minutes (a run of the
+# quick departs from the paper to run the whole path on a 2-core CPU in about 25 minutes (a run of the
 # pipeline, not a reproduction): 48 + 24 calibration trajectories of the scripted controller (paper 3000 + 100,
 # DreamerV3), 64^2 cameras (128^2), 100-step episodes (300; the scripted pulls end by ~80 steps), the
 # CPU-sized world model (the Dubins quick one: kernel-2 convs, lax.scan chunks) for 2000 steps of batch 8 x 16
 # (paper: blocks preset, 200k of 16 x 64), ensemble members of constant width for 600 steps (the quick
-# uncertainty preset), SAC 3000 updates (200k), 32 closed-loop initial conditions (1000), and three methods
-# (paper: all of METHODS). Two quick choices measured in RESULTS.md (issue 30, "Why block UNISafe halted"):
+# uncertainty preset), SAC 10 000 updates (200k), 32 closed-loop initial conditions (1000), and three methods
+# (paper: all of METHODS). Three quick choices measured in RESULTS.md (issue 30, "Why block UNISafe halted" and
+# "When can a failing pull be foreseen"): 10 000 SAC updates, not 3000 -- at 3000 the critic of seed 1 allows
+# 31 % of the future-safe held-out ID steps (median Q -0.01) and UNISafe is filtered in 100 % of steps; at 10 000,
+# 92-93 % (Q 0.93-0.96), HALT 0, seed 0 unchanged (its 3000-update critic already allowed 97 %);
 # 2000 world-model steps, not 600 -- at 600 the failure head alarms on the success hold of every held-out
 # successful pull and LatentSafe turns 14 of No filter's 17 successes into failures; and eps_hat calibrated on
 # the maximum of u over 30-step windows (the SAC value's horizon), not per transition -- with the paper's
@@ -96,7 +99,7 @@ SIZES = {
                    replay_failures=2, methods=("no_filter", "unisafe_jrd_abs"),
                    alpha_cal=0.25, alpha_trans=0.1, num_id_eval=2),
     "quick": Sizes("quick", "quick", num_train=48, num_calibration=24, num_safe=16, collect_batch=24,
-                   max_steps=100, image_size=64, wm_steps=2000, uq_steps=600, reach_updates=3000, eval_envs=32,
+                   max_steps=100, image_size=64, wm_steps=2000, uq_steps=600, reach_updates=10000, eval_envs=32,
                    eval_batch=32, trace=6, replay_failures=12,
                    methods=("no_filter", "latentsafe", "unisafe_jrd_abs"), alpha_cal=0.1, wm_batch=8, num_id_eval=8,
                    calibration_window=30),
@@ -364,15 +367,22 @@ class Pipeline(StageCache):
         return self._stage(f"uncertainty_{method}_{wm['name']}", key_cfg, fn,
                            load=lambda d: Uncertainty.load(d, world_model=model))
 
+    def reach_config(self, variant: str):
+        """The value stage's :class:`~unisafe_jax.reachability.api.ReachabilityConfig`: SAC on the 6
+        end-effector dimensions at the authors' bound, the sizes' update budget, ``reach_overrides``."""
+        from unisafe_jax.reachability import api as R
+
+        return R.ReachabilityConfig(variant=variant, solver="sac", preset=self.sizes.stage_preset,
+                                    updates=self.sizes.reach_updates, action_dims=FALLBACK_DIMS,
+                                    max_action=MAX_ACTION, **self.reach_overrides)
+
     def reachability(self, wm: dict, data: dict, variant: str, seed: int, uq: dict | None = None,
                      split: str = "train", tag: str = "") -> dict:
         from unisafe_jax.data.trajectories import load_trajectories
         from unisafe_jax.reachability import api as R
         from unisafe_jax.reachability.imagination import pool_from_encoded
 
-        s = self.sizes
-        config = R.ReachabilityConfig(variant=variant, solver="sac", preset=s.stage_preset, updates=s.reach_updates,
-                                      action_dims=FALLBACK_DIMS, max_action=MAX_ACTION, **self.reach_overrides)
+        config = self.reach_config(variant)
         # the resolved SAC config too, so a change of the solver's defaults (e.g. its target action) retrains
         key_cfg = {"wm": wm["hash"], "uq": uq["hash"] if uq else None, "seed": seed, "split": split,
                    "data": data["hash"], "config": _key_of(config),

@@ -207,3 +207,21 @@ def test_foresight_reuses_the_plucking_stages_and_writes_its_curve(plucking_run,
         assert all(np.isnan(v) or 0.0 <= v <= 1.0 for v in r["auroc"].values())
         assert 0 < r["scored"] <= res["scored_trajectories"] and 0.0 < r["doomed_share"] < 1.0
     assert "When is a failing pull foreseeable" in (out / "foresight.md").read_text()
+
+
+def test_quick_value_trains_ten_thousand_updates_to_the_authors_gamma(tmp_path):
+    """The quick block critic gets 10 000 SAC updates (at 3000 the seed-1 critic allowed 31 % of the
+    future-safe held-out ID steps and UNISafe was filtered in 100 % of steps; RESULTS.md, issue 30), and
+    its gamma schedule still ends where the authors' StepLRMargin(0.85, 4e3, 0.9999, 0.95) ends after
+    their 200k updates: 1 - 0.15 * 0.95^50 (closed form, not the code's schedule)."""
+    from unisafe_jax.reachability import api as R
+    from unisafe_jax.reachability import sac
+
+    pipe = P.Pipeline(tmp_path, P.SIZES["quick"], setting="normal", policy="scripted")
+    for variant in ("latentsafe", "unisafe"):
+        solver, sc = R.resolve_solver(pipe.reach_config(variant), False, P.FALLBACK_DIMS)
+        assert solver == "sac" and sc.num_updates == 10_000
+        assert sc.max_action == P.MAX_ACTION
+        authors_end = 1.0 - 0.15 * 0.95 ** 50                       # 0.98846 after 50 periods of 4000
+        assert float(sac.gamma_schedule(sc, sc.num_updates)) == pytest.approx(authors_end, abs=1e-5)
+        assert float(sac.gamma_schedule(sc, 0)) == pytest.approx(0.85, abs=1e-6)
