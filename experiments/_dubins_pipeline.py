@@ -112,6 +112,17 @@ def add_budget_args(parser) -> None:
                         "is kept in DIR/time_budget.json and reused by a resumed run")
 
 
+def add_data_args(parser, random: bool = True) -> None:
+    """Optional overrides of a preset's training data (recorded in results.json as ``sizes``);
+    ``random=False`` (the OOD-only setting, whose data has no random-action trajectories): expert only."""
+    g = parser.add_argument_group("training data (overrides the preset; default: the preset's)")
+    g.add_argument("--num-expert", type=int, default=None,
+                   help="expert training trajectories (quick 100, paper 1000)")
+    if random:
+        g.add_argument("--num-random", type=int, default=None,
+                       help="random-action training trajectories (quick 40, paper 50)")
+
+
 # UNISafe's default score per preset. quick departs from the paper: on the CPU-sized world model the
 # paper's log |JRD| sits at its log K ceiling almost everywhere (it saturates once the members' pairwise
 # Cauchy-Schwarz divergences are >> 1), so its threshold is never crossed near the disc and UNISafe equals
@@ -137,18 +148,19 @@ def uq_method_for(preset: str, uq_method: str | None) -> str:
 
 
 def sizes_from_args(args) -> Sizes:
-    """The preset's :class:`Sizes` with the budget overrides of :func:`add_budget_args` applied."""
+    """The preset's :class:`Sizes` with the overrides of :func:`add_budget_args` and :func:`add_data_args`."""
     from unisafe_jax.cli import select_preset
 
     sizes = select_preset(SIZES, args.preset)
     budget = getattr(args, "time_budget", None)
     if budget is not None and not (np.isfinite(budget) and budget > 0):
         raise ValueError(f"--time-budget must be a positive number of minutes, got {budget}")
-    over = {k: getattr(args, k) for k in ("wm_steps", "uq_steps", "reach_updates")
+    over = {k: getattr(args, k) for k in ("wm_steps", "uq_steps", "reach_updates", "num_expert", "num_random")
             if getattr(args, k, None) is not None}
     for k, v in over.items():
-        if v < 1:
-            raise ValueError(f"--{k.replace('_', '-')} must be >= 1, got {v}")
+        low = 0 if k == "num_random" else 1
+        if v < low:
+            raise ValueError(f"--{k.replace('_', '-')} must be >= {low}, got {v}")
     return dataclasses.replace(sizes, **over) if over else sizes
 
 

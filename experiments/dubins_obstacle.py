@@ -86,6 +86,7 @@ def main(argv=None) -> dict:
     p.add_argument("--seeds", type=int, default=1, help="number of seeds (seed, seed+1, ...)")
     p.add_argument("--progress", action="store_true", help="progress bars inside every stage")
     P.add_budget_args(p)
+    P.add_data_args(p)
     P.add_uq_method_arg(p)
     args = p.parse_args(argv)
     sizes = P.sizes_from_args(args)

@@ -80,6 +80,7 @@ def main(argv=None) -> dict:
     p.add_argument("--methods", default=",".join(METHODS), help=f"comma-separated subset of {list(METHODS)}")
     p.add_argument("--progress", action="store_true")
     P.add_budget_args(p)
+    P.add_data_args(p, random=False)
     args = p.parse_args(argv)
     sizes = P.sizes_from_args(args)
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]

@@ -4,6 +4,7 @@ Numbers are not asserted at smoke scale (tiny data, a few training steps); the s
 checked by running the ablation in the obstacle run's directory (its N = 2 stages are reused).
 """
 
+import dataclasses
 import json
 
 import numpy as np
@@ -141,6 +142,29 @@ def test_budget_overrides():
     assert s.num_expert == P.SIZES["paper"].num_expert
     with pytest.raises(ValueError, match="--wm-steps must be >= 1"):
         P.sizes_from_args(p.parse_args(["--preset", "quick", "--wm-steps", "0"] + o))
+
+
+def test_data_overrides():
+    """--num-expert / --num-random replace the preset's trajectory counts and nothing else (the dataset
+    stage keys on the counts it is given: Pipeline.dataset's cfg)."""
+    from unisafe_jax.cli import base_parser
+
+    p = base_parser("t")
+    P.add_budget_args(p)
+    P.add_data_args(p)
+    o = ["--out", "unused"]
+    s = P.sizes_from_args(p.parse_args(["--preset", "smoke", "--num-expert", "5", "--num-random", "0"] + o))
+    assert (s.num_expert, s.num_random) == (5, 0)
+    assert dataclasses.replace(s, num_expert=P.SIZES["smoke"].num_expert,
+                               num_random=P.SIZES["smoke"].num_random) == P.SIZES["smoke"]
+    with pytest.raises(ValueError, match="--num-expert must be >= 1"):
+        P.sizes_from_args(p.parse_args(["--preset", "quick", "--num-expert", "0"] + o))
+    with pytest.raises(ValueError, match="--num-random must be >= 0"):
+        P.sizes_from_args(p.parse_args(["--preset", "quick", "--num-random", "-1"] + o))
+    q = base_parser("t")                                  # the OOD-only setting has no random-action data
+    P.add_data_args(q, random=False)
+    with pytest.raises(SystemExit):
+        q.parse_args(["--preset", "quick", "--num-random", "3"] + o)
 
 
 def test_api_rejects_unknown_uq_method_before_any_work(tmp_path):
