@@ -32,10 +32,9 @@ KINDS = {"posterior": "posterior means (calibration's kind)", "posterior_sample"
 
 def _dubins(args, out: Path, sizes=None) -> list[dict]:
     from experiments import _dubins_pipeline as P
-    from unisafe_jax.cli import select_preset
     from unisafe_jax.data.trajectories import load_trajectories
 
-    sizes = sizes or select_preset(P.SIZES, args.preset)
+    sizes = sizes or P.sizes_from_args(args)
     failure = {"ood_only": "bands", "obstacle": "obstacle"}[args.setting]
     method = P.uq_method_for(args.preset, args.uq_method)
     seeds = [args.seed + i for i in range(args.seeds)]
@@ -54,11 +53,10 @@ def _dubins(args, out: Path, sizes=None) -> list[dict]:
 
 def _blocks(args, out: Path, sizes=None) -> list[dict]:
     from experiments import _blocks_pipeline as P
-    from unisafe_jax.cli import select_preset
     from unisafe_jax.envs.blocks.cpu import configure_mjx_cpu
 
     configure_mjx_cpu(log=P.log)
-    sizes = sizes or select_preset(P.SIZES, args.preset)
+    sizes = sizes or P.sizes_from_args(args)
     method = args.uq_method or "jrd_abs"
     rows = []
     for seed in [args.seed + i for i in range(args.seeds)]:
@@ -234,6 +232,16 @@ def add_args(p) -> None:
                    help="blocks: also imagine under the trained UNISafe value's fallback (trains it if not cached)")
     p.add_argument("--split", choices=("id_eval", "calibration"), default="id_eval",
                    help="ID trajectories scored: held out of calibration (default) or eps_hat's own")
+    g = p.add_argument_group("the run's stage overrides (pass those the run was made with, so its stages are "
+                             "reused rather than new ones trained beside them)")
+    g.add_argument("--wm-steps", type=int, default=None, help="world-model training steps")
+    g.add_argument("--uq-steps", type=int, default=None, help="ensemble training steps")
+    g.add_argument("--reach-updates", type=int, default=None, help="value updates (blocks --with-value: SAC)")
+    g.add_argument("--num-expert", type=int, default=None, help="dubins: expert training trajectories")
+    g.add_argument("--num-random", type=int, default=None, help="dubins: random-action training trajectories")
+    g.add_argument("--num-train", type=int, default=None, help="blocks: training trajectories")
+    g.add_argument("--wm-set", action="append", default=[], metavar="FIELD=VALUE",
+                   help="blocks: a world-model config field override (repeatable), as blocks_plucking --wm-set")
 
 
 def check_args(p, args) -> None:
@@ -243,6 +251,22 @@ def check_args(p, args) -> None:
         p.error(f"--setting {args.setting!r} is not a {args.task} setting; choose one of {valid}")
     if args.seeds < 1 or args.context < 1 or (args.horizon is not None and args.horizon < 1):
         p.error("--seeds, --context and --horizon must be >= 1")
+    wrong = {"dubins": ("num_train", "wm_set"), "blocks": ("num_expert", "num_random")}[args.task]
+    for k in wrong:
+        if getattr(args, k):
+            p.error(f"--{k.replace('_', '-')} is not a {args.task} option")
+    try:                                               # the overrides' own checks, before any work
+        _pipeline(args.task).sizes_from_args(args)
+    except ValueError as e:
+        p.error(str(e))
+
+
+def _pipeline(task: str):
+    if task == "dubins":
+        from experiments import _dubins_pipeline as P
+    else:
+        from experiments import _blocks_pipeline as P
+    return P
 
 
 def _setup():

@@ -175,7 +175,21 @@ def test_api_rejects_unknown_uq_method_before_any_work(tmp_path):
     assert not (tmp_path / "run").exists()
 
 
-def test_exceedance_rates_cli_on_the_obstacle_run(obstacle_run):
+def test_exceedance_rates_checks_its_stage_overrides_before_any_work(tmp_path, capsys):
+    """A run's stage overrides are the tool's (so it reuses the run's stages): one of the other task or out
+    of range stops it with the option's name before anything is written."""
+    from experiments import exceedance_rates
+
+    for argv, msg in ((["--task", "blocks", "--num-expert", "5"], "--num-expert is not a blocks option"),
+                      (["--task", "dubins", "--wm-set", "failure_lead=3"], "--wm-set is not a dubins option"),
+                      (["--task", "dubins", "--num-expert", "0"], "--num-expert must be >= 1")):
+        with pytest.raises(SystemExit):
+            exceedance_rates.main(argv + ["--preset", "smoke", "--out", str(tmp_path / "x")])
+        assert msg in capsys.readouterr().err
+    assert not (tmp_path / "x").exists()
+
+
+def test_exceedance_rates_cli_on_the_obstacle_run(obstacle_run, capsys):
     """The issue-30 tool on a run directory: reuses its stages and writes shares that obey what any
     exceedance table must: per-step shares and the overall share in [0, 1], the overall share between
     the per-step extremes (it is their weighted mean), and the share of windows crossing at least once
@@ -183,7 +197,10 @@ def test_exceedance_rates_cli_on_the_obstacle_run(obstacle_run):
     from experiments import exceedance_rates
 
     out, _ = obstacle_run
+    capsys.readouterr()
     res = exceedance_rates.main(["--task", "dubins", "--setting", "obstacle", "--preset", "smoke", "--out", str(out)])
+    log = capsys.readouterr().out
+    assert "cached" in log and "running" not in log, log          # the run's stages, none retrained
     s = res["seeds"][0]
     for kind in ("imagined_sample", "imagined_mean"):
         per = [v for v in s[kind]["per_step"] if v is not None]
