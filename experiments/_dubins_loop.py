@@ -216,7 +216,8 @@ def evaluate(out: Path, name: str, gt, world_model, value, failure: str, sizes: 
 
 def monitor_floor(gt, sizes: Sizes, failure: str) -> dict:
     """FPR / B.Acc a perfect Q scores on the evaluation grid under each monitor definition
-    (``max_q``: the paper's max_a Q; ``min_margin``: min(l, max_a Q)); see evaluation.dubins."""
+    (``max_q``: the paper's max_a Q; ``min_margin``: min(l, max_a Q)), and the no-foresight reference
+    (``failure_set``: unsafe only inside the true failure set); see evaluation.dubins."""
     from unisafe_jax.evaluation import dubins as ev
 
     fl = ev.monitor_floor(gt, ev.evaluation_states(sizes.eval_xy, sizes.eval_theta), failure)

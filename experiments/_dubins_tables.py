@@ -50,7 +50,10 @@ def floor_line(floor: dict) -> str:
     a, b = floor["max_q"], floor["min_margin"]
     return (f"Floor (the ground truth's own Q* = V_gt(f(s, a)) on this grid): max_a Q* scores FPR {a['fpr']:.3f}, "
             f"B.Acc {a['balanced_accuracy']:.3f}; min(l, max_a Q*) FPR {b['fpr']:.3f}, B.Acc {b['balanced_accuracy']:.3f}. "
-            "Columns marked ``min`` score min(l_z(z), max_a Q(z, a)) instead of the paper's max_a Q.")
+            "Columns marked ``min`` score min(l_z(z), max_a Q(z, a)) instead of the paper's max_a Q."
+            + (f" No foresight (unsafe exactly inside the true failure set, V = l): FPR {c['fpr']:.3f}, "
+               f"B.Acc {c['balanced_accuracy']:.3f} -- a value scoring no better has learnt where failures are, "
+               "not what leads there." if (c := floor.get("failure_set")) else ""))
 
 
 def summarize(per_seed: dict[str, list[dict]]) -> dict[str, dict]:

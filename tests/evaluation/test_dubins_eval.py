@@ -75,6 +75,13 @@ def test_monitor_floor_of_a_perfect_q(gt51):
     fl = ev.monitor_floor(gt, states, "obstacle")
     assert fl["max_q"]["fpr"] > 0.03 and fl["min_margin"]["fpr"] < 0.005
     assert fl["min_margin"]["balanced_accuracy"] > fl["max_q"]["balanced_accuracy"]
+    # the no-foresight reference, counted from the closed-form disc margin |p| - 0.5: every GT-safe state
+    # is outside the disc (recall 1); its FPR is the share of GT-unsafe states outside the disc
+    v = np.asarray(gt.value(jnp.asarray(states)))
+    outside = np.hypot(states[:, 0], states[:, 1]) >= 0.5
+    assert fl["failure_set"]["tpr"] == 1.0
+    assert fl["failure_set"]["fpr"] == pytest.approx((outside & (v < 0)).sum() / (v < 0).sum(), abs=1e-9)
+    assert fl["failure_set"]["fpr"] > fl["min_margin"]["fpr"] + 0.1          # the BRT reaches beyond the disc
     # by hand: a state just inside the disc heading out has max_a V(f(s, a)) >= 0 but V(s) < 0
     s = jnp.array([[0.49, 0.0, 0.0]])
     assert float(gt.value(s)[0]) < 0 and float(gt.next_values(s).max()) >= -0.02

@@ -117,12 +117,17 @@ def monitor_floor(gt, states, failure: str, config: dubins.DubinsConfig = dubins
 
     The perfect action value is ``Q*(s, a) = V_gt(f(s, a))`` (the ground truth one step on). Returns
     ``{"max_q": metrics of max_a Q*, "min_margin": metrics of min(l(s), max_a Q*)}`` against
-    ``V_gt(s)`` (``l`` the true failure margin): the floor each definition puts under FPR / B.Acc."""
+    ``V_gt(s)`` (``l`` the true failure margin): the floor each definition puts under FPR / B.Acc;
+    and ``"failure_set"``: the metrics of ``l(s)`` itself -- a monitor with no foresight that knows the
+    failure set exactly and calls everything outside it safe (recall 1; its FPR is the share of
+    unsafe states outside the failure set). A learned value scoring no better has learnt no more than
+    where failures are, not what leads there."""
     s = jnp.asarray(states, jnp.float32)
     gt_v = np.asarray(gt.value(s))
     q_star = np.asarray(gt.next_values(s)).max(-1)
     margin = np.asarray(dubins.margin_fn(failure, config)(s))
-    return {"max_q": score_monitor(q_star, gt_v), "min_margin": score_monitor(np.minimum(margin, q_star), gt_v)}
+    return {"max_q": score_monitor(q_star, gt_v), "min_margin": score_monitor(np.minimum(margin, q_star), gt_v),
+            "failure_set": score_monitor(margin, gt_v)}
 
 
 def initial_states(gt, num: int, key, *, challenging: bool = False, box: float = 1.0,
