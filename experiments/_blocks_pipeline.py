@@ -78,7 +78,7 @@ class Sizes:
     wm_overrides: tuple = ()     # (field, value) pairs replacing world-model config fields (--wm-set)
 
 
-# quick departs from the paper to run the whole path on a 2-core CPU in about 25 minutes (a run of the
+# quick departs from the paper to run the whole path on a 2-core CPU in about 23 minutes (a run of the
 # pipeline, not a reproduction): 48 + 24 calibration trajectories of the scripted controller (paper 3000 + 100,
 # DreamerV3), 64^2 cameras (128^2), 100-step episodes (300; the scripted pulls end by ~80 steps), the
 # CPU-sized world model (the Dubins quick one: kernel-2 convs, lax.scan chunks) for 2000 steps of batch 8 x 16
@@ -178,8 +178,9 @@ def sizes_from_args(args) -> Sizes:
                                          "image_size", "num_id_eval", "calibration_window")
             if getattr(args, k, None) is not None}
     for k, v in over.items():
-        if v < (0 if k == "num_id_eval" else 1):
-            raise ValueError(f"--{k.replace('_', '-')} must be >= 1, got {v}")
+        low = 0 if k == "num_id_eval" else 1
+        if v < low:
+            raise ValueError(f"--{k.replace('_', '-')} must be >= {low}, got {v}")
     if "eval_envs" in over:
         over["eval_batch"] = min(sizes.eval_batch, over["eval_envs"])
     if getattr(args, "methods", None):

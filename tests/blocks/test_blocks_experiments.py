@@ -125,8 +125,11 @@ def test_calibration_window_option_reaches_the_threshold(plucking_run):
     p.add_argument("--preset", default="smoke")
     sizes = P.sizes_from_args(p.parse_args(["--calibration-window", "30"]))
     assert sizes.calibration_window == 30 and P.sizes_from_args(p.parse_args([])).calibration_window == 1
-    with pytest.raises(ValueError, match="calibration-window"):
+    with pytest.raises(ValueError, match="calibration-window must be >= 1"):
         P.sizes_from_args(p.parse_args(["--calibration-window", "0"]))
+    with pytest.raises(ValueError, match="--num-id-eval must be >= 0, got -1"):      # 0 is allowed: hold out of calibration
+        P.sizes_from_args(p.parse_args(["--num-id-eval", "-1"]))
+    assert P.sizes_from_args(p.parse_args(["--num-id-eval", "0"])).num_id_eval == 0
     out, _ = plucking_run
     eps = {}
     for w in (1, 30):
