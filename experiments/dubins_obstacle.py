@@ -30,6 +30,7 @@ from experiments._plots_results import calibration_histogram, uncertainty_heatma
 from unisafe_jax.cli import base_parser, with_devices
 
 VARIANTS = ("latentsafe", "unisafe")
+VALUE_EPSILONS = ("posterior", "imagined")     # the threshold UNISafe's value trains with (see --value-epsilon)
 
 
 def per_theta_lines(per_seed: dict) -> list[str]:
@@ -88,22 +89,47 @@ def main(argv=None) -> dict:
     P.add_budget_args(p)
     P.add_data_args(p)
     P.add_uq_method_arg(p)
+    p.add_argument("--value-epsilon", choices=VALUE_EPSILONS, default="posterior",
+                   help="the threshold UNISafe's value is trained with: the posterior eps_hat (the paper's, "
+                        "default) or one calibrated on imagined ID rollouts of the calibration split "
+                        "(unisafe_jax.uncertainty.imagined_calibration; the runtime filter keeps eps_hat)")
     args = p.parse_args(argv)
     sizes = P.sizes_from_args(args)
     return run(L.start(p, args, sizes, "obstacle", "dubins_obstacle"), sizes,
-               P.uq_method_for(sizes.stage_preset, args.uq_method))
+               P.uq_method_for(sizes.stage_preset, args.uq_method), value_epsilon=args.value_epsilon)
 
 
-def experiment(sizes: P.Sizes, out, seeds=(0,), uq_method: str | None = None, progress: bool = False) -> dict:
+def experiment(sizes: P.Sizes, out, seeds=(0,), uq_method: str | None = None, progress: bool = False,
+               value_epsilon: str = "posterior") -> dict:
     """The whole obstacle experiment from Python: ``experiment(P.SIZES["quick"], "runs/obstacle",
     seeds=[0, 1, 2])`` (stages cached under ``out/stages``; ``uq_method`` None: the preset's, see
-    ``P.DEFAULT_UQ_METHOD``). Returns results.json's dict."""
+    ``P.DEFAULT_UQ_METHOD``; ``value_epsilon``: see ``--value-epsilon``). Returns results.json's dict."""
     uq_method = P.uq_method_for(sizes.stage_preset, uq_method)
-    return run(L.start_run(sizes, out, seeds, "obstacle", "dubins_obstacle", progress=progress), sizes, uq_method)
+    if value_epsilon not in VALUE_EPSILONS:
+        raise ValueError(f"unknown value_epsilon {value_epsilon!r}; choose one of {VALUE_EPSILONS}")
+    return run(L.start_run(sizes, out, seeds, "obstacle", "dubins_obstacle", progress=progress), sizes, uq_method,
+               value_epsilon=value_epsilon)
 
 
-def run(ctx: L.Run, sizes: P.Sizes, uq_method: str) -> dict:
-    """LatentSafe and UNISafe on every seed of ``ctx``; writes results, pictures and a saved filter."""
+def value_epsilons(pipe, wms: list, datas: list, us: list, sizes: P.Sizes) -> tuple[list[float], list[dict]]:
+    """Per seed, the threshold calibrated on imagined ID rollouts of the calibration split and its report
+    (:func:`unisafe_jax.uncertainty.imagined_calibration.calibrate_on_imagination`)."""
+    from unisafe_jax.data.trajectories import load_trajectories
+    from unisafe_jax.uncertainty.imagined_calibration import calibrate_on_imagination
+
+    eps, reports = [], []
+    for wm, data, u in zip(wms, datas, us):
+        cal = load_trajectories(Path(data["dir"]) / "calibration")
+        e, rep = calibrate_on_imagination(pipe.obj(wm), u, cal, sizes.alpha_trans, sizes.alpha_cal)
+        eps.append(e)
+        reports.append(rep)
+    return eps, reports
+
+
+def run(ctx: L.Run, sizes: P.Sizes, uq_method: str, value_epsilon: str = "posterior") -> dict:
+    """LatentSafe and UNISafe on every seed of ``ctx``; writes results, pictures and a saved filter.
+    ``value_epsilon="imagined"``: UNISafe's value trains with the imagination-calibrated threshold
+    (one DDQN per seed, stage tag ``_epsimg``); the evaluation and the filter keep eps_hat."""
     out, seeds, pipe, gt_rec, gt = ctx.out, ctx.seeds, ctx.pipe, ctx.gt_rec, ctx.gt
     per_seed = {v: [] for v in VARIANTS}
     eps_list, evals, cal_scores = [], {}, None
@@ -112,8 +138,16 @@ def run(ctx: L.Run, sizes: P.Sizes, uq_method: str) -> dict:
     uqs = [pipe.uncertainty(wm, data, uq_method, seed) for wm, data, seed in zip(wms, datas, seeds)]
     us = [pipe.obj(uq) for uq in uqs]
     eps_list = [float(u.epsilon_hat) for u in us]
-    reaches = {v: pipe.reachability_seeds(wms, datas, v, seeds, "obstacle", uqs=uqs if v == "unisafe" else None)
-               for v in VARIANTS}
+    reaches = {"latentsafe": pipe.reachability_seeds(wms, datas, "latentsafe", seeds, "obstacle")}
+    value_eps, value_eps_reports = None, None
+    if value_epsilon == "imagined":
+        value_eps, value_eps_reports = value_epsilons(pipe, wms, datas, us, sizes)
+        for seed, e, e_hat in zip(seeds, value_eps, eps_list):
+            P.log(f"[seed {seed}] value threshold on imagined ID rollouts: {e:.3f} (posterior eps_hat {e_hat:.3f})")
+        reaches["unisafe"] = [pipe.reachability(wm, data, "unisafe", seed, "obstacle", uq=uq, epsilon=e, tag="_epsimg")
+                              for wm, data, seed, uq, e in zip(wms, datas, seeds, uqs, value_eps)]
+    else:
+        reaches["unisafe"] = pipe.reachability_seeds(wms, datas, "unisafe", seeds, "obstacle", uqs=uqs)
     for i, seed in enumerate(seeds):
         for v in VARIANTS:
             t0 = time.perf_counter()
@@ -143,9 +177,14 @@ def run(ctx: L.Run, sizes: P.Sizes, uq_method: str) -> dict:
     if cal_scores is not None:
         calibration_histogram(out / "calibration_histogram.png", cal_scores, eps_list[0])
     floor = L.monitor_floor(gt, sizes, "obstacle")
+    md = markdown(summary, sizes, seeds, eps_list, floor, per_seed, uq_method)
+    if value_eps is not None:
+        md += ("\nUNISafe's value was trained with the threshold calibrated on imagined ID rollouts of the calibration "
+               f"split (`--value-epsilon imagined`): {', '.join(f'{e:.3f}' for e in value_eps)} per seed (posterior ε̂ "
+               f"{', '.join(f'{e:.3f}' for e in eps_list)}, which the evaluation and the saved filter use).\n")
     results = ctx.finish({"uq_method": uq_method, "epsilon_hat": eps_list, "per_seed": per_seed, "summary": summary,
-                          "monitor_floor": floor, "paper": _paper_numbers.OBSTACLE},
-                         markdown(summary, sizes, seeds, eps_list, floor, per_seed, uq_method))
+                          "monitor_floor": floor, "paper": _paper_numbers.OBSTACLE, "value_epsilon": value_epsilon,
+                          "value_epsilon_per_seed": value_eps, "value_epsilon_reports": value_eps_reports}, md)
     return results
 
 

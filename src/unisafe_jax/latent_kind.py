@@ -39,6 +39,13 @@ within 2 alpha_trans, samples reach it. On the Dubins OOD-only quick model (pair
 the world model's drift (issue 29), which a latent kind cannot fix; the terminal horizon and gamma
 (:mod:`unisafe_jax.reachability.env`, :mod:`unisafe_jax.reachability.sac`) bound how much of it the
 value remembers. ``sample=True`` stays available as an option (``ReachabilityConfig(sample=True)``).
+
+**A threshold on the value's own kind (opt-in, not the paper's):**
+:mod:`unisafe_jax.uncertainty.imagined_calibration` calibrates a second threshold on imagined ID
+rollouts (prior means) -- what the value scores -- so its imagined exceedance rate is alpha_trans by
+construction; the runtime filter keeps eps_hat (``dubins_obstacle --value-epsilon imagined``). On the
+quick Dubins obstacle model trained on 1050 trajectories it removes UNISafe's over-conservatism and,
+with it, the FPR gain over LatentSafe (RESULTS.md, issue 30).
 """
 
 from __future__ import annotations

@@ -167,6 +167,33 @@ def test_data_overrides():
         q.parse_args(["--preset", "quick", "--num-random", "3"] + o)
 
 
+def test_obstacle_value_epsilon_imagined_on_a_copy_of_the_run(obstacle_run, tmp_path, capsys):
+    """--value-epsilon imagined: the run's stages are reused, only UNISafe's value is retrained (tag
+    _epsimg) with the threshold calibrated on imagined rollouts; the evaluation keeps the posterior
+    eps_hat, and results.json / results.md say which threshold the value had."""
+    import shutil
+
+    from experiments import dubins_obstacle
+
+    out, base = obstacle_run
+    run = tmp_path / "run"
+    shutil.copytree(out, run)
+    capsys.readouterr()
+    res = dubins_obstacle.experiment(P.SIZES["smoke"], run, seeds=[0], value_epsilon="imagined")
+    log = capsys.readouterr().out
+    assert "reach_unisafe_epsimg" in log and "running" in log
+    for stage in ("world_model_", "uncertainty_", "reach_latentsafe_"):
+        line = next(x for x in log.splitlines() if x.startswith(f"[{stage}"))
+        assert "cached" in line, line                                   # reused, not retrained
+    assert res["value_epsilon"] == "imagined" and np.isfinite(res["value_epsilon_per_seed"][0])
+    assert res["epsilon_hat"] == base["epsilon_hat"]                    # the filter's threshold is unchanged
+    assert res["value_epsilon_reports"][0]["windows"] > 0
+    assert "`--value-epsilon imagined`" in (run / "results.md").read_text()
+    with pytest.raises(ValueError, match="unknown value_epsilon 'x'"):
+        dubins_obstacle.experiment(P.SIZES["smoke"], tmp_path / "bad", value_epsilon="x")
+    assert not (tmp_path / "bad").exists()
+
+
 def test_api_rejects_unknown_uq_method_before_any_work(tmp_path):
     from experiments import dubins_obstacle
 
