@@ -94,3 +94,12 @@ def test_bad_settings_are_named(tiny):
         imagined_window_scores(model, FeatSum(), traj, stride=0)
     with pytest.raises(ValueError, match="no trajectory has more than context = 20 steps"):
         imagined_window_scores(model, FeatSum(), traj, context=20)
+
+
+def test_score_in_batches_keeps_the_leading_shape_across_batch_edges():
+    from unisafe_jax.uncertainty.interface import score_in_batches
+
+    feat = np.random.default_rng(1).normal(size=(2, 7, 5)).astype(np.float32)
+    out = score_in_batches(FeatSum(), feat, np.zeros((2, 7, 2), np.float32), batch=3)   # 14 rows: 3 + 3 + ... + 2
+    assert out.shape == (2, 7) and out.dtype == np.float32
+    np.testing.assert_allclose(out, feat.sum(-1), rtol=1e-6)

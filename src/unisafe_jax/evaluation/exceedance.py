@@ -36,6 +36,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from unisafe_jax.uncertainty.interface import score_in_batches
+
 
 def toy_value(p, gamma: float, horizon: int | None = None, m_safe: float = 1.0, m_fail: float = -1.0) -> float:
     """The toy model's value at the start of an imagined episode (module docstring).
@@ -91,14 +93,6 @@ def tolerated_rate(gamma: float, delta: float, horizon: int | None = None, m_saf
     return float(lo)
 
 
-def _score(uncertainty, feat, action, batch: int = 4096) -> np.ndarray:
-    f, a = feat.reshape(-1, feat.shape[-1]), action.reshape(-1, action.shape[-1])
-    out = np.empty(f.shape[0], np.float32)
-    for s in range(0, f.shape[0], batch):
-        out[s:s + batch] = np.asarray(uncertainty.score(f[s:s + batch], a[s:s + batch]))
-    return out.reshape(feat.shape[:-1])
-
-
 def _rates(above: np.ndarray, valid: np.ndarray) -> dict:
     """above, valid: (N, H) bool -> per-step share, overall share, share of windows crossing once."""
     n_step = valid.sum(0)
@@ -151,7 +145,7 @@ def exceedance_rates(world_model, uncertainty, traj, key, *, context: int = 5, h
     n, t_max = act.shape[:2]
     # every posterior transition t -> t + 1 (t < length - 1)
     valid_all = np.arange(t_max - 1)[None] < (length[:, None] - 1)
-    u_all = _score(uncertainty, enc["feat"][:, :-1], act[:, :-1])
+    u_all = score_in_batches(uncertainty, enc["feat"][:, :-1], act[:, :-1])
     # the windows: transition k = 1..H at time t_k = context + k - 2, valid while t_k + 1 < length
     t_k = context - 1 + np.arange(horizon)
     pad = max(0, int(t_k[-1]) + 2 - t_max)
@@ -159,8 +153,8 @@ def exceedance_rates(world_model, uncertainty, traj, key, *, context: int = 5, h
     valid = (t_k[None] + 1) < length[:, None]
     take = lambda x: np.concatenate([x, np.repeat(x[:, -1:], pad, 1)], 1)[:, t_k] if pad else x[:, t_k]
     a_win = a_pad[:, t_k]
-    u_post = _score(uncertainty, take(enc["feat"]), a_win)
-    u_post_s = _score(uncertainty, take(enc_s["feat"]), a_win)
+    u_post = score_in_batches(uncertainty, take(enc["feat"]), a_win)
+    u_post_s = score_in_batches(uncertainty, take(enc_s["feat"]), a_win)
     start = initial_state(world_model.config, (n,)).replace(stoch=jnp.asarray(enc["stoch"][:, context - 1]),
                                                             deter=jnp.asarray(enc["deter"][:, context - 1]))
     out = {}
@@ -168,13 +162,13 @@ def exceedance_rates(world_model, uncertainty, traj, key, *, context: int = 5, h
         img, _ = world_model.imagine(start, k, actions=jnp.asarray(a_win), sample=sample)
         f_img = np.asarray(get_feat(img))                       # f_img[:, j]: after j + 1 transitions
         f_from = np.concatenate([np.asarray(enc["feat"][:, context - 1:context]), f_img[:, :-1]], 1)
-        out[name] = _rates(_score(uncertainty, f_from, a_win) > eps, valid)
+        out[name] = _rates(score_in_batches(uncertainty, f_from, a_win) > eps, valid)
     if policy is not None:
         a0 = jnp.asarray(a_win[:, 0])
         img, acts = world_model.imagine(start, k_img2, policy=lambda f, k: policy(f, a0), horizon=horizon, sample=False)
         f_img = np.asarray(get_feat(img))
         f_from = np.concatenate([np.asarray(enc["feat"][:, context - 1:context]), f_img[:, :-1]], 1)
-        out["imagined_policy"] = _rates(_score(uncertainty, f_from, np.asarray(acts)) > eps, valid)
+        out["imagined_policy"] = _rates(score_in_batches(uncertainty, f_from, np.asarray(acts)) > eps, valid)
     res = {"epsilon_hat": float(eps), "method": uncertainty.method, "trajectories": int(n),
            "context": int(context), "horizon": int(horizon),
            "posterior_all": _rates(u_all > eps, valid_all) | {"per_step": None},

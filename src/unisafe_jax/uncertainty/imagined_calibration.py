@@ -27,14 +27,7 @@ from typing import Any
 
 import numpy as np
 
-
-def _scores(uncertainty, feat: np.ndarray, action: np.ndarray, batch: int = 4096) -> np.ndarray:
-    """u of (..., F) features and (..., A) actions, in batches -> (...)."""
-    f, a = feat.reshape(-1, feat.shape[-1]), action.reshape(-1, action.shape[-1])
-    out = np.empty(f.shape[0], np.float32)
-    for s in range(0, f.shape[0], batch):
-        out[s:s + batch] = np.asarray(uncertainty.score(f[s:s + batch], a[s:s + batch]))
-    return out.reshape(feat.shape[:-1])
+from unisafe_jax.uncertainty.interface import score_in_batches
 
 
 def imagined_window_scores(world_model, uncertainty, traj, *, context: int = 5, horizon: int = 20,
@@ -73,7 +66,7 @@ def imagined_window_scores(world_model, uncertainty, traj, *, context: int = 5, 
                                                                 deter=jnp.asarray(deter[:, t0 - 1]))
         img, _ = world_model.imagine(start, actions=jnp.asarray(a_win), sample=False)
         f_from = np.concatenate([feat[:, t0 - 1:t0], np.asarray(get_feat(img))[:, :-1]], 1)
-        u = _scores(uncertainty, f_from, a_win)
+        u = score_in_batches(uncertainty, f_from, a_win)
         u = np.where(np.arange(horizon)[None] < n_valid[:, None], u, np.nan)
         scores.append(u[keep])
         lengths.append(n_valid[keep])

@@ -38,6 +38,19 @@ METHODS = ("jrd", "jrd_abs", "pairwise_cs", "total", "max_aleatoric", "density_z
 ENSEMBLE_METHODS = ("jrd", "jrd_abs", "pairwise_cs", "total", "max_aleatoric")
 
 
+def score_in_batches(uncertainty, feat, action, batch: int = 4096):
+    """``uncertainty.score`` (anything with ``score(z (B, F), a (B, A)) -> (B,)``) of latents (..., F)
+    and actions (..., A) of any leading shape, ``batch`` rows at a time -> numpy float32 (...)."""
+    import numpy as np
+
+    feat, action = np.asarray(feat), np.asarray(action)
+    f, a = feat.reshape(-1, feat.shape[-1]), action.reshape(-1, action.shape[-1])
+    out = np.empty(f.shape[0], np.float32)
+    for s in range(0, f.shape[0], batch):
+        out[s:s + batch] = np.asarray(uncertainty.score(f[s:s + batch], a[s:s + batch]))
+    return out.reshape(feat.shape[:-1])
+
+
 def _check_za(z, a):
     if z.ndim != 2 or a.ndim != 2 or z.shape[0] != a.shape[0]:
         raise ValueError(f"need z (B, F) and a (B, A) with the same B, got {z.shape} and {a.shape}")
