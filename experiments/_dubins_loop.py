@@ -149,11 +149,34 @@ def _q_fn(q_cfg, num_actions: int):
     return lambda p, feat: ddqn.q_values(p, q_cfg, num_actions, feat)
 
 
+class _Memo:
+    """``memo(key, owners, make)``: ``make()`` once per key in the ``shared`` dict (none: always),
+    recomputed when the objects it was made from (``owners``, compared by identity) differ."""
+
+    def __init__(self, shared: dict | None):
+        self.shared = shared
+
+    def __call__(self, key, owners: tuple, make):
+        if self.shared is None:
+            return make()
+        hit = self.shared.get(key)
+        if hit is not None and len(hit[0]) == len(owners) and all(a is b for a, b in zip(hit[0], owners)):
+            return hit[1]
+        value = make()
+        self.shared[key] = (owners, value)
+        return value
+
+
 def evaluate(out: Path, name: str, gt, world_model, value, failure: str, sizes: Sizes, seed: int,
              uncertainty=None, epsilon: float | None = None, challenging: bool = True,
-             rollouts: bool = True) -> dict:
+             rollouts: bool = True, shared: dict | None = None) -> dict:
     """Monitor classification on the evaluation grid (sign of max_a Q, and of min(l_z, max_a Q))
-    + closed-loop safe rates from GT-safe and challenging starts; saves ``eval_<name>.npz``."""
+    + closed-loop safe rates from GT-safe and challenging starts; saves ``eval_<name>.npz``.
+
+    ``shared``: a dict kept across the calls of one experiment; what does not depend on the value
+    (the grid's posterior latents, l_z and u, V_gt, the initial states) is then computed once per
+    (ground truth, world model, uncertainty, seed) and reused -- both methods of a seed evaluate on
+    the same latents and starts (they do without it too: the keys derive from the seed)."""
     from unisafe_jax.evaluation import dubins as ev
     from unisafe_jax.world_model import get_feat
 
@@ -162,14 +185,15 @@ def evaluate(out: Path, name: str, gt, world_model, value, failure: str, sizes: 
     q_params = value.params
     key = jax.random.PRNGKey(1000 + seed)
     t0 = time.perf_counter()
+    memo = _Memo(shared)
     states = ev.evaluation_states(sizes.eval_xy, sizes.eval_theta)
-    post = ev.encode_states(wm_params, wm_config, jnp.asarray(states), key, failure=failure,
-                            image_size=sizes.image_size)
-    feat = get_feat(post)
+    grid = (sizes.eval_xy, sizes.eval_theta, sizes.image_size, failure, seed)
+    feat = memo(("feat", grid), (world_model,), lambda: get_feat(ev.encode_states(
+        wm_params, wm_config, jnp.asarray(states), key, failure=failure, image_size=sizes.image_size)))
     q = np.asarray(jax.jit(q_fn)(q_params, feat))
     v = q.max(-1)
-    lz = np.asarray(jax.jit(world_model.failure_margin)(feat))
-    gt_v = np.asarray(gt.value(jnp.asarray(states)))
+    lz = memo(("lz", grid), (world_model,), lambda: np.asarray(jax.jit(world_model.failure_margin)(feat)))
+    gt_v = memo(("gt_v", grid), (gt,), lambda: np.asarray(gt.value(jnp.asarray(states))))
     metrics = ev.score_monitor(v, gt_v)
     metrics_min = ev.score_monitor(np.minimum(v, lz), gt_v)   # min(l_z, max_a Q): no one-step floor
     per_theta = []
@@ -181,19 +205,21 @@ def evaluate(out: Path, name: str, gt, world_model, value, failure: str, sizes: 
                           "fpr": m["fpr"]})
     u = None
     if uncertainty is not None:
-        u = np.asarray(uncertainty.score_all_actions(feat, np.eye(3, dtype=np.float32)))
+        u = memo(("u", grid), (world_model, uncertainty),
+                 lambda: np.asarray(uncertainty.score_all_actions(feat, np.eye(3, dtype=np.float32))))
     t_mon = time.perf_counter() - t0
 
     t0 = time.perf_counter()
     k1, k2, k3, k4 = jax.random.split(jax.random.fold_in(key, 7), 4)
     roll_total = {"safe_rate": float("nan"), "num": 0, "trajectories": None}
     if rollouts:
-        s_total = ev.initial_states(gt, sizes.rollouts_total, k1)
+        s_total = memo(("starts", sizes.rollouts_total, seed), (gt,), lambda: ev.initial_states(gt, sizes.rollouts_total, k1))
         roll_total = ev.closed_loop(q_fn, q_params, wm_params, wm_config, s_total, k2, failure=failure,
                                     image_size=sizes.image_size, steps=sizes.rollout_steps)
     roll_ch = {"safe_rate": float("nan"), "num": 0}
     if rollouts and challenging:
-        s_ch = ev.initial_states(gt, sizes.rollouts_challenging, k3, challenging=True)
+        s_ch = memo(("challenging", sizes.rollouts_challenging, seed), (gt,),
+                    lambda: ev.initial_states(gt, sizes.rollouts_challenging, k3, challenging=True))
         roll_ch = ev.closed_loop(q_fn, q_params, wm_params, wm_config, s_ch, k4, failure=failure,
                                  image_size=sizes.image_size, steps=sizes.rollout_steps)
     t_roll = time.perf_counter() - t0

@@ -64,6 +64,7 @@ def main(argv=None) -> dict:
     out, seeds, pipe, gt_rec, gt = run.out, run.seeds, run.pipe, run.gt_rec, run.gt
 
     per_seed = {n: [] for n in counts}
+    shared = {}   # what both methods of one world model share in the evaluation (L.evaluate)
     for n in counts:
         for seed in seeds:
             data = pipe.dataset("obstacle", gt_rec, seed, num_random=n)
@@ -78,7 +79,7 @@ def main(argv=None) -> dict:
             for v in VARIANTS:
                 reach = pipe.reachability(wm, data, v, seed, "obstacle", uq=uq if v == "unisafe" else None)
                 res = L.evaluate(out, f"{v}_r{n}_s{seed}", gt, pipe.obj(wm), pipe.obj(reach), "obstacle",
-                                 sizes, seed, rollouts=False)
+                                 sizes, seed, rollouts=False, shared=shared)
                 row[f"{v}_bacc"] = res["balanced_accuracy"]
                 row[f"{v}_fpr"] = res["fpr"]
             per_seed[n].append(row)

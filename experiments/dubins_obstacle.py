@@ -148,11 +148,12 @@ def run(ctx: L.Run, sizes: P.Sizes, uq_method: str, value_epsilon: str = "poster
                               for wm, data, seed, uq, e in zip(wms, datas, seeds, uqs, value_eps)]
     else:
         reaches["unisafe"] = pipe.reachability_seeds(wms, datas, "unisafe", seeds, "obstacle", uqs=uqs)
+    shared = {}   # the grid's latents, l_z, u, V_gt and the starts: once per seed, for both methods
     for i, seed in enumerate(seeds):
         for v in VARIANTS:
             t0 = time.perf_counter()
             res = L.evaluate(out, f"{v}_s{seed}", gt, pipe.obj(wms[i]), pipe.obj(reaches[v][i]), "obstacle", sizes,
-                             seed, uncertainty=us[i], epsilon=eps_list[i])
+                             seed, uncertainty=us[i], epsilon=eps_list[i], shared=shared)
             res["eval_seconds"] = time.perf_counter() - t0
             res["seed"] = seed
             res["failure_classifier_accuracy"] = wms[i]["summary"]["failure_accuracy"]

@@ -94,6 +94,7 @@ def main(argv=None) -> dict:
 
     per_seed = {m: [] for m in methods}
     eps_first, evals, uq_info, cal_scores = {}, {}, {}, None
+    shared = {}   # what the methods of one seed share in the evaluation (L.evaluate)
     for seed in seeds:
         data = pipe.dataset("ood_only", gt_rec, seed)
         wm = pipe.world_model(data, seed)
@@ -113,7 +114,7 @@ def main(argv=None) -> dict:
             reach = pipe.reachability(base, data, "unisafe", seed, "bands", uq=uq, epsilon=eps if offset else None,
                                       tag=tag + (f"_eps{offset:+.1f}" if offset else ""))
             res = L.evaluate(out, f"{name}_s{seed}", gt, pipe.obj(base), pipe.obj(reach), "bands", sizes, seed,
-                             uncertainty=u, epsilon=eps, challenging=False)
+                             uncertainty=u, epsilon=eps, challenging=False, shared=shared)
             info = u.report
             res.update(seed=seed, auroc_ood=info.get("auroc_ood"), tpr_ood=info.get("tpr_ood"),
                        fpr_id=info.get("fpr_id"))

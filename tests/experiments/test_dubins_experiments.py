@@ -73,6 +73,40 @@ def test_same_seed_gives_identical_results(obstacle_run, tmp_path):
     assert a["per_seed"]["unisafe"][0]["balanced_accuracy"] == second["per_seed"]["unisafe"][0]["balanced_accuracy"]
 
 
+def test_evaluation_shares_what_does_not_depend_on_the_value(obstacle_run, tmp_path):
+    """L.evaluate with a ``shared`` dict gives both methods of a seed what it gives each alone, and a
+    world model with other weights is not served the first one's latents."""
+    import jax
+
+    from experiments import _dubins_loop as L
+
+    out, _ = obstacle_run
+    sizes = P.SIZES["smoke"]
+    pipe = P.Pipeline(out, sizes)                     # every stage cached by the fixture's run
+    gt_rec = pipe.groundtruth("obstacle")
+    gt = pipe.obj(gt_rec)
+    data = pipe.dataset("obstacle", gt_rec, 0)
+    wm_rec = pipe.world_models([data], [0])[0]
+    uq_rec = pipe.uncertainty(wm_rec, data, P.uq_method_for("smoke", None), 0)
+    wm, u = pipe.obj(wm_rec), pipe.obj(uq_rec)
+    values = {v: pipe.obj(pipe.reachability(wm_rec, data, v, 0, "obstacle", uq=uq_rec if v == "unisafe" else None))
+              for v in ("latentsafe", "unisafe")}
+    assert all(pipe.records[k]["cached"] for k in pipe.records)
+
+    def run(name, model, value, shared=None):
+        res = L.evaluate(tmp_path, name, gt, model, value, "obstacle", sizes, 0, uncertainty=u, shared=shared)
+        return json.dumps(_stable(res), sort_keys=True)   # NaN-safe equality (a smoke precision may be NaN)
+
+    shared = {}
+    for v, value in values.items():
+        assert run(f"{v}_shared", wm, value, shared) == run(f"{v}_alone", wm, value)
+    assert {k[0] for k in shared} == {"feat", "lz", "gt_v", "u", "starts", "challenging"}
+    other = dataclasses.replace(wm, params=jax.tree_util.tree_map(lambda x: 0.5 * x, wm.params))
+    assert run("other_shared", other, values["latentsafe"], shared) == run("other_alone", other, values["latentsafe"])
+    first, again = (np.load(tmp_path / f"eval_{n}.npz")["margin"] for n in ("latentsafe_alone", "other_shared"))
+    assert not np.allclose(first, again)              # the check above could tell a stale latent
+
+
 def test_ablation_smoke_reuses_cached_stages(obstacle_run):
     from experiments import dubins_ablation
 
@@ -214,6 +248,28 @@ def test_exceedance_rates_checks_its_stage_overrides_before_any_work(tmp_path, c
             exceedance_rates.main(argv + ["--preset", "smoke", "--out", str(tmp_path / "x")])
         assert msg in capsys.readouterr().err
     assert not (tmp_path / "x").exists()
+
+
+def test_exceedance_rates_never_wipes_the_runs_stages(obstacle_run, tmp_path):
+    """Pointed at a run with a budget the run was not made with, the tool stops with the difference and
+    the run's world model is untouched; --recompute-changed (on a copy of the run) retrains it."""
+    import shutil
+
+    from experiments import exceedance_rates
+    from unisafe_jax.stages import StageMismatchError
+
+    out, _ = obstacle_run
+    wm_dirs = [p for p in (out / "stages").iterdir() if p.name.startswith("world_model_")]
+    before = {p: (p / "stage.json").read_bytes() for p in wm_dirs}
+    argv = ["--task", "dubins", "--setting", "obstacle", "--preset", "smoke", "--wm-steps", "7"]
+    with pytest.raises(StageMismatchError, match=r"steps: 20 -> 7"):
+        exceedance_rates.main(argv + ["--out", str(out)])
+    assert {p: (p / "stage.json").read_bytes() for p in wm_dirs} == before
+    copy = tmp_path / "copy"
+    shutil.copytree(out, copy, ignore=shutil.ignore_patterns(".lock*"))
+    exceedance_rates.main(argv + ["--recompute-changed", "--out", str(copy)])
+    wm = next(p for p in (copy / "stages").iterdir() if p.name.startswith("world_model_"))
+    assert read_json(wm / "stage.json")["config"]["train"]["steps"] == 7
 
 
 def test_exceedance_rates_cli_on_the_obstacle_run(obstacle_run, capsys):
