@@ -3,7 +3,8 @@
     python -m experiments.block_foresight --preset quick --out DIR [--num-train N] [--wm-steps S] [--no-value]
 
 Point ``--out`` at a ``blocks_plucking`` run's directory to reuse its cached stages (anything missing is
-trained; the budget options are the block experiments'). At each step ``t`` of ``--steps``, among the
+trained, a finished stage of another configuration stops it unless ``--recompute-changed``; the budget
+options are the block experiments'). At each step ``t`` of ``--steps``, among the
 held-out ID trajectories (calibration + id_eval) still running and not yet failed,
 :func:`unisafe_jax.evaluation.foresight.foresight_curve` ranks the doomed pulls above the future-safe
 ones by
@@ -34,7 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
-from unisafe_jax.cli import base_parser, ensure_out_dir, with_devices
+from unisafe_jax.cli import add_recompute_arg, base_parser, ensure_out_dir, stage_policy, with_devices
 from unisafe_jax.envs.blocks.cpu import configure_mjx_cpu
 
 DEFAULT_STEPS = "5,20,40,50,54,56,58,60,62,64,66,70"
@@ -115,6 +116,7 @@ def run(args, sizes=None) -> dict:
     sizes = sizes or P.sizes_from_args(args)
     pipe = P.Pipeline(out, sizes, setting=args.setting, policy=args.policy, policy_checkpoint=args.policy_checkpoint,
                       reach_overrides=P.reach_overrides_from_args(args))
+    pipe.on_mismatch = stage_policy(args)       # a run's finished stages are never wiped by mistake
     data = pipe.dataset(args.seed)
     wm = pipe.world_model(data, args.seed)
     values = {}
@@ -205,6 +207,7 @@ def add_args(p) -> None:
     from experiments import _blocks_pipeline as P
 
     P.add_args(p)
+    add_recompute_arg(p)
     p.add_argument("--steps", default=DEFAULT_STEPS, help="comma-separated steps t to probe at")
     p.add_argument("--horizon", type=int, default=30, help="imagined steps for the imagined-margin score")
     p.add_argument("--no-value", action="store_true", help="skip the critics (does not train SAC when not cached)")

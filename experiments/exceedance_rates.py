@@ -6,7 +6,8 @@
 For a trained world model + calibrated uncertainty -- the cached stages of the Dubins pipeline
 (``experiments._dubins_pipeline``) or of the block pipeline (``experiments._blocks_pipeline``):
 point ``--out`` at an experiment's output directory to reuse its stages, anything missing is
-trained -- :func:`unisafe_jax.evaluation.exceedance.exceedance_rates` scores held-out ID
+trained (a finished stage of another configuration stops the tool, naming the difference, unless
+``--recompute-changed``) -- :func:`unisafe_jax.evaluation.exceedance.exceedance_rates` scores held-out ID
 trajectories (Dubins: the ``id_eval`` split; blocks: the ID trajectories held out of eps_hat's
 calibration) through the posterior, and imagines them open loop with their own actions from step
 ``--context`` with prior samples and with prior means, per imagination step; then the toy model's
@@ -23,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from unisafe_jax.cli import base_parser, ensure_out_dir, with_devices
+from unisafe_jax.cli import add_recompute_arg, base_parser, ensure_out_dir, stage_policy, with_devices
 
 KINDS = {"posterior": "posterior means (calibration's kind)", "posterior_sample": "posterior samples",
          "imagined_sample": "imagined, prior samples", "imagined_mean": "imagined, prior means",
@@ -39,6 +40,7 @@ def _dubins(args, out: Path, sizes=None) -> list[dict]:
     method = P.uq_method_for(args.preset, args.uq_method)
     seeds = [args.seed + i for i in range(args.seeds)]
     pipe = P.Pipeline(out, sizes)
+    pipe.on_mismatch = stage_policy(args)       # a run's finished stages are never wiped by mistake
     gt = pipe.groundtruth(failure)
     datas = [pipe.dataset(args.setting, gt, s) for s in seeds]
     wms = pipe.world_models(datas, seeds)
@@ -61,6 +63,7 @@ def _blocks(args, out: Path, sizes=None) -> list[dict]:
     rows = []
     for seed in [args.seed + i for i in range(args.seeds)]:
         pipe = P.Pipeline(out, sizes, setting=args.setting, policy="scripted")
+        pipe.on_mismatch = stage_policy(args)
         data = pipe.dataset(seed)
         wm = pipe.world_model(data, seed)
         uq = pipe.uncertainty(wm, data, method, seed)
@@ -219,6 +222,7 @@ def plot(path: Path, res: dict) -> None:
 
 
 def add_args(p) -> None:
+    add_recompute_arg(p)
     p.add_argument("--task", choices=("dubins", "blocks"), default="dubins")
     p.add_argument("--setting", default=None,
                    help="dubins: ood_only (default) | obstacle; blocks: normal (default) | hard")

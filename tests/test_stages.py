@@ -64,3 +64,35 @@ def test_stage_cache_resumes_an_interrupted_stage_of_the_same_config(tmp_path):
         pass
     StageCache(tmp_path, log=lambda s: None)._stage("other", {"a": 2}, make_fn(False))
     assert seen[-1] is False                      # another configuration: started over
+
+
+def test_a_reading_tool_never_wipes_a_finished_stage_of_another_configuration(tmp_path):
+    """on_mismatch="error": a finished stage of another configuration raises, naming what differs,
+    and every file of it stays; a missing stage is still computed; "recompute" keeps the old behaviour."""
+    import pytest
+
+    from unisafe_jax.stages import StageCache, StageMismatchError, config_differences
+
+    run_stage(tmp_path, "wm", {"steps": 2000, "data": {"n": 140}}, lambda d: (d / "params").write_text("w") and {},
+              log=lambda s: None)
+    before = {p.name: p.read_bytes() for p in (tmp_path / "wm").iterdir()}
+    with pytest.raises(StageMismatchError, match=r"steps: 2000 -> 4000.*data\.n: 140 -> 1050|data\.n: 140 -> 1050.*steps: 2000 -> 4000"):
+        run_stage(tmp_path, "wm", {"steps": 4000, "data": {"n": 1050}}, lambda d: {}, log=lambda s: None,
+                  on_mismatch="error")
+    assert {p.name: p.read_bytes() for p in (tmp_path / "wm").iterdir()} == before
+    # the same configuration is reused, a missing stage computed, in the same mode
+    assert run_stage(tmp_path, "wm", {"steps": 2000, "data": {"n": 140}}, lambda d: {}, log=lambda s: None,
+                     on_mismatch="error")["cached"]
+    assert not run_stage(tmp_path, "new", {"a": 1}, lambda d: {}, log=lambda s: None, on_mismatch="error")["cached"]
+    # through StageCache (as experiments.exceedance_rates sets it), then the default wipes and recomputes
+    cache = StageCache(tmp_path, log=lambda s: None)
+    cache.on_mismatch = "error"
+    cache._stage("u", {"k": 1}, lambda d: ({}, None))
+    with pytest.raises(StageMismatchError, match=r"k: 1 -> 2"):
+        cache._stage("u", {"k": 2}, lambda d: ({}, None))
+    cache.on_mismatch = "recompute"
+    assert not cache._stage("u", {"k": 2}, lambda d: ({}, None))["cached"]
+    with pytest.raises(ValueError, match="on_mismatch"):
+        run_stage(tmp_path, "x", {}, lambda d: {}, on_mismatch="keep")
+    assert config_differences({"a": [1, 2], "b": 1}, {"a": [1, 3], "c": 2}) == [
+        "a: [1, 2] -> [1, 3]", "b: 1 -> (absent)", "c: (absent) -> 2"]

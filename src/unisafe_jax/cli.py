@@ -57,6 +57,21 @@ def with_devices(main=None, *, setup=None):
     return decorate if main is None else decorate(main)
 
 
+def add_recompute_arg(parser: argparse.ArgumentParser) -> None:
+    """``--recompute-changed`` for tools that read an experiment's run directory (see
+    :func:`stage_policy`): without it a cached stage of another configuration stops the tool."""
+    parser.add_argument("--recompute-changed", action="store_true",
+                        help="retrain (and so wipe) a finished stage of --out whose configuration differs from "
+                             "this command's; default: stop with an error naming the difference and leave the "
+                             "run's stages as they are")
+
+
+def stage_policy(args) -> str:
+    """The stage cache's ``on_mismatch`` for a run-reading tool: ``"recompute"`` with
+    ``--recompute-changed``, else ``"error"`` (:func:`unisafe_jax.stages.run_stage`)."""
+    return "recompute" if getattr(args, "recompute_changed", False) else "error"
+
+
 def select_preset(presets: Mapping[str, T], name: str, what: str = "preset") -> T:
     """Look up ``name`` in ``presets`` with an error that lists the valid choices."""
     if name not in presets:

@@ -28,16 +28,43 @@ def config_hash(config: Mapping[str, Any]) -> str:
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
+ON_MISMATCH = ("recompute", "error")
+
+
+class StageMismatchError(RuntimeError):
+    """A finished stage of another configuration is in the way and was left as it is."""
+
+
+def config_differences(old: Any, new: Any, path: str = "") -> list[str]:
+    """``"a.b: OLD -> NEW"`` for every leaf where two JSON-able configurations differ."""
+    if isinstance(old, Mapping) and isinstance(new, Mapping):
+        out = []
+        for k in sorted(set(old) | set(new), key=str):
+            sub = f"{path}.{k}" if path else str(k)
+            if k not in old:
+                out.append(f"{sub}: (absent) -> {new[k]!r}")
+            elif k not in new:
+                out.append(f"{sub}: {old[k]!r} -> (absent)")
+            else:
+                out += config_differences(old[k], new[k], sub)
+        return out
+    return [] if old == new else [f"{path or '(config)'}: {old!r} -> {new!r}"]
+
+
 def run_stage(out: Path, name: str, config: Mapping[str, Any],
               fn: Callable[[Path], Mapping[str, Any]], log: Callable[[str], None] = print,
-              resume_partial: bool = False) -> dict[str, Any]:
+              resume_partial: bool = False, on_mismatch: str = "recompute") -> dict[str, Any]:
     """Run ``fn(stage_dir)`` unless ``out/name`` already holds a finished run of ``config``.
 
     ``fn`` returns a JSON-able summary. Returns the stage record: ``name``, ``config``, ``hash``,
     ``seconds`` (of the run that produced it), ``cached`` (True when reused), ``summary``, ``dir``.
     With ``resume_partial`` an unfinished directory of the same hash is kept (so a stage with its
-    own checkpoints resumes); otherwise it is wiped.
+    own checkpoints resumes); otherwise it is wiped. A *finished* stage of another configuration is
+    wiped and recomputed (``on_mismatch="recompute"``, the experiments' own runs) or left untouched
+    with a :class:`StageMismatchError` naming what differs (``"error"``: tools that read a run).
     """
+    if on_mismatch not in ON_MISMATCH:
+        raise ValueError(f"on_mismatch must be one of {ON_MISMATCH}, got {on_mismatch!r}")
     stage_dir = Path(out) / name
     h = config_hash(config)
     record_path = stage_dir / STAGE_FILE
@@ -49,6 +76,13 @@ def run_stage(out: Path, name: str, config: Mapping[str, Any],
         if record is not None and record.get("hash") == h and record.get("complete"):
             log(f"[{name}] cached ({h}), skipping")
             return {**record, "cached": True, "dir": str(stage_dir)}
+        if on_mismatch == "error" and record is not None and record.get("complete"):
+            diff = config_differences(record.get("config", {}), to_jsonable(dict(config)))
+            shown = "; ".join(diff[:8]) + (f"; ... ({len(diff) - 8} more)" if len(diff) > 8 else "")
+            raise StageMismatchError(
+                f"{stage_dir} holds a finished stage of another configuration ({shown or 'hash differs'}); "
+                f"it was left as it is. Pass the options the run was made with, or point --out at a new "
+                f"directory (or allow recomputing) to train this configuration.")
         log(f"[{name}] configuration changed, recomputing")
         shutil.rmtree(stage_dir)
     partial_marker = stage_dir / ".hash"
@@ -76,10 +110,12 @@ class StageCache:
     :func:`run_stage` (``config`` extended with the subclass's ``rev``: bump it when a stage's
     computation changes without its configuration changing); a cached stage's object comes from
     ``load(dir)``; an interrupted stage of the same configuration is resumed in its directory (its
-    checkpoints kept), one of another configuration wiped. Returns the stage record (``name``, ``dir``, ``hash``, ``summary``, ``cached``);
+    checkpoints kept), one of another configuration wiped (a finished one too, unless
+    ``on_mismatch = "error"``: then :class:`StageMismatchError`, nothing touched). Returns the stage record (``name``, ``dir``, ``hash``, ``summary``, ``cached``);
     ``obj(record)`` is the object, ``stage_seconds()`` the wall-clock per stage."""
 
     rev: int = 0
+    on_mismatch: str = "recompute"   # "error": never wipe a finished stage of another configuration (run_stage)
 
     def __init__(self, out, log: Callable[[str], None] = print):
         self.out = Path(out)
@@ -97,7 +133,8 @@ class StageCache:
             return summary
         # resume_partial: an interrupted stage of the same configuration keeps its directory, so its
         # trainer resumes from the checkpoints there (run_loop) instead of starting over
-        rec = run_stage(self.out / "stages", name, config, run, log=self.log, resume_partial=True)
+        rec = run_stage(self.out / "stages", name, config, run, log=self.log, resume_partial=True,
+                        on_mismatch=self.on_mismatch)
         self.records[name] = rec
         if "obj" in made:
             self.objects[name] = made["obj"]
