@@ -73,8 +73,9 @@ class Sizes:
 # random trajectories (paper 1000 + 50; with 10 random the failure head saw ~66 failure steps and scored
 # held-out balanced accuracy 0.56-0.76, with 40 it scores 0.91 -- issue 29), 50 calibration (500), 32x32 images with the car sprite drawn x2
 # (128x128), a CPU-sized world model with kernel-2 convolutions, Adam 1e-3, batch 16 x 16, 2000 steps
-# (paper: deter 512, 4x4 convs, 1e-4, 16 x 32, 100k), ensemble members of constant width d for 1000 steps
-# (paper d -> 2d -> 3d -> d, 30k), DDQN 6000 updates (50k), and UNISafe scored by the pairwise
+# (paper: deter 512, 4x4 convs, 1e-4, 16 x 32, 100k), ensemble members of constant width d for 500 steps
+# (paper d -> 2d -> 3d -> d, 30k), DDQN 4000 updates (50k; 500 / 4000 since 2026-12-24: the same three-seed
+# picture as 1000 / 6000, LatentSafe FPR 0.266 vs 0.272, UNISafe 0.204 vs 0.200, ~95 s less), and UNISafe scored by the pairwise
 # Cauchy-Schwarz divergence instead of log |JRD| (DEFAULT_UQ_METHOD says why). Three seeds of the obstacle
 # experiment run in under 10 minutes on the 2-core CPU (world models and value functions vmapped).
 SIZES = {
@@ -83,7 +84,7 @@ SIZES = {
                    rollouts_total=8, rollouts_challenging=4, rollout_steps=10, alpha_cal=0.25,
                    alpha_trans=0.1, num_ood_eval=4),
     "quick": Sizes("quick", gt_grid=51, num_expert=100, num_random=40, num_calibration=50, image_size=32,
-                   wm_steps=None, uq_steps=1000, reach_updates=6000, render_starts=2000, eval_xy=31,
+                   wm_steps=None, uq_steps=500, reach_updates=4000, render_starts=2000, eval_xy=31,
                    eval_theta=8, rollouts_total=200, rollouts_challenging=50, rollout_steps=60,
                    num_ood_eval=50),
     "paper": Sizes("paper", gt_grid=51, num_expert=1000, num_random=50, num_calibration=500, image_size=128,

@@ -178,6 +178,19 @@ def test_budget_overrides():
         P.sizes_from_args(p.parse_args(["--preset", "quick", "--wm-steps", "0"] + o))
 
 
+def test_quick_budget_fits_the_main_job_into_ten_minutes():
+    """The quick preset trains the ensemble 500 steps and the DDQN 4000 updates (1000 / 6000 before
+    2026-12-24): on the 2-core CPU the three-seed main job gave the same picture at both budgets
+    (LatentSafe FPR 0.266 / 0.272, UNISafe 0.204 / 0.200, same cached world models) and the old one
+    took 10 min 17 s (13 min 39 s on a contended host, bit-identical results); the world model keeps 2000."""
+    from unisafe_jax.world_model import train_preset
+
+    q = P.SIZES["quick"]
+    assert (q.uq_steps, q.reach_updates) == (500, 4000)
+    assert train_preset("quick").steps == 2000
+    assert P.SIZES["paper"].uq_steps is None and P.SIZES["paper"].reach_updates is None   # the paper's own
+
+
 def test_data_overrides():
     """--num-expert / --num-random replace the preset's trajectory counts and nothing else (the dataset
     stage keys on the counts it is given: Pipeline.dataset's cfg)."""
