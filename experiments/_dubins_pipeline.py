@@ -77,7 +77,8 @@ class Sizes:
 # (paper d -> 2d -> 3d -> d, 30k), DDQN 4000 updates (50k; 500 / 4000 since 2026-12-24: the same three-seed
 # picture as 1000 / 6000, LatentSafe FPR 0.266 vs 0.272, UNISafe 0.204 vs 0.200, ~95 s less), and UNISafe scored by the pairwise
 # Cauchy-Schwarz divergence instead of log |JRD| (DEFAULT_UQ_METHOD says why). Three seeds of the obstacle
-# experiment run in under 10 minutes on the 2-core CPU (world models and value functions vmapped).
+# experiment run in about 10 minutes on the 2-core CPU (11 min on a contended host, 2026-12-24; the previous
+# budget took 8 min 49 s idle on 2026-12-18 and 13 min 39 s contended; world models and value functions vmapped).
 SIZES = {
     "smoke": Sizes("smoke", gt_grid=17, num_expert=6, num_random=2, num_calibration=8, image_size=64,
                    wm_steps=20, uq_steps=20, reach_updates=100, render_starts=64, eval_xy=9, eval_theta=2,

@@ -37,6 +37,7 @@ import numpy as np
 
 from unisafe_jax.cli import add_recompute_arg, base_parser, ensure_out_dir, stage_policy, with_devices
 from unisafe_jax.envs.blocks.cpu import configure_mjx_cpu
+from unisafe_jax.stages import StageMismatchError
 
 DEFAULT_STEPS = "5,20,40,50,54,56,58,60,62,64,66,70"
 PROBES = ("privileged state + proprio", "proprio", "posterior latent")
@@ -224,7 +225,10 @@ def main(argv=None) -> dict:
         p.error(f"--steps must be comma-separated integers, got {args.steps!r}")
     if not steps or min(steps) < 0 or args.horizon < 1:
         p.error("--steps needs at least one step >= 0 and --horizon must be >= 1")
-    return run(args)
+    try:
+        return run(args)
+    except StageMismatchError as e:     # a run's stage in the way: say so as a usage error, nothing touched
+        p.error(str(e))
 
 
 if __name__ == "__main__":

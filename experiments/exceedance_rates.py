@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from unisafe_jax.cli import add_recompute_arg, base_parser, ensure_out_dir, stage_policy, with_devices
+from unisafe_jax.stages import StageMismatchError
 
 KINDS = {"posterior": "posterior means (calibration's kind)", "posterior_sample": "posterior samples",
          "imagined_sample": "imagined, prior samples", "imagined_mean": "imagined, prior means",
@@ -287,7 +288,10 @@ def main(argv=None) -> dict:
     add_args(p)
     args = p.parse_args(argv)
     check_args(p, args)
-    return run(args)
+    try:
+        return run(args)
+    except StageMismatchError as e:     # a run's stage in the way: say so as a usage error, nothing touched
+        p.error(str(e))
 
 
 if __name__ == "__main__":

@@ -96,3 +96,32 @@ def test_a_reading_tool_never_wipes_a_finished_stage_of_another_configuration(tm
         run_stage(tmp_path, "x", {}, lambda d: {}, on_mismatch="keep")
     assert config_differences({"a": [1, 2], "b": 1}, {"a": [1, 3], "c": 2}) == [
         "a: [1, 2] -> [1, 3]", "b: 1 -> (absent)", "c: (absent) -> 2"]
+
+
+def test_a_reading_tool_keeps_an_unfinished_or_unreadable_stage_too(tmp_path):
+    """on_mismatch="error" also refuses to wipe an interrupted stage of another configuration (its
+    checkpoints) and a stage.json it cannot read; the same-configuration partial stage still resumes."""
+    import pytest
+
+    from unisafe_jax.stages import StageMismatchError, config_hash
+
+    d = tmp_path / "wm"
+    d.mkdir()
+    (d / ".hash").write_text(config_hash({"steps": 2000}) + "\n")
+    (d / "ckpt").write_text("step 900")
+    with pytest.raises(StageMismatchError, match="unfinished stage of another configuration"):
+        run_stage(tmp_path, "wm", {"steps": 4000}, lambda x: {}, log=lambda s: None, resume_partial=True,
+                  on_mismatch="error")
+    assert (d / "ckpt").read_text() == "step 900"
+    seen = []
+    run_stage(tmp_path, "wm", {"steps": 2000}, lambda x: seen.append((x / "ckpt").exists()) or {},
+              log=lambda s: None, resume_partial=True, on_mismatch="error")
+    assert seen == [True]                     # resumed in place, checkpoints kept
+    (d / "stage.json").write_text("[1, 2")    # truncated record
+    with pytest.raises(StageMismatchError, match="unreadable"):
+        run_stage(tmp_path, "wm", {"steps": 2000}, lambda x: {}, log=lambda s: None, on_mismatch="error")
+    assert (d / "ckpt").exists()
+    (d / "stage.json").write_text("[1, 2]")   # valid JSON, not a record
+    with pytest.raises(StageMismatchError, match="unreadable"):
+        run_stage(tmp_path, "wm", {"steps": 2000}, lambda x: {}, log=lambda s: None, on_mismatch="error")
+    assert not run_stage(tmp_path, "wm", {"steps": 2000}, lambda x: {}, log=lambda s: None)["cached"]  # default: recompute

@@ -4,8 +4,10 @@ An experiment is a chain of stages (ground truth -> dataset -> world model -> un
 reachability -> evaluation). Each stage writes into its own directory ``out/<name>/`` and, once it
 has finished, a ``stage.json`` holding the configuration, its hash, the wall-clock and the stage's
 summary. A later run with the same configuration (including the hashes of the stages it depends
-on) reuses the directory; a different configuration wipes it and recomputes. A stage that was
-interrupted has no ``stage.json`` and is recomputed (its own checkpoints, if any, let it resume).
+on) reuses the directory; a different configuration wipes it and recomputes -- or, for tools that
+only read a run (``on_mismatch="error"``), stops with :class:`StageMismatchError` and touches nothing.
+A stage that was interrupted has no ``stage.json`` and is recomputed (its own checkpoints, if any, let
+it resume).
 """
 
 from __future__ import annotations
@@ -32,7 +34,12 @@ ON_MISMATCH = ("recompute", "error")
 
 
 class StageMismatchError(RuntimeError):
-    """A finished stage of another configuration is in the way and was left as it is."""
+    """A stage of another configuration (finished, unfinished or unreadable) is in the way and was left
+    as it is (``run_stage(on_mismatch="error")``)."""
+
+
+_WAY_OUT = ("Pass the options the run was made with, point --out at a new directory, or let the tool "
+            "recompute the stage (the run-reading tools: --recompute-changed).")
 
 
 def config_differences(old: Any, new: Any, path: str = "") -> list[str]:
@@ -61,34 +68,46 @@ def run_stage(out: Path, name: str, config: Mapping[str, Any],
     With ``resume_partial`` an unfinished directory of the same hash is kept (so a stage with its
     own checkpoints resumes); otherwise it is wiped. A *finished* stage of another configuration is
     wiped and recomputed (``on_mismatch="recompute"``, the experiments' own runs) or left untouched
-    with a :class:`StageMismatchError` naming what differs (``"error"``: tools that read a run).
+    with a :class:`StageMismatchError` naming what differs (``"error"``: tools that read a run; also
+    for an unfinished stage of another configuration and an unreadable ``stage.json``).
     """
     if on_mismatch not in ON_MISMATCH:
         raise ValueError(f"on_mismatch must be one of {ON_MISMATCH}, got {on_mismatch!r}")
     stage_dir = Path(out) / name
     h = config_hash(config)
     record_path = stage_dir / STAGE_FILE
+    refuse = on_mismatch == "error"
     if record_path.exists():
         try:
             record = read_json(record_path)
         except ValueError:
             record = None
+        if not isinstance(record, dict):
+            if refuse:
+                raise StageMismatchError(f"{record_path} is unreadable; the stage was left as it is. "
+                                         f"{_WAY_OUT}")
+            record = None
         if record is not None and record.get("hash") == h and record.get("complete"):
             log(f"[{name}] cached ({h}), skipping")
             return {**record, "cached": True, "dir": str(stage_dir)}
-        if on_mismatch == "error" and record is not None and record.get("complete"):
+        if refuse:
             diff = config_differences(record.get("config", {}), to_jsonable(dict(config)))
             shown = "; ".join(diff[:8]) + (f"; ... ({len(diff) - 8} more)" if len(diff) > 8 else "")
+            why = ("only the stage's code revision differs: the run was made by another version of this code"
+                   if diff and all(d.startswith("rev:") for d in diff) else "")
             raise StageMismatchError(
-                f"{stage_dir} holds a finished stage of another configuration ({shown or 'hash differs'}); "
-                f"it was left as it is. Pass the options the run was made with, or point --out at a new "
-                f"directory (or allow recomputing) to train this configuration.")
+                f"{stage_dir} holds a finished stage of another configuration ({shown or 'hash differs'})"
+                f"{'; ' + why if why else ''}; it was left as it is. {_WAY_OUT}")
         log(f"[{name}] configuration changed, recomputing")
         shutil.rmtree(stage_dir)
     partial_marker = stage_dir / ".hash"
     if stage_dir.exists():
         same = partial_marker.exists() and partial_marker.read_text().strip() == h
         if not (resume_partial and same):
+            if refuse and any(stage_dir.iterdir()):
+                raise StageMismatchError(
+                    f"{stage_dir} holds an unfinished stage of another configuration (its checkpoints, if any, "
+                    f"resume only under that configuration); it was left as it is. {_WAY_OUT}")
             shutil.rmtree(stage_dir)
     stage_dir.mkdir(parents=True, exist_ok=True)
     partial_marker.write_text(h + "\n")

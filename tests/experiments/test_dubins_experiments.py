@@ -178,7 +178,7 @@ def test_budget_overrides():
         P.sizes_from_args(p.parse_args(["--preset", "quick", "--wm-steps", "0"] + o))
 
 
-def test_quick_budget_fits_the_main_job_into_ten_minutes():
+def test_quick_preset_budget():
     """The quick preset trains the ensemble 500 steps and the DDQN 4000 updates (1000 / 6000 before
     2026-12-24): on the 2-core CPU the three-seed main job gave the same picture at both budgets
     (LatentSafe FPR 0.266 / 0.272, UNISafe 0.204 / 0.200, same cached world models) and the old one
@@ -263,20 +263,22 @@ def test_exceedance_rates_checks_its_stage_overrides_before_any_work(tmp_path, c
     assert not (tmp_path / "x").exists()
 
 
-def test_exceedance_rates_never_wipes_the_runs_stages(obstacle_run, tmp_path):
+def test_exceedance_rates_never_wipes_the_runs_stages(obstacle_run, tmp_path, capsys):
     """Pointed at a run with a budget the run was not made with, the tool stops with the difference and
     the run's world model is untouched; --recompute-changed (on a copy of the run) retrains it."""
     import shutil
 
     from experiments import exceedance_rates
-    from unisafe_jax.stages import StageMismatchError
 
     out, _ = obstacle_run
-    wm_dirs = [p for p in (out / "stages").iterdir() if p.name.startswith("world_model_")]
+    wm_dirs = [p for p in (out / "stages").iterdir() if p.name.startswith("world_model")]
+    assert wm_dirs
     before = {p: (p / "stage.json").read_bytes() for p in wm_dirs}
     argv = ["--task", "dubins", "--setting", "obstacle", "--preset", "smoke", "--wm-steps", "7"]
-    with pytest.raises(StageMismatchError, match=r"steps: 20 -> 7"):
+    with pytest.raises(SystemExit):
         exceedance_rates.main(argv + ["--out", str(out)])
+    err = capsys.readouterr().err
+    assert "steps: 20 -> 7" in err and "--recompute-changed" in err and "left as it is" in err
     assert {p: (p / "stage.json").read_bytes() for p in wm_dirs} == before
     copy = tmp_path / "copy"
     shutil.copytree(out, copy, ignore=shutil.ignore_patterns(".lock*"))
