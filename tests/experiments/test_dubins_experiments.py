@@ -280,11 +280,14 @@ def test_exceedance_rates_never_wipes_the_runs_stages(obstacle_run, tmp_path, ca
     err = capsys.readouterr().err
     assert "steps: 20 -> 7" in err and "--recompute-changed" in err and "left as it is" in err
     assert {p: (p / "stage.json").read_bytes() for p in wm_dirs} == before
-    copy = tmp_path / "copy"
+    import re
+
+    name = re.search(r"stages/(world_model\S*) holds", err).group(1)   # the stage in the way (other tests
+    copy = tmp_path / "copy"                                            # may add world models to this run)
     shutil.copytree(out, copy, ignore=shutil.ignore_patterns(".lock*"))
     exceedance_rates.main(argv + ["--recompute-changed", "--out", str(copy)])
-    wm = next(p for p in (copy / "stages").iterdir() if p.name.startswith("world_model_"))
-    assert read_json(wm / "stage.json")["config"]["train"]["steps"] == 7
+    assert read_json(copy / "stages" / name / "stage.json")["config"]["train"]["steps"] == 7
+    assert read_json(out / "stages" / name / "stage.json")["config"]["train"]["steps"] == 20
 
 
 def test_exceedance_rates_cli_on_the_obstacle_run(obstacle_run, capsys):
