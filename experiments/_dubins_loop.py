@@ -150,8 +150,9 @@ def _q_fn(q_cfg, num_actions: int):
 
 
 class _Memo:
-    """``memo(key, owners, make)``: ``make()`` once per key in the ``shared`` dict (none: always),
-    recomputed when the objects it was made from (``owners``, compared by identity) differ."""
+    """``memo(key, owners, make)``: ``make()`` once per (key, identity of each owner) in the ``shared``
+    dict (none: always). The entry holds its owners, so their ids stay theirs while it lives; objects
+    made from other owners (another world model, say) get entries of their own instead of evicting."""
 
     def __init__(self, shared: dict | None):
         self.shared = shared
@@ -159,12 +160,10 @@ class _Memo:
     def __call__(self, key, owners: tuple, make):
         if self.shared is None:
             return make()
-        hit = self.shared.get(key)
-        if hit is not None and len(hit[0]) == len(owners) and all(a is b for a, b in zip(hit[0], owners)):
-            return hit[1]
-        value = make()
-        self.shared[key] = (owners, value)
-        return value
+        full = (key, tuple(id(o) for o in owners))
+        if full not in self.shared:
+            self.shared[full] = (owners, make())
+        return self.shared[full][1]
 
 
 def evaluate(out: Path, name: str, gt, world_model, value, failure: str, sizes: Sizes, seed: int,

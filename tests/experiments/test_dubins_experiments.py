@@ -100,7 +100,7 @@ def test_evaluation_shares_what_does_not_depend_on_the_value(obstacle_run, tmp_p
     shared = {}
     for v, value in values.items():
         assert run(f"{v}_shared", wm, value, shared) == run(f"{v}_alone", wm, value)
-    assert {k[0] for k in shared} == {"feat", "lz", "gt_v", "u", "starts", "challenging"}
+    assert {k[0][0] for k in shared} == {"feat", "lz", "gt_v", "u", "starts", "challenging"}
     other = dataclasses.replace(wm, params=jax.tree_util.tree_map(lambda x: 0.5 * x, wm.params))
     assert run("other_shared", other, values["latentsafe"], shared) == run("other_alone", other, values["latentsafe"])
     first, again = (np.load(tmp_path / f"eval_{n}.npz")["margin"] for n in ("latentsafe_alone", "other_shared"))
