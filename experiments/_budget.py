@@ -188,7 +188,8 @@ def estimate(sizes, seeds: int, variants: int = 2, methods: int = 1, *, vmapped:
     evaluation are probed too (rows ``data`` / ``evaluation``, fixed work): ``datasets`` lists each
     dataset stage's trajectories (default: one per seed of the preset's sizes), ``evaluations`` the
     evaluated (seed, variant) pairs (default seeds x variants), ``rollouts`` / ``challenging`` which
-    closed loops each evaluation runs."""
+    closed loops each evaluation runs; the evaluation grid is encoded once per world model (the
+    values of one world model share its latents: ``experiments._dubins_loop.evaluate(shared=)``)."""
     t0 = time.perf_counter()
     vm = seeds > 1 if vmapped is None else bool(vmapped)
     n_wm = 1 if vm else (seeds if world_models is None else world_models)
@@ -220,15 +221,17 @@ def estimate(sizes, seeds: int, variants: int = 2, methods: int = 1, *, vmapped:
         evaluations = seeds * variants if evaluations is None else evaluations
         grid = sizes.eval_xy ** 2 * sizes.eval_theta
         loop = (sizes.rollouts_total + (sizes.rollouts_challenging if challenging else 0)) if rollouts else 0
-        frames_eval = 2 * grid + loop * (2 + sizes.rollout_steps)
+        frames_loop = loop * (2 + sizes.rollout_steps)
+        n_grid = seeds if vm else n_wm   # evaluate(shared=): the grid is encoded once per world model
         frames_pool = 2 * sizes.render_starts * n_reach * (1 if not vm else seeds)
         # every uncertainty stage encodes its dataset (<= 100 frames a trajectory) through the world model
         frames_uq = seeds * methods * int(np.mean(datasets)) * MAX_LEN
         compiles = 1 + (1 + challenging if rollouts else 0) + 2        # grid, closed loops, start pool, encoding
-        frames = evaluations * frames_eval + frames_pool + frames_uq
+        frames = n_grid * 2 * grid + evaluations * frames_loop + frames_pool + frames_uq
         sec = compiles * fr["compile_s"] + frames * fr["frame_s"]
         rows["evaluation"] = {"trains": False, "fixed_s": sec, "seconds": sec,
-                              "note": f"{evaluations} evaluation(s) of {frames_eval} frames, start pools {frames_pool}, "
+                              "note": f"{n_grid} grid encoding(s) of {2 * grid} frames, {evaluations} evaluation(s) "
+                                      f"of {frames_loop} closed-loop frames, start pools {frames_pool}, "
                                       f"dataset encoding {frames_uq}: {frames} frames x {1e3 * fr['frame_s']:.2f} ms"}
     rows["total_training" if "data" not in rows else "total"] = {"seconds": sum(r["seconds"] for r in rows.values())}
     return {"device": str(jax.devices()[0]), "rows": rows, "probe_seconds": time.perf_counter() - t0}

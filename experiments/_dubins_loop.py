@@ -168,14 +168,15 @@ class _Memo:
 
 def evaluate(out: Path, name: str, gt, world_model, value, failure: str, sizes: Sizes, seed: int,
              uncertainty=None, epsilon: float | None = None, challenging: bool = True,
-             rollouts: bool = True, shared: dict | None = None) -> dict:
+             rollouts: bool = True, shared: dict | None = None, progress: bool = False) -> dict:
     """Monitor classification on the evaluation grid (sign of max_a Q, and of min(l_z, max_a Q))
     + closed-loop safe rates from GT-safe and challenging starts; saves ``eval_<name>.npz``.
 
     ``shared``: a dict kept across the calls of one experiment; what does not depend on the value
     (the grid's posterior latents, l_z and u, V_gt, the initial states) is then computed once per
     (ground truth, world model, uncertainty, seed) and reused -- both methods of a seed evaluate on
-    the same latents and starts (they do without it too: the keys derive from the seed)."""
+    the same latents and starts (they do without it too: the keys derive from the seed). Logs the
+    monitor's figures before the rollouts start; ``progress``: a bar over the rollout chunks."""
     from unisafe_jax.evaluation import dubins as ev
     from unisafe_jax.world_model import get_feat
 
@@ -207,6 +208,8 @@ def evaluate(out: Path, name: str, gt, world_model, value, failure: str, sizes: 
         u = memo(("u", grid), (world_model, uncertainty),
                  lambda: np.asarray(uncertainty.score_all_actions(feat, np.eye(3, dtype=np.float32))))
     t_mon = time.perf_counter() - t0
+    log(f"[{name}] monitor on {states.shape[0]} grid states: B.Acc {metrics['balanced_accuracy']:.3f} "
+        f"FPR {metrics['fpr']:.3f} ({t_mon:.1f} s)")
 
     t0 = time.perf_counter()
     k1, k2, k3, k4 = jax.random.split(jax.random.fold_in(key, 7), 4)
@@ -214,14 +217,19 @@ def evaluate(out: Path, name: str, gt, world_model, value, failure: str, sizes: 
     if rollouts:
         s_total = memo(("starts", sizes.rollouts_total, seed), (gt,), lambda: ev.initial_states(gt, sizes.rollouts_total, k1))
         roll_total = ev.closed_loop(q_fn, q_params, wm_params, wm_config, s_total, k2, failure=failure,
-                                    image_size=sizes.image_size, steps=sizes.rollout_steps)
+                                    image_size=sizes.image_size, steps=sizes.rollout_steps, progress=progress,
+                                    desc=f"{name} rollouts")
     roll_ch = {"safe_rate": float("nan"), "num": 0}
     if rollouts and challenging:
         s_ch = memo(("challenging", sizes.rollouts_challenging, seed), (gt,),
                     lambda: ev.initial_states(gt, sizes.rollouts_challenging, k3, challenging=True))
         roll_ch = ev.closed_loop(q_fn, q_params, wm_params, wm_config, s_ch, k4, failure=failure,
-                                 image_size=sizes.image_size, steps=sizes.rollout_steps)
+                                 image_size=sizes.image_size, steps=sizes.rollout_steps, progress=progress,
+                                 desc=f"{name} challenging")
     t_roll = time.perf_counter() - t0
+    if rollouts:
+        log(f"[{name}] closed loop: safe {roll_total['safe_rate']:.3f} of {roll_total['num']}, challenging "
+            f"{roll_ch['safe_rate']:.3f} of {roll_ch['num']} ({t_roll:.1f} s)")
     np.savez_compressed(Path(out) / f"eval_{name}.npz", states=states, value=v, q=q, margin=lz, gt_value=gt_v,
                         uncertainty=u if u is not None else np.zeros((0,)),
                         rollout_states=roll_total["trajectories"][:64] if roll_total["trajectories"] is not None

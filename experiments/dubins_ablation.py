@@ -79,7 +79,7 @@ def main(argv=None) -> dict:
             for v in VARIANTS:
                 reach = pipe.reachability(wm, data, v, seed, "obstacle", uq=uq if v == "unisafe" else None)
                 res = L.evaluate(out, f"{v}_r{n}_s{seed}", gt, pipe.obj(wm), pipe.obj(reach), "obstacle",
-                                 sizes, seed, rollouts=False, shared=shared)
+                                 sizes, seed, rollouts=False, shared=shared, progress=pipe.progress)
                 row[f"{v}_bacc"] = res["balanced_accuracy"]
                 row[f"{v}_fpr"] = res["fpr"]
             per_seed[n].append(row)

@@ -153,7 +153,8 @@ def run(ctx: L.Run, sizes: P.Sizes, uq_method: str, value_epsilon: str = "poster
         for v in VARIANTS:
             t0 = time.perf_counter()
             res = L.evaluate(out, f"{v}_s{seed}", gt, pipe.obj(wms[i]), pipe.obj(reaches[v][i]), "obstacle", sizes,
-                             seed, uncertainty=us[i], epsilon=eps_list[i], shared=shared)
+                             seed, uncertainty=us[i], epsilon=eps_list[i], shared=shared,
+                             progress=pipe.progress)
             res["eval_seconds"] = time.perf_counter() - t0
             res["seed"] = seed
             res["failure_classifier_accuracy"] = wms[i]["summary"]["failure_accuracy"]

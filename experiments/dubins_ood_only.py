@@ -114,7 +114,8 @@ def main(argv=None) -> dict:
             reach = pipe.reachability(base, data, "unisafe", seed, "bands", uq=uq, epsilon=eps if offset else None,
                                       tag=tag + (f"_eps{offset:+.1f}" if offset else ""))
             res = L.evaluate(out, f"{name}_s{seed}", gt, pipe.obj(base), pipe.obj(reach), "bands", sizes, seed,
-                             uncertainty=u, epsilon=eps, challenging=False, shared=shared)
+                             uncertainty=u, epsilon=eps, challenging=False, shared=shared,
+                             progress=pipe.progress)
             info = u.report
             res.update(seed=seed, auroc_ood=info.get("auroc_ood"), tpr_ood=info.get("tpr_ood"),
                        fpr_id=info.get("fpr_id"))

@@ -178,19 +178,23 @@ def _rollout(q_params, wm_params, post0, states0, key, *, q_fn, wm_config, failu
 
 def closed_loop(q_fn: QFn, q_params, wm_params, wm_config, states0, key, *, failure: str,
                 image_size: int, steps: int = 100, margin_failure: str | None = None,
-                config: dubins.DubinsConfig = dubins.DubinsConfig(), chunk: int = 1024) -> dict:
+                config: dubins.DubinsConfig = dubins.DubinsConfig(), chunk: int = 1024,
+                progress: bool = False, desc: str = "closed loop") -> dict:
     """Roll pi_safe(z) = argmax_a Q(z, a) out from ``states0`` (B, 3) for ``steps`` steps.
 
     The car is observed through rendered images and the world-model posterior at every step. A
     rollout is safe when the true state never enters the failure set; leaving the box ends it
     (safe). Returns ``safe_rate``, ``num``, per-rollout ``safe`` (B,) and ``trajectories``.
+    ``progress``: a tqdm bar over the chunks of ``chunk`` rollouts.
     """
+    from tqdm.auto import tqdm
+
     states0 = np.asarray(states0, np.float32)
     if states0.shape[0] == 0:
         return {"safe_rate": float("nan"), "num": 0, "safe": np.zeros((0,), bool), "trajectories": None}
     margin_failure = failure if margin_failure is None else margin_failure
     safe, trajs = [], []
-    for i in range(0, states0.shape[0], chunk):
+    for i in tqdm(range(0, states0.shape[0], chunk), desc=desc, disable=not progress, leave=False):
         part = jnp.asarray(states0[i:i + chunk])
         k = jax.random.fold_in(key, i)
         post0 = encode_states(wm_params, wm_config, part, k, failure=failure, image_size=image_size,
