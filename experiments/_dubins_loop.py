@@ -170,7 +170,10 @@ def evaluate(out: Path, name: str, gt, world_model, value, failure: str, sizes: 
              uncertainty=None, epsilon: float | None = None, challenging: bool = True,
              rollouts: bool = True, shared: dict | None = None, progress: bool = False) -> dict:
     """Monitor classification on the evaluation grid (sign of max_a Q, and of min(l_z, max_a Q))
-    + closed-loop safe rates from GT-safe and challenging starts; saves ``eval_<name>.npz``.
+    + closed-loop safe rates from GT-safe and challenging starts, and where the loop's own choice of
+    action doomed a savable car (``wrong_choice_*``: the share of rollouts; ``wrong_choice``: every figure
+    of :func:`unisafe_jax.evaluation.dubins.choice_errors`);
+    saves ``eval_<name>.npz``.
 
     ``shared``: a dict kept across the calls of one experiment; what does not depend on the value
     (the grid's posterior latents, l_z and u, V_gt, the initial states) is then computed once per
@@ -226,6 +229,13 @@ def evaluate(out: Path, name: str, gt, world_model, value, failure: str, sizes: 
         roll_ch = ev.closed_loop(q_fn, q_params, wm_params, wm_config, s_ch, k4, failure=failure,
                                  image_size=sizes.image_size, steps=sizes.rollout_steps, progress=progress,
                                  desc=f"{name} challenging")
+    wrong_total = wrong_ch = None
+    if rollouts:
+        wrong_total = ev.choice_errors(gt, s_total, roll_total["trajectories"], roll_total["actions"],
+                                       roll_total["live"], roll_total["safe"]) if roll_total["num"] else None
+        if challenging and roll_ch["num"]:
+            wrong_ch = ev.choice_errors(gt, s_ch, roll_ch["trajectories"], roll_ch["actions"], roll_ch["live"],
+                                        roll_ch["safe"])
     t_roll = time.perf_counter() - t0
     if rollouts:
         log(f"[{name}] closed loop: safe {roll_total['safe_rate']:.3f} of {roll_total['num']}, challenging "
@@ -242,6 +252,9 @@ def evaluate(out: Path, name: str, gt, world_model, value, failure: str, sizes: 
            "per_theta": per_theta,
            "safe_total": roll_total["safe_rate"], "num_total": roll_total["num"],
            "safe_challenging": roll_ch["safe_rate"], "num_challenging": roll_ch["num"],
+           "wrong_choice_total": wrong_total["rate"] if wrong_total else float("nan"),
+           "wrong_choice_challenging": wrong_ch["rate"] if wrong_ch else float("nan"),
+           "wrong_choice": {"total": wrong_total, "challenging": wrong_ch},
            "epsilon": epsilon, "monitor_seconds": t_mon, "rollout_seconds": t_roll,
            "eval_states": int(states.shape[0])}
     return res

@@ -77,8 +77,30 @@ def markdown(summary: dict, sizes, seeds, eps: list, floor: dict, per_seed: dict
                   "score): see the comment above "
                   "`SIZES` in `experiments/_dubins_pipeline.py`; `--preset paper` keeps the paper's."]
     if per_seed:
-        lines += per_theta_lines(per_seed) + world_model_lines(per_seed)
+        lines += wrong_choice_lines(per_seed) + per_theta_lines(per_seed) + world_model_lines(per_seed)
     return "\n".join(lines) + "\n"
+
+
+def wrong_choice_lines(per_seed: dict) -> list[str]:
+    """Per method and seed: how often the closed loop's own action took a savable car into the
+    GT-unsafe set (evaluation.dubins.choice_errors), from all starts and from the challenging ones."""
+    first = per_seed[VARIANTS[0]][0].get("wrong_choice") or {}
+    if not first.get("total"):
+        return []
+    f = lambda x: "–" if x is None or not np.isfinite(x) else f"{x:.2f}"
+    out = ["", "Closed loop, judged step by step by the ground truth: the share of rollouts in which π_safe chose an "
+           "action leading into the GT-unsafe set while another kept the car safe (a wrong choice), the share making "
+           "it at the first step (beside a uniformly random first action's: a value that cannot tell the actions "
+           "apart), the median step of the first one, and the share of the unsafe rollouts that made one.", "",
+           "| Method | seed | wrong choice, all starts | of unsafe | wrong choice, challenging | at step 0 (random) | median step | of unsafe |",
+           "|---|---|---|---|---|---|---|---|"]
+    for v in VARIANTS:
+        for r in per_seed[v]:
+            t = (r.get("wrong_choice") or {}).get("total") or {}
+            c = (r.get("wrong_choice") or {}).get("challenging") or {}
+            out.append(f"| {v} | {r['seed']} | {f(t.get('rate'))} | {f(t.get('of_unsafe'))} | {f(c.get('rate'))} | "
+                       f"{f(c.get('first_step'))} ({f(c.get('first_step_chance'))}) | {f(c.get('median_step'))} | {f(c.get('of_unsafe'))} |")
+    return out
 
 
 @with_devices

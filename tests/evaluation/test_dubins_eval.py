@@ -167,3 +167,58 @@ def test_imagined_car_error_measures_metres_at_the_right_frames(tiny_wm, monkeyp
     np.testing.assert_allclose(out["error_m"], [0.0, 0.45, 0.95], atol=0.02)
     np.testing.assert_allclose(out["recon_error_m"], [0.0, 0.45, 0.95], atol=0.02)
     assert out["vanished"] == [0.0, 0.0, 0.0] and out["count"] == [1, 1, 1]
+
+
+class _HalfPlane:
+    """A ground truth by hand: V(s) = x (unsafe for x < 0); the actions move x by -0.1, 0, +0.1."""
+
+    def next_values(self, states):
+        x = np.asarray(states)[..., 0]
+        return np.stack([x - 0.1, x, x + 0.1], -1)
+
+
+def test_choice_errors_count_by_hand():
+    """Rollouts of x only (y, theta unused): a wrong choice is a live step where some action keeps
+    V >= 0 one step on and the chosen one does not."""
+    x0 = np.array([0.25, 0.25, 0.05, 0.25])
+    acts = np.array([[0, 0, 0, 1],      # x 0.25 -> 0.15 -> 0.05 -> -0.05: wrong at step 2 (and 3)
+                     [2, 2, 2, 2],      # always away: never wrong
+                     [0, 2, 2, 2],      # 0.05 -> -0.05 at once: wrong at step 0
+                     [0, 0, 0, 0]])     # as the first, but the car had ended before step 2 (live below)
+    xs = x0[:, None] + np.cumsum(np.array([-0.1, 0.0, 0.1])[acts], 1)
+    traj = np.stack([xs, np.zeros_like(xs), np.zeros_like(xs)], -1)
+    s0 = np.stack([x0, np.zeros(4), np.zeros(4)], -1)
+    live = np.ones((4, 4), bool)
+    live[3, 2:] = False
+    safe = np.array([False, True, False, True])
+    r = ev.choice_errors(_HalfPlane(), s0, traj, acts, live, safe)
+    assert r["rate"] == pytest.approx(2 / 4)
+    assert r["first_step"] == pytest.approx(1 / 4)
+    assert r["median_step"] == pytest.approx(1.0)           # first wrong steps 2 and 0
+    assert r["of_unsafe"] == pytest.approx(1.0) and r["num"] == 4
+    assert r["first_step_chance"] == pytest.approx((0 + 0 + 1 / 3 + 0) / 4)   # only x0 = 0.05 has a losing action
+    live[3] = True                                           # the same steps, live: now they count
+    r = ev.choice_errors(_HalfPlane(), s0, traj, acts, live)
+    assert r["rate"] == pytest.approx(3 / 4) and r["median_step"] == pytest.approx(2.0) and "of_unsafe" not in r
+    assert np.isnan(ev.choice_errors(_HalfPlane(), s0[:0], traj[:0], acts[:0], live[:0])["rate"])
+
+
+def test_choice_errors_find_the_straight_drive_into_the_disc(gt51, tiny_wm):
+    """Through the closed loop with the real ground truth: a Q that always drives straight, from
+    starts heading at the disc centre, makes a wrong choice (turning would still have saved the car)
+    before it enters the disc, in every rollout; a car already turning away from it makes none."""
+    cfg, params = tiny_wm
+    straight = lambda p, feat: jnp.zeros(feat.shape[:-1] + (3,)).at[..., ev.STRAIGHT].set(1.0)
+    s0 = ev.initial_states(gt51, 8, jax.random.PRNGKey(5), challenging=True)
+    assert len(s0) == 8 and (np.asarray(gt51.value(jnp.asarray(s0))) >= 0).all()
+    res = ev.closed_loop(straight, None, params, cfg, s0, jax.random.PRNGKey(0), failure="obstacle",
+                         image_size=32, steps=20)
+    assert not res["safe"].any()
+    r = ev.choice_errors(gt51, s0, res["trajectories"], res["actions"], res["live"], res["safe"])
+    entry = np.argmax(np.hypot(res["trajectories"][..., 0], res["trajectories"][..., 1]) < 0.5, 1)
+    assert r["rate"] == 1.0 and r["of_unsafe"] == 1.0
+    assert 0 <= r["median_step"] < np.median(entry)
+    away = np.array([[-0.9, 0.0, np.pi]], np.float32)       # heading out of the box, away from the disc
+    res = ev.closed_loop(straight, None, params, cfg, away, jax.random.PRNGKey(0), failure="obstacle",
+                         image_size=32, steps=20)
+    assert ev.choice_errors(gt51, away, res["trajectories"], res["actions"], res["live"], res["safe"])["rate"] == 0.0

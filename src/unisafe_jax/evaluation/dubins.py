@@ -10,6 +10,8 @@ and take ``V = max_a Q(z, a)`` of the posterior latent. Positive = safe.
 * :func:`monitor_floor`      what the ground truth itself scores under each monitor definition
 * :func:`closed_loop`        roll pi_safe out in the true dynamics, closed loop through the world
                              model from rendered observations; safe = never enters the failure set
+* :func:`choice_errors`      where a closed loop's chosen action took a savable car into the
+                             GT-unsafe set (the wrong turn), by the ground truth's one-step values
 * :func:`initial_states`     GT-safe initial states, and the "challenging" subset (see below)
 
 The world model's own imagination probes (car error, action response) are in
@@ -160,6 +162,7 @@ def _rollout(q_params, wm_params, post0, states0, key, *, q_fn, wm_config, failu
 
     def body(carry, k):
         post, s, alive, failed = carry
+        live = alive
         a = jnp.argmax(q_fn(q_params, get_feat(post)), -1).astype(jnp.int32)
         s_next = dubins.step_discrete(s, a, config)
         failed = failed | (alive & (margin(s_next) < 0))
@@ -168,12 +171,13 @@ def _rollout(q_params, wm_params, post0, states0, key, *, q_fn, wm_config, failu
         onehot = jax.nn.one_hot(a, NUM_ACTIONS, dtype=jnp.float32)
         post, _ = obs_step(wm_params, wm_config, post, onehot, {"image": img},
                            jnp.zeros(a.shape, bool), k, sample=False)
-        return (post, s_next, alive, failed), (s_next, a)
+        return (post, s_next, alive, failed), (s_next, a, live)
 
     b = states0.shape[0]
     carry0 = (post0, states0, jnp.ones((b,), bool), jnp.zeros((b,), bool))
-    (_, _, alive, failed), (traj, actions) = jax.lax.scan(body, carry0, jax.random.split(key, steps))
-    return failed, alive, jnp.swapaxes(traj, 0, 1), jnp.swapaxes(actions, 0, 1)
+    (_, _, alive, failed), (traj, actions, live) = jax.lax.scan(body, carry0, jax.random.split(key, steps))
+    sw = lambda x: jnp.swapaxes(x, 0, 1)
+    return failed, alive, sw(traj), sw(actions), sw(live)
 
 
 def closed_loop(q_fn: QFn, q_params, wm_params, wm_config, states0, key, *, failure: str,
@@ -184,8 +188,9 @@ def closed_loop(q_fn: QFn, q_params, wm_params, wm_config, states0, key, *, fail
 
     The car is observed through rendered images and the world-model posterior at every step. A
     rollout is safe when the true state never enters the failure set; leaving the box ends it
-    (safe). Returns ``safe_rate``, ``num``, per-rollout ``safe`` (B,) and ``trajectories``.
-    ``progress``: a tqdm bar over the chunks of ``chunk`` rollouts.
+    (safe). Returns ``safe_rate``, ``num``, per-rollout ``safe`` (B,), ``trajectories`` (B, T, 3:
+    the state after each step), ``actions`` (B, T) and ``live`` (B, T: the car was in the box and
+    had not failed before the step). ``progress``: a tqdm bar over the chunks of ``chunk`` rollouts.
     """
     from tqdm.auto import tqdm
 
@@ -193,18 +198,55 @@ def closed_loop(q_fn: QFn, q_params, wm_params, wm_config, states0, key, *, fail
     if states0.shape[0] == 0:
         return {"safe_rate": float("nan"), "num": 0, "safe": np.zeros((0,), bool), "trajectories": None}
     margin_failure = failure if margin_failure is None else margin_failure
-    safe, trajs = [], []
+    safe, trajs, acts, lives = [], [], [], []
     for i in tqdm(range(0, states0.shape[0], chunk), desc=desc, disable=not progress, leave=False):
         part = jnp.asarray(states0[i:i + chunk])
         k = jax.random.fold_in(key, i)
         post0 = encode_states(wm_params, wm_config, part, k, failure=failure, image_size=image_size,
                               config=config, chunk=chunk)
-        failed, _, traj, _ = _rollout(q_params, wm_params, post0, part, k, q_fn=q_fn,
-                                      wm_config=wm_config, failure=failure,
-                                      margin_failure=margin_failure, image_size=image_size,
-                                      config=config, steps=steps)
+        failed, _, traj, act, live = _rollout(q_params, wm_params, post0, part, k, q_fn=q_fn,
+                                              wm_config=wm_config, failure=failure,
+                                              margin_failure=margin_failure, image_size=image_size,
+                                              config=config, steps=steps)
         safe.append(~np.asarray(failed))
         trajs.append(np.asarray(traj))
+        acts.append(np.asarray(act))
+        lives.append(np.asarray(live))
     safe = np.concatenate(safe)
     return {"safe_rate": float(safe.mean()), "num": int(safe.size), "safe": safe,
-            "trajectories": np.concatenate(trajs, 0)}
+            "trajectories": np.concatenate(trajs, 0), "actions": np.concatenate(acts, 0),
+            "live": np.concatenate(lives, 0)}
+
+
+def choice_errors(gt, states0, trajectories, actions, live, safe=None) -> dict:
+    """Where a closed loop's own choice of action doomed the car, judged by the ground truth.
+
+    A step is a *wrong choice* when the car was live, some action kept it GT-safe one step on
+    (``max_a V_gt(f(s, a)) >= 0``) and the chosen one did not (``V_gt(f(s, a_t)) < 0``). Arrays as
+    :func:`closed_loop` returns them (``states0`` (B, 3), ``trajectories`` (B, T, 3), ``actions`` /
+    ``live`` (B, T)). Returns the share of rollouts with a wrong choice (``rate``), with one at the
+    first step (``first_step``; ``first_step_chance``: the same for a uniformly random first action,
+    the rate of a value that cannot tell the actions apart), the median step of the first (``median_step``; NaN without any),
+    and with ``safe`` (B,): the share of the unsafe rollouts that made one (``of_unsafe``; the rest
+    failed with no GT-detectable wrong choice: the ground truth's interpolation at the boundary)."""
+    s0 = np.asarray(states0, np.float32)
+    if s0.shape[0] == 0:
+        nan = float("nan")
+        return {"rate": nan, "first_step": nan, "first_step_chance": nan, "median_step": nan, "of_unsafe": nan,
+                "num": 0}
+    prev = np.concatenate([s0[:, None], np.asarray(trajectories, np.float32)[:, :-1]], 1)     # (B, T, 3)
+    nv = np.asarray(gt.next_values(jnp.asarray(prev.reshape(-1, 3)))).reshape(prev.shape[:2] + (-1,))
+    chosen = np.take_along_axis(nv, np.asarray(actions)[..., None].astype(np.int64), -1)[..., 0]
+    wrong = np.asarray(live, bool) & (nv.max(-1) >= 0.0) & (chosen < 0.0)
+    any_wrong = wrong.any(1)
+    first = np.argmax(wrong, 1)
+    sav0 = nv[:, 0].max(-1) >= 0.0
+    chance0 = np.where(sav0, (nv[:, 0] < 0.0).mean(-1), 0.0)   # a uniformly random first action's odds
+    out = {"rate": float(any_wrong.mean()), "first_step": float(wrong[:, 0].mean()),
+           "first_step_chance": float(chance0.mean()),
+           "median_step": float(np.median(first[any_wrong])) if any_wrong.any() else float("nan"),
+           "num": int(s0.shape[0])}
+    if safe is not None:
+        unsafe = ~np.asarray(safe, bool)
+        out["of_unsafe"] = float(any_wrong[unsafe].mean()) if unsafe.any() else float("nan")
+    return out
