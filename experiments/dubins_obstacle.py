@@ -88,6 +88,7 @@ def wrong_choice_lines(per_seed: dict) -> list[str]:
     if not first.get("total"):
         return []
     f = lambda x: "–" if x is None or not np.isfinite(x) else f"{x:.2f}"
+    g = lambda x: "–" if x is None or not np.isfinite(x) else f"{x:g}"
     out = ["", "Closed loop, judged step by step by the ground truth: the share of rollouts in which π_safe chose an "
            "action leading into the GT-unsafe set while another kept the car safe (a wrong choice), the share making "
            "it at the first step (beside a uniformly random first action's: a value that cannot tell the actions "
@@ -99,7 +100,7 @@ def wrong_choice_lines(per_seed: dict) -> list[str]:
             t = (r.get("wrong_choice") or {}).get("total") or {}
             c = (r.get("wrong_choice") or {}).get("challenging") or {}
             out.append(f"| {v} | {r['seed']} | {f(t.get('rate'))} | {f(t.get('of_unsafe'))} | {f(c.get('rate'))} | "
-                       f"{f(c.get('first_step'))} ({f(c.get('first_step_chance'))}) | {f(c.get('median_step'))} | {f(c.get('of_unsafe'))} |")
+                       f"{f(c.get('first_step'))} ({f(c.get('first_step_chance'))}) | {g(c.get('median_step'))} | {f(c.get('of_unsafe'))} |")
     return out
 
 

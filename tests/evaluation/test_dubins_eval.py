@@ -203,6 +203,18 @@ def test_choice_errors_count_by_hand():
     assert np.isnan(ev.choice_errors(_HalfPlane(), s0[:0], traj[:0], acts[:0], live[:0])["rate"])
 
 
+def test_choice_errors_do_not_blame_a_car_nothing_could_save():
+    """From x = -0.15 every action leads to V < 0: no step is a wrong choice, and the random-action
+    baseline counts such a start as no loss either (there was nothing to choose)."""
+    s0 = np.array([[-0.15, 0.0, 0.0], [0.05, 0.0, 0.0]])
+    acts = np.array([[2, 2], [1, 1]])              # the first moves -0.15 -> -0.05 -> 0.05; the second stays
+    xs = np.array([[-0.05, 0.05], [0.05, 0.05]])
+    traj = np.stack([xs, np.zeros_like(xs), np.zeros_like(xs)], -1)
+    r = ev.choice_errors(_HalfPlane(), s0, traj, acts, np.ones((2, 2), bool))
+    assert r["rate"] == 0.0                        # the second rollout's x = 0.05 keeps V >= 0 with action 1
+    assert r["first_step_chance"] == pytest.approx((0.0 + 1 / 3) / 2)
+
+
 def test_choice_errors_find_the_straight_drive_into_the_disc(gt51, tiny_wm):
     """Through the closed loop with the real ground truth: a Q that always drives straight, from
     starts heading at the disc centre, makes a wrong choice (turning would still have saved the car)
@@ -218,6 +230,8 @@ def test_choice_errors_find_the_straight_drive_into_the_disc(gt51, tiny_wm):
     entry = np.argmax(np.hypot(res["trajectories"][..., 0], res["trajectories"][..., 1]) < 0.5, 1)
     assert r["rate"] == 1.0 and r["of_unsafe"] == 1.0
     assert 0 <= r["median_step"] < np.median(entry)
+    for i, t in enumerate(entry):                  # live = alive before the step: the failing step counts
+        assert res["live"][i, :t + 1].all() and not res["live"][i, t + 1:].any()
     away = np.array([[-0.9, 0.0, np.pi]], np.float32)       # heading out of the box, away from the disc
     res = ev.closed_loop(straight, None, params, cfg, away, jax.random.PRNGKey(0), failure="obstacle",
                          image_size=32, steps=20)
