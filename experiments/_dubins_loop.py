@@ -189,14 +189,24 @@ def evaluate(out: Path, name: str, gt, world_model, value, failure: str, sizes: 
     key = jax.random.PRNGKey(1000 + seed)
     t0 = time.perf_counter()
     memo = _Memo(shared)
+    parts = {}    # seconds of each part of the monitor computed in this call (a shared part reused: absent)
+
+    def timed(part, make):
+        def run():
+            t = time.perf_counter()
+            out = jax.block_until_ready(make())
+            parts[part] = time.perf_counter() - t
+            return out
+        return run
+
     states = ev.evaluation_states(sizes.eval_xy, sizes.eval_theta)
     grid = (sizes.eval_xy, sizes.eval_theta, sizes.image_size, failure, seed)
-    feat = memo(("feat", grid), (world_model,), lambda: get_feat(ev.encode_states(
-        wm_params, wm_config, jnp.asarray(states), key, failure=failure, image_size=sizes.image_size)))
-    q = np.asarray(jax.jit(q_fn)(q_params, feat))
+    feat = memo(("feat", grid), (world_model,), timed("grid_latents", lambda: get_feat(ev.encode_states(
+        wm_params, wm_config, jnp.asarray(states), key, failure=failure, image_size=sizes.image_size))))
+    q = np.asarray(timed("q", lambda: jax.jit(q_fn)(q_params, feat))())
     v = q.max(-1)
-    lz = memo(("lz", grid), (world_model,), lambda: np.asarray(jax.jit(world_model.failure_margin)(feat)))
-    gt_v = memo(("gt_v", grid), (gt,), lambda: np.asarray(gt.value(jnp.asarray(states))))
+    lz = memo(("lz", grid), (world_model,), timed("l_z", lambda: np.asarray(jax.jit(world_model.failure_margin)(feat))))
+    gt_v = memo(("gt_v", grid), (gt,), timed("v_gt", lambda: np.asarray(gt.value(jnp.asarray(states)))))
     metrics = ev.score_monitor(v, gt_v)
     metrics_min = ev.score_monitor(np.minimum(v, lz), gt_v)   # min(l_z, max_a Q): no one-step floor
     per_theta = []
@@ -209,10 +219,10 @@ def evaluate(out: Path, name: str, gt, world_model, value, failure: str, sizes: 
     u = None
     if uncertainty is not None:
         u = memo(("u", grid), (world_model, uncertainty),
-                 lambda: np.asarray(uncertainty.score_all_actions(feat, np.eye(3, dtype=np.float32))))
+                 timed("u", lambda: np.asarray(uncertainty.score_all_actions(feat, np.eye(3, dtype=np.float32)))))
     t_mon = time.perf_counter() - t0
     log(f"[{name}] monitor on {states.shape[0]} grid states: B.Acc {metrics['balanced_accuracy']:.3f} "
-        f"FPR {metrics['fpr']:.3f} ({t_mon:.1f} s)")
+        f"FPR {metrics['fpr']:.3f} ({t_mon:.1f} s: " + ", ".join(f"{k} {x:.1f}" for k, x in parts.items()) + ")")
 
     t0 = time.perf_counter()
     k1, k2, k3, k4 = jax.random.split(jax.random.fold_in(key, 7), 4)
@@ -255,7 +265,7 @@ def evaluate(out: Path, name: str, gt, world_model, value, failure: str, sizes: 
            "wrong_choice_total": wrong_total["rate"] if wrong_total else float("nan"),
            "wrong_choice_challenging": wrong_ch["rate"] if wrong_ch else float("nan"),
            "wrong_choice": {"total": wrong_total, "challenging": wrong_ch},
-           "epsilon": epsilon, "monitor_seconds": t_mon, "rollout_seconds": t_roll,
+           "epsilon": epsilon, "monitor_seconds": t_mon, "monitor_parts_seconds": parts, "rollout_seconds": t_roll,
            "eval_states": int(states.shape[0])}
     return res
 
