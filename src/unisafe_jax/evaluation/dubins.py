@@ -196,7 +196,8 @@ def closed_loop(q_fn: QFn, q_params, wm_params, wm_config, states0, key, *, fail
 
     states0 = np.asarray(states0, np.float32)
     if states0.shape[0] == 0:
-        return {"safe_rate": float("nan"), "num": 0, "safe": np.zeros((0,), bool), "trajectories": None}
+        return {"safe_rate": float("nan"), "num": 0, "safe": np.zeros((0,), bool), "trajectories": None,
+                "actions": None, "live": None}
     margin_failure = failure if margin_failure is None else margin_failure
     safe, trajs, acts, lives = [], [], [], []
     for i in tqdm(range(0, states0.shape[0], chunk), desc=desc, disable=not progress, leave=False):
