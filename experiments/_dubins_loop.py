@@ -239,13 +239,9 @@ def evaluate(out: Path, name: str, gt, world_model, value, failure: str, sizes: 
         roll_ch = ev.closed_loop(q_fn, q_params, wm_params, wm_config, s_ch, k4, failure=failure,
                                  image_size=sizes.image_size, steps=sizes.rollout_steps, progress=progress,
                                  desc=f"{name} challenging")
-    wrong_total = wrong_ch = None
-    if rollouts:
-        wrong_total = ev.choice_errors(gt, s_total, roll_total["trajectories"], roll_total["actions"],
-                                       roll_total["live"], roll_total["safe"]) if roll_total["num"] else None
-        if challenging and roll_ch["num"]:
-            wrong_ch = ev.choice_errors(gt, s_ch, roll_ch["trajectories"], roll_ch["actions"], roll_ch["live"],
-                                        roll_ch["safe"])
+    judge = lambda s0, r: ev.choice_errors(gt, s0, r["trajectories"], r["actions"], r["live"], r["safe"])
+    wrong_total = judge(s_total, roll_total) if roll_total["num"] else None
+    wrong_ch = judge(s_ch, roll_ch) if roll_ch["num"] else None
     t_roll = time.perf_counter() - t0
     if rollouts:
         log(f"[{name}] closed loop: safe {roll_total['safe_rate']:.3f} of {roll_total['num']}, challenging "

@@ -236,3 +236,19 @@ def test_choice_errors_find_the_straight_drive_into_the_disc(gt51, tiny_wm):
     res = ev.closed_loop(straight, None, params, cfg, away, jax.random.PRNGKey(0), failure="obstacle",
                          image_size=32, steps=20)
     assert ev.choice_errors(gt51, away, res["trajectories"], res["actions"], res["live"], res["safe"])["rate"] == 0.0
+
+
+@pytest.mark.parametrize("bad, match", [
+    (dict(trajectories=np.zeros((2, 4, 2))), "trajectories"),
+    (dict(actions=np.zeros((2, 3), np.int32)), "actions and live"),
+    (dict(actions=np.zeros((2, 4), np.float32)), "integer"),
+    (dict(actions=np.full((2, 4), 3)), r"\[0, 3\)"),
+    (dict(states0=np.full((2, 3), np.nan)), "NaN"),
+])
+def test_choice_errors_name_bad_input(bad, match):
+    args = dict(states0=np.zeros((2, 3)), trajectories=np.zeros((2, 4, 3)), actions=np.zeros((2, 4), np.int32),
+                live=np.ones((2, 4), bool))
+    args.update(bad)
+    with pytest.raises(ValueError, match=match):
+        ev.choice_errors(_HalfPlane(), **args)
+

@@ -231,14 +231,27 @@ def choice_errors(gt, states0, trajectories, actions, live, safe=None) -> dict:
     and with ``safe`` (B,): the share of the unsafe rollouts that made one (``of_unsafe``; the rest
     failed with no GT-detectable wrong choice: the ground truth's interpolation at the boundary)."""
     s0 = np.asarray(states0, np.float32)
+    traj, act, live = np.asarray(trajectories, np.float32), np.asarray(actions), np.asarray(live)
+    if s0.ndim != 2 or s0.shape[1] != 3 or traj.ndim != 3 or traj.shape[::2] != (s0.shape[0], 3):
+        raise ValueError(f"choice_errors: need states0 (B, 3) and trajectories (B, T, 3), got {s0.shape} and "
+                         f"{traj.shape}")
+    if act.shape != traj.shape[:2] or live.shape != traj.shape[:2]:
+        raise ValueError(f"choice_errors: actions and live must be (B, T) = {traj.shape[:2]}, got {act.shape} "
+                         f"and {live.shape}")
+    if not np.issubdtype(act.dtype, np.integer):
+        raise ValueError(f"choice_errors: actions must be integer indices, got dtype {act.dtype}")
+    if not (np.isfinite(s0).all() and np.isfinite(traj).all()):
+        raise ValueError("choice_errors: states0 / trajectories contain NaN or inf")
     if s0.shape[0] == 0:
         nan = float("nan")
         return {"rate": nan, "first_step": nan, "first_step_chance": nan, "median_step": nan, "of_unsafe": nan,
                 "num": 0}
-    prev = np.concatenate([s0[:, None], np.asarray(trajectories, np.float32)[:, :-1]], 1)     # (B, T, 3)
+    prev = np.concatenate([s0[:, None], traj[:, :-1]], 1)                                     # (B, T, 3)
     nv = np.asarray(gt.next_values(jnp.asarray(prev.reshape(-1, 3)))).reshape(prev.shape[:2] + (-1,))
-    chosen = np.take_along_axis(nv, np.asarray(actions)[..., None].astype(np.int64), -1)[..., 0]
-    wrong = np.asarray(live, bool) & (nv.max(-1) >= 0.0) & (chosen < 0.0)
+    if act.size and (act.min() < 0 or act.max() >= nv.shape[-1]):
+        raise ValueError(f"choice_errors: actions must lie in [0, {nv.shape[-1]}), got {act.min()} .. {act.max()}")
+    chosen = np.take_along_axis(nv, act[..., None].astype(np.int64), -1)[..., 0]
+    wrong = live.astype(bool) & (nv.max(-1) >= 0.0) & (chosen < 0.0)
     any_wrong = wrong.any(1)
     first = np.argmax(wrong, 1)
     sav0 = nv[:, 0].max(-1) >= 0.0
