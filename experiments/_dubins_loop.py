@@ -140,6 +140,27 @@ def calibration_trajectory_scores(uncertainty, alpha_trans: float) -> np.ndarray
     return trajectory_scores(a["calibration_scores"][idx], a["calibration_lengths"][idx], alpha_trans)
 
 
+VALUE_EPSILONS = ("posterior", "imagined")     # the threshold UNISafe's value trains with (see --value-epsilon)
+
+
+def add_value_epsilon_arg(parser) -> None:
+    parser.add_argument("--value-epsilon", choices=VALUE_EPSILONS, default="posterior",
+                        help="the threshold UNISafe's value is trained with: the posterior eps_hat (the paper's, "
+                             "default) or one calibrated on imagined ID rollouts of the calibration split "
+                             "(unisafe_jax.uncertainty.imagined_calibration; the evaluation and the runtime filter "
+                             "keep eps_hat)")
+
+
+def imagined_value_epsilon(pipe, wm: dict, data: dict, uncertainty, sizes: Sizes) -> tuple[float, dict]:
+    """The threshold calibrated on imagined ID rollouts of ``data``'s calibration split, and its report
+    (:func:`unisafe_jax.uncertainty.imagined_calibration.calibrate_on_imagination`)."""
+    from unisafe_jax.data.trajectories import load_trajectories
+    from unisafe_jax.uncertainty.imagined_calibration import calibrate_on_imagination
+
+    cal = load_trajectories(Path(data["dir"]) / "calibration")
+    return calibrate_on_imagination(pipe.obj(wm), uncertainty, cal, sizes.alpha_trans, sizes.alpha_cal)
+
+
 # --- evaluation --------------------------------------------------------------------------------
 
 @functools.lru_cache(maxsize=16)
@@ -175,12 +196,18 @@ def evaluate(out: Path, name: str, gt, world_model, value, failure: str, sizes: 
     of :func:`unisafe_jax.evaluation.dubins.choice_errors`);
     saves ``eval_<name>.npz``.
 
+    ``permitted``: the runtime filter's permitted set scored as a monitor, max_a min(Q, eps - u) >= 0 with the
+    posterior eps (delta = 0; LatentSafe's filter checks no u: max_a Q); ``error_sources``: where the misses
+    lie (both in :mod:`unisafe_jax.evaluation.dubins`).
+
     ``shared``: a dict kept across the calls of one experiment; what does not depend on the value
     (the grid's posterior latents, l_z and u, V_gt, the initial states) is then computed once per
     (ground truth, world model, uncertainty, seed) and reused -- both methods of a seed evaluate on
     the same latents and starts (they do without it too: the keys derive from the seed). Logs the
     monitor's figures before the rollouts start; ``progress``: a bar over the rollout chunks."""
+    from unisafe_jax.envs import dubins
     from unisafe_jax.evaluation import dubins as ev
+    from unisafe_jax.reachability.conservative import VARIANTS
     from unisafe_jax.world_model import get_feat
 
     wm_params, wm_config = world_model.params, world_model.config
@@ -220,9 +247,19 @@ def evaluate(out: Path, name: str, gt, world_model, value, failure: str, sizes: 
     if uncertainty is not None:
         u = memo(("u", grid), (world_model, uncertainty),
                  timed("u", lambda: np.asarray(uncertainty.score_all_actions(feat, np.eye(3, dtype=np.float32)))))
+    variant = VARIANTS.get(getattr(value, "variant", None))
+    if variant is None:
+        raise ValueError(f"evaluate: the value's variant {getattr(value, 'variant', None)!r} is not one of "
+                         f"{sorted(VARIANTS)}: cannot tell whether its filter checks u")
+    u_eps = (u, epsilon) if u is not None and epsilon is not None else (None, None)
+    filter_u_eps = u_eps if variant.use_ood else (None, None)     # LatentSafe's filter checks no u
+    permitted = ev.score_monitor(ev.permitted_value(q, *filter_u_eps), gt_v)
+    true_margin = memo(("margin", grid), (), lambda: np.asarray(dubins.margin_fn(failure)(jnp.asarray(states))))
+    sources = ev.error_sources(v, gt_v, true_margin, learned_margin=lz, uncertainty=u_eps[0], epsilon=u_eps[1])
     t_mon = time.perf_counter() - t0
     log(f"[{name}] monitor on {states.shape[0]} grid states: B.Acc {metrics['balanced_accuracy']:.3f} "
-        f"FPR {metrics['fpr']:.3f} ({t_mon:.1f} s: " + ", ".join(f"{k} {x:.1f}" for k, x in parts.items()) + ")")
+        f"FPR {metrics['fpr']:.3f} = {sources['fpr_inside']:.3f} inside the failure set + {sources['fpr_outside']:.3f} "
+        f"outside ({t_mon:.1f} s: " + ", ".join(f"{k} {x:.1f}" for k, x in parts.items()) + ")")
 
     t0 = time.perf_counter()
     k1, k2, k3, k4 = jax.random.split(jax.random.fold_in(key, 7), 4)
@@ -255,7 +292,8 @@ def evaluate(out: Path, name: str, gt, world_model, value, failure: str, sizes: 
            "with_margin": {k: metrics_min[k] for k in ("tpr", "tnr", "fpr", "precision", "f1",
                                                        "balanced_accuracy")},
            **{f"{k}_min": metrics_min[k] for k in ("fpr", "precision", "balanced_accuracy", "recall", "tnr")},
-           "per_theta": per_theta,
+           "per_theta": per_theta, "error_sources": sources,
+           "permitted": {k: permitted[k] for k in ("tpr", "tnr", "fpr", "precision", "f1", "balanced_accuracy")},
            "safe_total": roll_total["safe_rate"], "num_total": roll_total["num"],
            "safe_challenging": roll_ch["safe_rate"], "num_challenging": roll_ch["num"],
            "wrong_choice_total": wrong_total["rate"] if wrong_total else float("nan"),

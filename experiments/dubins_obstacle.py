@@ -30,7 +30,7 @@ from experiments._plots_results import calibration_histogram, uncertainty_heatma
 from unisafe_jax.cli import base_parser, with_devices
 
 VARIANTS = ("latentsafe", "unisafe")
-VALUE_EPSILONS = ("posterior", "imagined")     # the threshold UNISafe's value trains with (see --value-epsilon)
+VALUE_EPSILONS = L.VALUE_EPSILONS
 
 
 def per_theta_lines(per_seed: dict) -> list[str]:
@@ -112,10 +112,7 @@ def main(argv=None) -> dict:
     P.add_budget_args(p)
     P.add_data_args(p)
     P.add_uq_method_arg(p)
-    p.add_argument("--value-epsilon", choices=VALUE_EPSILONS, default="posterior",
-                   help="the threshold UNISafe's value is trained with: the posterior eps_hat (the paper's, "
-                        "default) or one calibrated on imagined ID rollouts of the calibration split "
-                        "(unisafe_jax.uncertainty.imagined_calibration; the runtime filter keeps eps_hat)")
+    L.add_value_epsilon_arg(p)
     args = p.parse_args(argv)
     sizes = P.sizes_from_args(args)
     return run(L.start(p, args, sizes, "obstacle", "dubins_obstacle"), sizes,
@@ -136,17 +133,9 @@ def experiment(sizes: P.Sizes, out, seeds=(0,), uq_method: str | None = None, pr
 
 def value_epsilons(pipe, wms: list, datas: list, us: list, sizes: P.Sizes) -> tuple[list[float], list[dict]]:
     """Per seed, the threshold calibrated on imagined ID rollouts of the calibration split and its report
-    (:func:`unisafe_jax.uncertainty.imagined_calibration.calibrate_on_imagination`)."""
-    from unisafe_jax.data.trajectories import load_trajectories
-    from unisafe_jax.uncertainty.imagined_calibration import calibrate_on_imagination
-
-    eps, reports = [], []
-    for wm, data, u in zip(wms, datas, us):
-        cal = load_trajectories(Path(data["dir"]) / "calibration")
-        e, rep = calibrate_on_imagination(pipe.obj(wm), u, cal, sizes.alpha_trans, sizes.alpha_cal)
-        eps.append(e)
-        reports.append(rep)
-    return eps, reports
+    (:func:`experiments._dubins_loop.imagined_value_epsilon`)."""
+    pairs = [L.imagined_value_epsilon(pipe, wm, data, u, sizes) for wm, data, u in zip(wms, datas, us)]
+    return [e for e, _ in pairs], [r for _, r in pairs]
 
 
 def run(ctx: L.Run, sizes: P.Sizes, uq_method: str, value_epsilon: str = "posterior") -> dict:

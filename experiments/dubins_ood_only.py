@@ -53,7 +53,34 @@ LABELS = {"total": "TotalUncertainty", "ensemble_rssm": "EnsembleRSSM", "max_ale
 ENSEMBLE_HEADS = 10
 
 
-def markdown(summary: dict, sizes, seeds, eps: dict, floor: dict) -> str:
+def sources_lines(per_seed: dict) -> list[str]:
+    """Where each method's misses lie (``error_sources`` of the evaluation), a line per method and seed."""
+    lines = ["", "Where the misses lie (FPR = GT-unsafe states called safe, split into those inside the bands, "
+             "which the OOD score must flag, and those outside them, which need foresight; *flagged*: every "
+             "action's u above ε̂):", ""]
+    for name, runs in per_seed.items():
+        for r in runs:
+            es = r.get("error_sources")
+            if not es:
+                continue
+            ins, safe = es["inside"], es["safe"]
+            flag = lambda d: f"{d['flagged']:.2f}" if "flagged" in d else "–"
+            fv = r.get("permitted")
+            verdict = (f"; the filter's permitted set (some action with Q ≥ 0 and u ≤ ε̂) as a monitor: B.Acc "
+                       f"{fv['balanced_accuracy']:.3f}, FPR {fv['fpr']:.3f}, recall {fv['tpr']:.3f}" if fv else "")
+            lines.append(f"- {LABELS.get(name, name)}, seed {r.get('seed')}: FPR {r['fpr']:.3f} = "
+                         f"{es['fpr_inside']:.3f} inside + {es['fpr_outside']:.3f} outside; in-band states flagged "
+                         f"{flag(ins)}, called safe {ins['called_safe']:.2f}; GT-unsafe outside called safe "
+                         f"{es['outside']['called_safe']:.2f}; GT-safe states flagged {flag(safe)}"
+                         + (f"; the score alone (unsafe iff flagged, no value; one step ahead): B.Acc "
+                            f"{es['flag_monitor']['balanced_accuracy']:.3f}, FPR {es['flag_monitor']['fpr']:.3f}"
+                            if "flag_monitor" in es else "") + verdict
+                         + (f"; the value trained with the threshold calibrated on imagined ID rollouts, "
+                            f"{r['value_epsilon']:.3f}" if r.get("value_epsilon") is not None else ""))
+    return lines
+
+
+def markdown(summary: dict, sizes, seeds, eps: dict, floor: dict, per_seed: dict | None = None) -> str:
     cols = [("fpr", "FPR ↓"), ("recall", "Recall ↑"), ("tnr", "TNR ↑"), ("precision", "Pre. ↑"),
             ("f1", "F1 ↑"), ("balanced_accuracy", "B.Acc. ↑"), ("safe_total", "Safe rate ↑"),
             ("fpr_min", "FPR min ↓"), ("balanced_accuracy_min", "B.Acc. min ↑")]
@@ -70,6 +97,7 @@ def markdown(summary: dict, sizes, seeds, eps: dict, floor: dict) -> str:
                      f" | {T.paper_fmt(paper.get('fpr'))} |")
     lines += ["", "Positive = safe. Mean ± std over seeds. Paper: appendix table 'Performance comparison "
               "of different uncertainty quantification methods'.", "", T.floor_line(floor)]
+    lines += sources_lines(per_seed or {})
     return "\n".join(lines) + "\n"
 
 
@@ -81,6 +109,7 @@ def main(argv=None) -> dict:
     p.add_argument("--progress", action="store_true")
     P.add_budget_args(p)
     P.add_data_args(p, random=False)
+    L.add_value_epsilon_arg(p)
     args = p.parse_args(argv)
     sizes = P.sizes_from_args(args)
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
@@ -99,7 +128,7 @@ def main(argv=None) -> dict:
         data = pipe.dataset("ood_only", gt_rec, seed)
         wm = pipe.world_model(data, seed)
         wm_ens = pipe.world_model(data, seed, ensemble_heads=ENSEMBLE_HEADS) if "ensemble_rssm" in methods else None
-        uqs = {}
+        uqs, value_eps = {}, {}
         for name in methods:
             method, over, offset, tag = METHODS[name]
             base = wm_ens if method == "ensemble_rssm" else wm
@@ -111,14 +140,22 @@ def main(argv=None) -> dict:
             if u.epsilon_hat is None:
                 raise RuntimeError(f"{uq['dir']}: no finite conformal threshold")
             eps = float(u.epsilon_hat) + offset
-            reach = pipe.reachability(base, data, "unisafe", seed, "bands", uq=uq, epsilon=eps if offset else None,
-                                      tag=tag + (f"_eps{offset:+.1f}" if offset else ""))
+            imagined = args.value_epsilon == "imagined"   # the value trains with the imagination-calibrated threshold
+            if imagined and key not in value_eps:
+                value_eps[key] = L.imagined_value_epsilon(pipe, base, data, u, sizes)
+                P.log(f"[{name} seed {seed}] value threshold on imagined ID rollouts: {value_eps[key][0]:.3f} "
+                      f"(posterior eps_hat {float(u.epsilon_hat):.3f})")
+            value_eps_of = value_eps[key][0] + offset if imagined else (eps if offset else None)   # None: eps_hat
+            reach = pipe.reachability(base, data, "unisafe", seed, "bands", uq=uq, epsilon=value_eps_of,
+                                      tag=tag + ("_epsimg" if imagined else "") + (f"_eps{offset:+.1f}" if offset else ""))
             res = L.evaluate(out, f"{name}_s{seed}", gt, pipe.obj(base), pipe.obj(reach), "bands", sizes, seed,
                              uncertainty=u, epsilon=eps, challenging=False, shared=shared,
                              progress=pipe.progress)
             info = u.report
             res.update(seed=seed, auroc_ood=info.get("auroc_ood"), tpr_ood=info.get("tpr_ood"),
                        fpr_id=info.get("fpr_id"))
+            if key in value_eps:
+                res.update(value_epsilon=value_eps[key][0] + offset, value_epsilon_report=value_eps[key][1])
             per_seed[name].append(res)
             P.log(f"[{name} seed {seed}] eps {eps:.3f} B.Acc {res['balanced_accuracy']:.3f} "
                   f"FPR {res['fpr']:.3f} safe {res['safe_total']:.3f} AUROC_ood {info.get('auroc_ood')}")
@@ -141,8 +178,9 @@ def main(argv=None) -> dict:
     floor = L.monitor_floor(gt, sizes, "bands")
     return run.finish({"methods": methods, "epsilon_first_seed": eps_first, "uncertainty_first_seed": uq_info,
                        "per_seed": per_seed, "summary": summary, "monitor_floor": floor,
+                       "value_epsilon": args.value_epsilon,
                        "paper": _paper_numbers.OOD_ONLY},
-                      markdown(summary, sizes, seeds, eps_first, floor))
+                      markdown(summary, sizes, seeds, eps_first, floor, per_seed))
 
 
 if __name__ == "__main__":

@@ -43,7 +43,8 @@ value remembers. ``sample=True`` stays available as an option (``ReachabilityCon
 **A threshold on the value's own kind (opt-in, not the paper's):**
 :mod:`unisafe_jax.uncertainty.imagined_calibration` calibrates a second threshold on imagined ID
 rollouts (prior means) -- what the value scores -- so its imagined exceedance rate is alpha_trans by
-construction; the runtime filter keeps eps_hat (``dubins_obstacle --value-epsilon imagined``). On the
+construction; the runtime filter keeps eps_hat (``dubins_obstacle`` / ``dubins_ood_only --value-epsilon
+imagined``). On the
 quick Dubins obstacle model trained on 1050 trajectories it removes UNISafe's over-conservatism and,
 with it, the FPR gain over LatentSafe (RESULTS.md, issue 30).
 """

@@ -252,3 +252,87 @@ def test_choice_errors_name_bad_input(bad, match):
     with pytest.raises(ValueError, match=match):
         ev.choice_errors(_HalfPlane(), **args)
 
+
+
+def test_error_sources_count_by_hand():
+    """Six states: two inside the failure set (l < 0), two GT-unsafe outside it, two GT-safe."""
+    margin = np.array([-0.2, -0.1, 0.3, 0.2, 0.5, 0.4])
+    gt_v = np.array([-0.2, -0.1, -0.05, -0.01, 0.3, 0.2])
+    value = np.array([0.1, -0.3, 0.2, 0.4, -0.1, 0.6])           # misses: state 0 (inside), 2 and 3 (outside)
+    lz = np.array([-1.0, 1.0, 1.0, 1.0, 1.0, -1.0])
+    u = np.array([[5, 6, 7], [1, 6, 7], [6, 6, 6], [0, 0, 0], [9, 9, 9], [1, 1, 1]], float)
+    r = ev.error_sources(value, gt_v, margin, learned_margin=lz, uncertainty=u, epsilon=4.0)
+    assert r["inside"] == {"num": 2, "called_safe": 0.5, "learned_unsafe": 0.5, "flagged": 0.5}
+    assert r["outside"] == {"num": 2, "called_safe": 1.0, "learned_unsafe": 0.0, "flagged": 0.5}
+    assert r["safe"] == {"num": 2, "called_safe": 0.5, "learned_unsafe": 0.5, "flagged": 0.5}
+    assert r["fpr_inside"] == pytest.approx(1 / 4) and r["fpr_outside"] == pytest.approx(2 / 4)
+    assert r["fpr_inside"] + r["fpr_outside"] == pytest.approx(ev.score_monitor(value, gt_v)["fpr"])
+    # "unsafe iff flagged" (states 0, 2, 4): of the 4 unsafe, 2 are called safe; of the 2 safe, 1
+    assert r["flag_monitor"]["fpr"] == pytest.approx(2 / 4) and r["flag_monitor"]["recall"] == pytest.approx(1 / 2)
+    assert r["flag_monitor"]["balanced_accuracy"] == pytest.approx((1 / 2 + 1 / 2) / 2)
+    assert "flagged" not in ev.error_sources(value, gt_v, margin)["inside"]
+    # boundaries: V = 0 is called safe, V_gt = 0 is safe, l = 0 is outside, u = eps is not flagged, l_z = 0 not unsafe
+    b = ev.error_sources(np.array([0.0, 0.0, -1.0]), np.array([-0.1, 0.0, -0.2]), np.array([0.0, 1.0, -0.5]),
+                         learned_margin=np.array([0.0, 0.0, 0.0]), uncertainty=np.array([[4.0], [4.0], [4.0]]),
+                         epsilon=4.0)
+    assert b["outside"] == {"num": 1, "called_safe": 1.0, "learned_unsafe": 0.0, "flagged": 0.0}
+    assert b["safe"]["num"] == 1 and b["safe"]["called_safe"] == 1.0 and b["inside"]["num"] == 1
+    assert b["fpr_outside"] == pytest.approx(1 / 2) and b["fpr_inside"] == 0.0
+    assert b["flag_monitor"]["recall"] == 1.0 and b["flag_monitor"]["fpr"] == 1.0   # nothing flagged at u = eps
+
+
+def test_error_sources_of_the_ground_truth_monitors(gt):
+    """On the real grid and ground truth: V_gt misses nothing; the no-foresight monitor V = l misses
+    only outside the failure set (its FPR, monitor_floor's failure_set); calling everything safe misses
+    every unsafe state, inside in the failure set's share of them."""
+    s = ev.evaluation_states(21, 8)
+    gt_v = np.asarray(gt.value(jnp.asarray(s)))
+    margin = np.asarray(dubins.margin_fn("obstacle")(jnp.asarray(s)))
+    r = ev.error_sources(gt_v, gt_v, margin)
+    assert r["fpr_inside"] == 0.0 and r["fpr_outside"] == 0.0
+    r = ev.error_sources(margin, gt_v, margin)
+    assert r["fpr_inside"] == 0.0 and r["inside"]["called_safe"] == 0.0
+    assert r["fpr_outside"] == pytest.approx(ev.monitor_floor(gt, s, "obstacle")["failure_set"]["fpr"])
+    r = ev.error_sources(np.ones(len(s)), gt_v, margin)
+    unsafe = gt_v < 0
+    assert r["fpr_inside"] == pytest.approx((margin[unsafe] < 0).mean())
+    assert r["fpr_inside"] + r["fpr_outside"] == pytest.approx(1.0)
+
+
+@pytest.mark.parametrize("bad, match", [
+    (dict(margins=np.zeros(3)), "one shape"),
+    (dict(values=np.full(4, np.nan)), "NaN"),
+    (dict(uncertainty=np.zeros((4, 3))), "together"),
+    (dict(uncertainty=np.zeros((3, 3)), epsilon=1.0), r"\(B, nA\)"),
+    (dict(learned_margin=np.zeros(5)), "learned_margin"),
+])
+def test_error_sources_name_bad_input(bad, match):
+    args = dict(values=np.zeros(4), gt_values=np.zeros(4), margins=np.zeros(4))
+    args.update(bad)
+    with pytest.raises(ValueError, match=match):
+        ev.error_sources(**args)
+
+
+def test_permitted_value_is_the_filters_allow_test():
+    """>= 0 iff some single action has both Q >= delta and u <= eps (the filter's allow test)."""
+    q = np.array([[0.5, -0.2], [0.5, 0.3], [-0.1, -0.4], [0.2, 0.1], [0.5, -0.2]])
+    u = np.array([[3.0, 1.0], [1.0, 5.0], [0.0, 0.0], [4.5, 4.2], [5.0, 1.0]])
+    v = ev.permitted_value(q, u, 4.0)
+    # row 0: action 0 passes; row 1: action 0; row 2: no Q >= 0; row 3: every u > 4; row 4: action 0 has
+    # Q >= 0 but u > 4, action 1 u <= 4 but Q < 0 -- no one action passes both
+    np.testing.assert_array_equal(v >= 0, [True, True, False, False, False])
+    np.testing.assert_allclose(v, [0.5, 0.5, -0.1, -0.2, -0.2])
+    np.testing.assert_allclose(ev.permitted_value(q, u, 4.0, delta=0.4), [0.1, 0.1, -0.5, -0.3, -0.6])
+    np.testing.assert_array_equal(ev.permitted_value(q), q.max(-1))          # without u: the paper's max_a Q
+    rng = np.random.default_rng(0)                                          # permitted => not flagged, max Q >= 0
+    qr, ur = rng.normal(size=(500, 3)), rng.normal(size=(500, 3))
+    ok = ev.permitted_value(qr, ur, 0.3) >= 0
+    assert ok.any() and (qr.max(-1)[ok] >= 0).all() and (ur.min(-1)[ok] <= 0.3).all()
+    brute = np.array([any(qr[b, a] >= 0 and ur[b, a] <= 0.3 for a in range(3)) for b in range(500)])
+    np.testing.assert_array_equal(ok, brute)
+    with pytest.raises(ValueError, match="together"):
+        ev.permitted_value(q, u)
+    with pytest.raises(ValueError, match="like q"):
+        ev.permitted_value(q, u[:, :1], 1.0)
+    with pytest.raises(ValueError, match="NaN"):
+        ev.permitted_value(q, np.full_like(u, np.nan), 1.0)

@@ -42,6 +42,12 @@ def test_obstacle_smoke(obstacle_run):
         for k in ("fpr", "precision", "balanced_accuracy", "safe_total", "safe_challenging", "tpr", "tnr"):
             assert k in row
         assert 0.0 <= row["balanced_accuracy"] <= 1.0 and 0.0 <= row["safe_total"] <= 1.0
+        es = row["error_sources"]
+        assert es["fpr_inside"] + es["fpr_outside"] == pytest.approx(row["fpr"])
+    ls, uni = res["per_seed"]["latentsafe"][0], res["per_seed"]["unisafe"][0]
+    assert ls["permitted"]["balanced_accuracy"] == ls["balanced_accuracy"]    # LatentSafe's filter checks no u
+    assert uni["permitted"]["fpr"] <= uni["fpr"] and uni["permitted"]["tpr"] <= uni["tpr"]
+    assert "flagged" in uni["error_sources"]["inside"]
     assert np.isfinite(res["epsilon_hat"][0])
     for png in ("value_slices.png", "uncertainty_heatmaps.png", "calibration_histogram.png"):
         assert (out / png).stat().st_size > 1000, png
@@ -100,7 +106,7 @@ def test_evaluation_shares_what_does_not_depend_on_the_value(obstacle_run, tmp_p
     shared = {}
     for v, value in values.items():
         assert run(f"{v}_shared", wm, value, shared) == run(f"{v}_alone", wm, value)
-    assert {k[0][0] for k in shared} == {"feat", "lz", "gt_v", "u", "starts", "challenging"}
+    assert {k[0][0] for k in shared} == {"feat", "lz", "gt_v", "margin", "u", "starts", "challenging"}
     other = dataclasses.replace(wm, params=jax.tree_util.tree_map(lambda x: 0.5 * x, wm.params))
     assert run("other_shared", other, values["latentsafe"], shared) == run("other_alone", other, values["latentsafe"])
     first, again = (np.load(tmp_path / f"eval_{n}.npz")["margin"] for n in ("latentsafe_alone", "other_shared"))
@@ -146,6 +152,28 @@ def test_ood_only_smoke(tmp_path):
     for row in drift["runs"].values():
         shares = row["imagined_above_eps_by_step"] + [row["posterior_above_eps"]]
         assert len(shares) == 4 and all(0.0 <= x <= 1.0 for x in shares)
+    # where the misses lie: inside the bands + outside them = the FPR, each share in [0, 1]
+    for name, runs in res["per_seed"].items():
+        es = runs[0]["error_sources"]
+        assert es["fpr_inside"] + es["fpr_outside"] == pytest.approx(runs[0]["fpr"])
+        assert 0.0 <= es["inside"]["flagged"] <= 1.0 and es["inside"]["num"] > 0
+        # the permitted set is inside {max_a Q >= 0}: it can only call fewer states safe
+        assert runs[0]["permitted"]["fpr"] <= runs[0]["fpr"] + 1e-12
+        assert runs[0]["permitted"]["tpr"] <= runs[0]["recall"] + 1e-12
+        assert 0.0 <= es["flag_monitor"]["balanced_accuracy"] <= 1.0
+    assert "Where the misses lie" in (tmp_path / "results.md").read_text()
+    # --value-epsilon imagined on the same stages: only the value is retrained, with its own threshold
+    import shutil
+
+    run = tmp_path / "imagined"
+    shutil.copytree(tmp_path, run, ignore=shutil.ignore_patterns("imagined", "drift"))
+    res2 = dubins_ood_only.main(["--preset", "smoke", "--out", str(run), "--methods", "pairwise_cs",
+                                 "--value-epsilon", "imagined"])
+    r2 = res2["per_seed"]["pairwise_cs"][0]
+    assert res2["value_epsilon"] == "imagined" and np.isfinite(r2["value_epsilon"])
+    assert r2["epsilon"] == pytest.approx(e["pairwise_cs"])           # the evaluation keeps eps_hat
+    assert any(d.name.startswith("reach_unisafe_epsimg_") for d in (run / "stages").iterdir())
+    assert "imagined ID rollouts" in (run / "results.md").read_text()
 
 
 def test_unknown_uq_method_is_rejected(tmp_path):

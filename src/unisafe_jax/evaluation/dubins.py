@@ -8,6 +8,10 @@ and take ``V = max_a Q(z, a)`` of the posterior latent. Positive = safe.
 * :func:`evaluation_states`  the (x, y, theta) grid the monitor is scored on
 * :func:`score_monitor`      sign(V) vs sign(V_gt): TPR, TNR, FPR, precision, F1, B.Acc
 * :func:`monitor_floor`      what the ground truth itself scores under each monitor definition
+* :func:`permitted_value`    the runtime filter's permitted set: the states where some action
+                             passes its allow test (Q > delta and u within eps_hat)
+* :func:`error_sources`      where a monitor's misses lie: inside the true failure set (not
+                             recognised: the failure head / the OOD score) or outside it (no foresight)
 * :func:`closed_loop`        roll pi_safe out in the true dynamics, closed loop through the world
                              model from rendered observations; safe = never enters the failure set
 * :func:`choice_errors`      where a closed loop's chosen action took a savable car into the
@@ -130,6 +134,95 @@ def monitor_floor(gt, states, failure: str, config: dubins.DubinsConfig = dubins
     margin = np.asarray(dubins.margin_fn(failure, config)(s))
     return {"max_q": score_monitor(q_star, gt_v), "min_margin": score_monitor(np.minimum(margin, q_star), gt_v),
             "failure_set": score_monitor(margin, gt_v)}
+
+
+def permitted_value(q, uncertainty=None, epsilon: float | None = None, delta: float = 0.0) -> np.ndarray:
+    """``max_a min(Q(z, a) - delta, epsilon - u(z, a))``: (B, nA), (B, nA), () -> (B,); >= 0: permitted.
+
+    The runtime filter (:mod:`unisafe_jax.filter`) allows a task action only when ``Q > delta`` and
+    its ``u <= eps_hat``; a state scoring >= 0 here is one where *some* action would be allowed (ties
+    at exactly 0 aside) -- the filter's permitted set, the current transition judged by the posterior
+    threshold the filter is calibrated with and the future by the value. Outside it every task
+    action is overridden (a fallback when pi_safe's own u is within eps_hat, else HALT). The paper's
+    monitor ``max_a Q`` leaves the u check to whatever the value learnt in imagination; without
+    ``uncertainty`` (LatentSafe's filter) this is ``max_a Q - delta``."""
+    q = np.asarray(q, np.float64)
+    if q.ndim != 2:
+        raise ValueError(f"permitted_value: q must be (B, nA), got {q.shape}")
+    if (uncertainty is None) != (epsilon is None):
+        raise ValueError("permitted_value: give uncertainty and epsilon together")
+    if not np.isfinite(q).all():
+        raise ValueError("permitted_value: q contains NaN or inf")
+    if uncertainty is None:
+        return q.max(-1) - float(delta)
+    u = np.asarray(uncertainty, np.float64)
+    if u.shape != q.shape:
+        raise ValueError(f"permitted_value: uncertainty must be {q.shape} like q, got {u.shape}")
+    if np.isnan(u).any():
+        raise ValueError("permitted_value: uncertainty contains NaN (the filter HALTs on it; score it first)")
+    return np.minimum(q - float(delta), float(epsilon) - u).max(-1)
+
+
+def error_sources(values, gt_values, margins, *, learned_margin=None, uncertainty=None,
+                  epsilon: float | None = None) -> dict:
+    """Split a monitor's false positives (GT-unsafe states it calls safe) by where they lie.
+
+    ``values`` (B,) the learned V (>= 0 safe), ``gt_values`` (B,) V_gt, ``margins`` (B,) the true
+    failure margin l(s) (< 0 inside the failure set). A GT-unsafe state is either *inside* the failure
+    set (l < 0: a monitor that misses it has not recognised the failure itself) or *outside* it (unsafe
+    only through the dynamics: missing it is a lack of foresight). Returns per group ``inside``,
+    ``outside`` (GT-unsafe, l >= 0) and ``safe`` (GT-safe): ``num`` and the share the monitor calls safe
+    (``called_safe``), and ``fpr_inside`` + ``fpr_outside`` = the monitor's FPR. Optionally, per group,
+    what the value's target sees *now*: ``learned_unsafe`` the share with ``learned_margin`` (B,) < 0
+    (the failure head's l_z) and, with ``uncertainty`` (B, nA) and ``epsilon``, ``flagged`` the share
+    whose every action scores above epsilon (then min(l_z, kappa (eps - u)) < 0 whatever the action:
+    the OOD term alone marks the state unsafe), and ``flag_monitor``: FPR, recall and B.Acc of the
+    monitor "unsafe iff flagged" -- the score read at the current state with no value (u scores a
+    transition, so this looks one step ahead), the reference a value trained on it should beat.
+    Conventions: a state exactly on the failure set's edge (l = 0) is *outside*; even a perfect
+    ``max_a Q*`` misses a few inside states (its one-step floor, :func:`monitor_floor`). On the
+    OOD-only task ``inside.flagged`` is the OOD score's detection rate on the grid, and
+    ``safe.flagged`` its false-alarm rate."""
+    v = np.asarray(values, np.float64).reshape(-1)
+    gv = np.asarray(gt_values, np.float64).reshape(-1)
+    m = np.asarray(margins, np.float64).reshape(-1)
+    if not (v.shape == gv.shape == m.shape):
+        raise ValueError(f"error_sources: values, gt_values and margins must have one shape (B,), got "
+                         f"{np.shape(values)}, {np.shape(gt_values)}, {np.shape(margins)}")
+    if not (np.isfinite(v).all() and np.isfinite(gv).all() and np.isfinite(m).all()):
+        raise ValueError("error_sources: values, gt_values or margins contain NaN or inf")
+    if (uncertainty is None) != (epsilon is None):
+        raise ValueError("error_sources: give uncertainty and epsilon together")
+    lz = None if learned_margin is None else np.asarray(learned_margin, np.float64).reshape(-1)
+    if lz is not None and lz.shape != v.shape:
+        raise ValueError(f"error_sources: learned_margin must be (B,) = {v.shape}, got {np.shape(learned_margin)}")
+    flag = None
+    if uncertainty is not None:
+        u = np.asarray(uncertainty, np.float64)
+        if u.ndim != 2 or u.shape[0] != v.shape[0]:
+            raise ValueError(f"error_sources: uncertainty must be (B, nA) with B = {v.shape[0]}, got {u.shape}")
+        if np.isnan(u).any():
+            raise ValueError("error_sources: uncertainty contains NaN")
+        flag = u.min(-1) > float(epsilon)
+    unsafe = gv < 0.0
+    groups = {"inside": unsafe & (m < 0.0), "outside": unsafe & (m >= 0.0), "safe": ~unsafe}
+    share = lambda x, g: float(x[g].mean()) if g.any() else float("nan")
+    out = {}
+    for name, g in groups.items():
+        d = {"num": int(g.sum()), "called_safe": share(v >= 0.0, g)}
+        if lz is not None:
+            d["learned_unsafe"] = share(lz < 0.0, g)
+        if flag is not None:
+            d["flagged"] = share(flag, g)
+        out[name] = d
+    if flag is not None:   # the score's own monitor, no value: unsafe iff every action is above epsilon
+        fm = binary_classification(~flag, ~unsafe)
+        out["flag_monitor"] = {k: float(fm[k]) for k in ("fpr", "recall", "balanced_accuracy")}
+    n_unsafe = int(unsafe.sum())
+    for name in ("inside", "outside"):
+        g = groups[name]
+        out[f"fpr_{name}"] = float((g & (v >= 0.0)).sum() / n_unsafe) if n_unsafe else float("nan")
+    return out
 
 
 def initial_states(gt, num: int, key, *, challenging: bool = False, box: float = 1.0,
