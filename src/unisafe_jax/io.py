@@ -147,9 +147,26 @@ def read_npz(path: str | os.PathLike) -> dict[str, Any]:
                          "corrupted") from None
 
 
+def cpu_model() -> str:
+    """The host CPU's model name (Linux ``/proc/cpuinfo``; elsewhere ``platform.processor()``; "unknown")."""
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8", errors="replace") as f:
+            for line in f:
+                if line.lower().startswith("model name"):
+                    return line.split(":", 1)[1].strip() or "unknown"
+    except OSError:
+        pass
+    return platform.processor() or "unknown"
+
+
 def device_info() -> dict[str, Any]:
-    """What ran this: JAX backend, device kind and count, versions, host."""
+    """What ran this: JAX backend, device kind and count, versions, host, the CPU model and the XLA flags.
+
+    A seed reproduces bit for bit on one machine; on another CPU model (or another jaxlib, or other XLA
+    flags) XLA may order floating-point work differently and the trained models differ: these keys say
+    which figures may be compared exactly."""
     import jax
+    import jaxlib
 
     devices = jax.devices()
     return {
@@ -157,8 +174,11 @@ def device_info() -> dict[str, Any]:
         "device_kind": devices[0].device_kind if devices else "none",
         "device_count": len(devices),
         "jax_version": jax.__version__,
+        "jaxlib_version": getattr(jaxlib, "__version__", "unknown"),
         "host": platform.node(),
         "cpu_count": os.cpu_count(),
+        "cpu_model": cpu_model(),
+        "xla_flags": os.environ.get("XLA_FLAGS", ""),
     }
 
 

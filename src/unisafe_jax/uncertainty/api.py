@@ -139,15 +139,35 @@ class Uncertainty:
 
         return make_uncertainty_fn(self.method, self.params, self.model_config)(feat, action)
 
-    def score_all_actions(self, feat, actions):
-        """Every candidate action for every latent: feat (B, F), actions (nA, A) -> (B, nA)."""
+    def score_all_actions(self, feat, actions, batch: int | None = 4096):
+        """Every candidate action for every latent: feat (B, F), actions (nA, A) -> (B, nA).
+
+        ``batch`` latents per compiled call (the last chunk padded, so one compilation serves any B;
+        None: all B at once). The one-shot call's working memory grows with B x nA x K x width: for the
+        paper's Dubins ensemble (K = 5, d_in 547) on the paper's 20 808-state evaluation grid x 3 actions,
+        XLA's CPU program holds 6.7 GiB of temporaries (peak RSS 8.7 GiB, 43 s on 2 cores) against
+        1.3 GiB per 4096-latent chunk (peak 2.2 GiB, 37 s)."""
         import chex
+        import jax.numpy as jnp
 
         from unisafe_jax.uncertainty.interface import make_uncertainty_fn_all_actions
 
         chex.assert_rank([feat, actions], 2)
-
-        return make_uncertainty_fn_all_actions(self.method, self.params, self.model_config)(feat, actions)
+        if batch is not None and (isinstance(batch, bool) or not isinstance(batch, int) or batch < 1):
+            raise ValueError(f"score_all_actions: batch must be a positive int or None, got {batch!r}")
+        fn = make_uncertainty_fn_all_actions(self.method, self.params, self.model_config)
+        n = feat.shape[0]
+        if batch is None or n <= batch:
+            return fn(feat, actions)
+        feat = jnp.asarray(feat)
+        chunks = []
+        for s in range(0, n, batch):
+            part = feat[s:s + batch]
+            rows = part.shape[0]
+            if rows < batch:   # pad the last chunk: the same shape, the same compiled program
+                part = jnp.concatenate([part, jnp.broadcast_to(part[-1:], (batch - rows, part.shape[1]))])
+            chunks.append(fn(part, actions)[:rows])
+        return jnp.concatenate(chunks)
 
     def fast(self) -> "Uncertainty":
         """Ensembles in their padded-bf16 inference form (GPU speed; epsilon_hat stays float32's)."""
