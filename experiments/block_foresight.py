@@ -37,6 +37,7 @@ import numpy as np
 
 from unisafe_jax.cli import add_recompute_arg, base_parser, ensure_out_dir, stage_policy, with_devices
 from unisafe_jax.envs.blocks.cpu import configure_mjx_cpu
+from unisafe_jax.io import device_line
 from unisafe_jax.stages import StageMismatchError
 
 DEFAULT_STEPS = "5,20,40,50,54,56,58,60,62,64,66,70"
@@ -176,7 +177,7 @@ def markdown(res: dict) -> str:
         for name, r in res["intervention"].items():
             lines.append(f"| {name} | {r['caught']:.2f} of {r['doomed']} | {r['lead_median']:.0f} | "
                          f"{r['false_alarm']:.2f} of {r['future_safe']} | {r['false_alarm_step_median']:.0f} |")
-    lines += ["", f"{res['seconds']:.0f} s; device {res['device'].get('device', res['device'])}."]
+    lines += ["", f"{res['seconds']:.0f} s; device {device_line(res['device'])}."]
     return "\n".join(lines) + "\n"
 
 

@@ -33,7 +33,7 @@ from experiments import _blocks_tables as T
 from experiments import _budget_blocks
 from unisafe_jax.cli import base_parser, ensure_out_dir, with_devices
 from unisafe_jax.envs.blocks.cpu import configure_mjx_cpu
-from unisafe_jax.io import device_info
+from unisafe_jax.io import device_info, device_line
 
 PENALTY_SCORE = "pairwise_cs"    # nonnegative (log |JRD| is negative where members agree: a bonus)
 FILTER_SCORE = "jrd_abs"         # the UNISafe filter of Table 8 (the paper's JRD)
@@ -209,7 +209,7 @@ def markdown(results: dict) -> str:
              f"preset `{results['preset']}`, seed {results['seed']}, {s.eval_envs} initial conditions, "
              f"{s.max_steps}-step episodes, {s.image_size}² cameras; dataset from the `{results['data_policy']}` "
              f"policy; penalty λ = {results['penalty']:g} on u / s ({results['penalty_score']}); filter "
-             f"{results['filter_score']}, δ = {s.delta}; device {results['device'].get('device', results['device'])}; "
+             f"{results['filter_score']}, δ = {s.delta}; device {device_line(results['device'])}; "
              f"{results['seconds']['total']:.0f} s in all.", "",
              "| task policy / filter | safe success | failure | incompletion | filtered (%) | HALT rate | seq. length | "
              "model error | paper: success / failure / incompl. / filtered / seq. length / model error |",

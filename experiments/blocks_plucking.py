@@ -32,7 +32,7 @@ from experiments import _blocks_tables as T
 from experiments import _budget_blocks
 from unisafe_jax.cli import base_parser, ensure_out_dir, with_devices
 from unisafe_jax.envs.blocks.cpu import configure_mjx_cpu
-from unisafe_jax.io import device_info
+from unisafe_jax.io import device_info, device_line
 
 # Paper: Table "Rollout Results on Block Plucking" (Normal, DreamerV3 task policy) and the
 # additional Normal / Hard table (Dreamer, Diffusion Policy rows). Figures carried over as facts.
@@ -139,7 +139,7 @@ def markdown(results: dict) -> str:
     lines = [f"# Block plucking ({results['setting']}, task policy: {results['policy']})", "",
              f"preset `{results['preset']}`, seed {results['seed']}, {s.eval_envs} initial conditions, "
              f"{s.max_steps}-step episodes, {s.image_size}² cameras, filter δ = {s.delta}; "
-             f"device {results['device'].get('device', results['device'])}; "
+             f"device {device_line(results['device'])}; "
              f"{results['seconds']['total']:.0f} s in all.", "",
              "| method | safe success | failure | incompletion | filtered (%) | HALT rate | seq. length | "
              "model error | paper: success / failure / incompl. / filtered / model error |",

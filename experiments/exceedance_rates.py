@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from unisafe_jax.cli import add_recompute_arg, base_parser, ensure_out_dir, stage_policy, with_devices
+from unisafe_jax.io import device_line
 from unisafe_jax.stages import StageMismatchError
 
 KINDS = {"posterior": "posterior means (calibration's kind)", "posterior_sample": "posterior samples",
@@ -189,7 +190,7 @@ def markdown(res: dict) -> str:
                                f"({pv[name][k]['windows']})") if pv[name][k]["windows"] else "–"
                 lines.append(f"| {name} | {c('future_safe')} | {c('doomed')} |")
         lines.append("")
-    lines.append(f"{res['seconds']:.0f} s; device {res['device'].get('device', res['device'])}.")
+    lines.append(f"{res['seconds']:.0f} s; device {device_line(res['device'])}.")
     return "\n".join(lines) + "\n"
 
 

@@ -45,3 +45,11 @@ def test_cpu_model_without_proc_cpuinfo_falls_back(monkeypatch):
     assert io.cpu_model() == "unknown"
     monkeypatch.setattr(platform, "processor", lambda: "x86_64")
     assert io.cpu_model() == "x86_64"
+
+
+def test_device_line_names_the_machine_and_tolerates_old_records():
+    line = io.device_line({"backend": "cpu", "device_kind": "cpu", "device_count": 1, "cpu_model": "AMD EPYC",
+                           "jax_version": "0.10.2"})
+    assert line == "cpu (cpu x 1; AMD EPYC; jax 0.10.2)"
+    # a results.json written before cpu_model was recorded
+    assert io.device_line({"backend": "gpu", "device_kind": "NVIDIA H100", "device_count": 1}) == "gpu (NVIDIA H100 x 1)"

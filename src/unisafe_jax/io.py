@@ -164,7 +164,8 @@ def device_info() -> dict[str, Any]:
 
     A seed reproduces bit for bit on one machine; on another CPU model (or another jaxlib, or other XLA
     flags) XLA may order floating-point work differently and the trained models differ: these keys say
-    which figures may be compared exactly."""
+    which figures may be compared exactly. ``xla_flags`` is ``XLA_FLAGS`` as set when this is called
+    (the launchers set it before JAX starts; XLA reads it once, at backend start)."""
     import jax
     import jaxlib
 
@@ -180,6 +181,14 @@ def device_info() -> dict[str, Any]:
         "cpu_model": cpu_model(),
         "xla_flags": os.environ.get("XLA_FLAGS", ""),
     }
+
+
+def device_line(info: dict) -> str:
+    """One line for a results.md: ``cpu (cpu x 1; AMD EPYC; jax 0.10.2)`` from :func:`device_info`'s dict
+    (keys it lacks -- results written before they were recorded -- are left out)."""
+    head = f"{info.get('backend', '?')} ({info.get('device_kind', '?')} x {info.get('device_count', '?')}"
+    extra = [x for x in (info.get("cpu_model"), f"jax {info['jax_version']}" if "jax_version" in info else None) if x]
+    return head + "".join(f"; {x}" for x in extra) + ")"
 
 
 # --- one-rename directory replacement -------------------------------------------------------------

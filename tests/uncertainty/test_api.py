@@ -40,7 +40,16 @@ def test_every_chunk_shares_one_compilation():
     assert fn._cache_size() == 1
 
 
-@pytest.mark.parametrize("bad", [0, -3, 2.5, True])
+def test_no_latents_give_an_empty_table_and_numpy_ints_are_a_batch():
+    u = _uncertainty()
+    actions = np.eye(2, dtype=np.float32)
+    assert np.asarray(u.score_all_actions(np.zeros((0, 6), np.float32), actions)).shape == (0, 2)
+    feat = np.random.default_rng(3).normal(size=(11, 6)).astype(np.float32)
+    np.testing.assert_array_equal(np.asarray(u.score_all_actions(feat, actions, batch=np.int64(4))),
+                                  np.asarray(u.score_all_actions(feat, actions, batch=4)))
+
+
+@pytest.mark.parametrize("bad", [0, -3, 2.5, True, "8"])
 def test_a_bad_batch_is_refused(bad):
     with pytest.raises(ValueError, match="batch must be a positive int"):
         _uncertainty().score_all_actions(np.zeros((4, 6), np.float32), np.eye(2, dtype=np.float32), batch=bad)

@@ -18,6 +18,7 @@ saves / loads itself; ensembles, spline flows and EnsembleRSSM sit behind the on
 from __future__ import annotations
 
 import dataclasses
+import operator
 import time
 from pathlib import Path
 from typing import Any
@@ -139,22 +140,29 @@ class Uncertainty:
 
         return make_uncertainty_fn(self.method, self.params, self.model_config)(feat, action)
 
-    def score_all_actions(self, feat, actions, batch: int | None = 4096):
+    def score_all_actions(self, feat, actions, batch: int | None = 2048):
         """Every candidate action for every latent: feat (B, F), actions (nA, A) -> (B, nA).
 
         ``batch`` latents per compiled call (the last chunk padded, so one compilation serves any B;
         None: all B at once). The one-shot call's working memory grows with B x nA x K x width: for the
-        paper's Dubins ensemble (K = 5, d_in 547) on the paper's 20 808-state evaluation grid x 3 actions,
-        XLA's CPU program holds 6.7 GiB of temporaries (peak RSS 8.7 GiB, 43 s on 2 cores) against
-        1.3 GiB per 4096-latent chunk (peak 2.2 GiB, 37 s)."""
+        Dubins pipeline's ensemble (K = 10, d_in 547) on the paper's 20 808-state evaluation grid x 3
+        actions, XLA's CPU program needs 25.1 GiB of temporaries (more than a 24-GiB machine has) against
+        2.5 GiB per 2048-latent chunk; with K = 5, peak RSS 8.7 GiB in one call against 2.2 GiB in
+        4096-latent chunks (43 / 37 s on 2 cores)."""
         import chex
         import jax.numpy as jnp
 
         from unisafe_jax.uncertainty.interface import make_uncertainty_fn_all_actions
 
         chex.assert_rank([feat, actions], 2)
-        if batch is not None and (isinstance(batch, bool) or not isinstance(batch, int) or batch < 1):
-            raise ValueError(f"score_all_actions: batch must be a positive int or None, got {batch!r}")
+        if batch is not None:
+            try:
+                ok = not isinstance(batch, bool) and operator.index(batch) >= 1
+            except TypeError:
+                ok = False
+            if not ok:
+                raise ValueError(f"score_all_actions: batch must be a positive int or None, got {batch!r}")
+            batch = operator.index(batch)
         fn = make_uncertainty_fn_all_actions(self.method, self.params, self.model_config)
         n = feat.shape[0]
         if batch is None or n <= batch:

@@ -110,8 +110,8 @@ def _jitted_all_actions(method: str, config: Any) -> Callable:
     @jax.jit
     def all_actions(p, z, actions):
         b, na = z.shape[0], actions.shape[0]
-        zz = jnp.broadcast_to(z[:, None, :], (b, na, z.shape[1])).reshape(b * na, -1)
-        aa = jnp.broadcast_to(actions[None], (b, na, actions.shape[1])).reshape(b * na, -1)
+        zz = jnp.broadcast_to(z[:, None, :], (b, na, z.shape[1])).reshape(b * na, z.shape[1])
+        aa = jnp.broadcast_to(actions[None], (b, na, actions.shape[1])).reshape(b * na, actions.shape[1])
         return pure(p, zz, aa).reshape(b, na)
     return all_actions
 
