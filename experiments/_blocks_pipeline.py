@@ -207,10 +207,9 @@ def log(msg: str) -> None:
 
 
 def _key_of(config) -> dict:
-    from experiments._dubins_pipeline import IMPLEMENTATION_FIELDS
+    from experiments._dubins_pipeline import _key_of as key_of
 
-    d = dataclasses.asdict(config) if dataclasses.is_dataclass(config) else dict(config)
-    return {k: v for k, v in d.items() if k not in IMPLEMENTATION_FIELDS}
+    return key_of(config)
 
 
 def _obs_spec(image_size: int):

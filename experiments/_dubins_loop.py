@@ -140,15 +140,31 @@ def calibration_trajectory_scores(uncertainty, alpha_trans: float) -> np.ndarray
     return trajectory_scores(a["calibration_scores"][idx], a["calibration_lengths"][idx], alpha_trans)
 
 
-VALUE_EPSILONS = ("posterior", "imagined")     # the threshold UNISafe's value trains with (see --value-epsilon)
+VALUE_EPSILONS = ("posterior", "imagined", "per_kind")   # the threshold(s) UNISafe's value trains with (--value-epsilon)
 
 
 def add_value_epsilon_arg(parser) -> None:
     parser.add_argument("--value-epsilon", choices=VALUE_EPSILONS, default="posterior",
                         help="the threshold UNISafe's value is trained with: the posterior eps_hat (the paper's, "
-                             "default) or one calibrated on imagined ID rollouts of the calibration split "
-                             "(unisafe_jax.uncertainty.imagined_calibration; the evaluation and the runtime filter "
-                             "keep eps_hat)")
+                             "default), one calibrated on imagined ID rollouts of the calibration split "
+                             "(imagined; unisafe_jax.uncertainty.imagined_calibration), or per_kind: each latent kind "
+                             "against its own kind's threshold -- eps_hat for a rollout's first transition, scored at "
+                             "its posterior start, the imagined one for the imagined transitions "
+                             "(ReachabilityConfig.start_epsilon). The evaluation and the runtime filter keep eps_hat")
+
+
+def value_epsilon_stage(value_epsilon: str, imagined_eps: float | None, eps_hat: float) -> tuple[float | None, dict, str]:
+    """What UNISafe's DDQN stage gets for ``--value-epsilon``: (epsilon or None for eps_hat, config overrides,
+    stage tag)."""
+    if value_epsilon not in VALUE_EPSILONS:
+        raise ValueError(f"unknown value_epsilon {value_epsilon!r}; choose one of {VALUE_EPSILONS}")
+    if value_epsilon == "posterior":
+        return None, {}, ""
+    if imagined_eps is None:
+        raise ValueError(f"value_epsilon {value_epsilon!r} needs the imagination-calibrated threshold")
+    if value_epsilon == "imagined":
+        return float(imagined_eps), {}, "_epsimg"
+    return float(imagined_eps), {"start_epsilon": float(eps_hat)}, "_epskind"
 
 
 def imagined_value_epsilon(pipe, wm: dict, data: dict, uncertainty, sizes: Sizes) -> tuple[float, dict]:

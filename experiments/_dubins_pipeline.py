@@ -177,13 +177,17 @@ def _short(rec: dict) -> str:
 
 # fields that pick how a stage computes, not what: left out of the cache keys (cached stages stay valid)
 IMPLEMENTATION_FIELDS = ("conv_impl",)
+# options added after stages were cached: left out of the keys while unset (None), so the stages cached
+# before them stay valid; set, they enter the key like any field
+LATER_OPTIONS = ("start_epsilon",)
 
 
 def _key_of(config) -> dict:
     """A cache key of a configuration dataclass (its fields, recursively; :data:`IMPLEMENTATION_FIELDS`
-    left out)."""
+    left out, and :data:`LATER_OPTIONS` while None)."""
     d = dataclasses.asdict(config) if dataclasses.is_dataclass(config) else dict(config)
-    return {k: v for k, v in d.items() if k not in IMPLEMENTATION_FIELDS}
+    return {k: v for k, v in d.items()
+            if k not in IMPLEMENTATION_FIELDS and not (k in LATER_OPTIONS and v is None)}
 
 
 def imagination_data(data_dir: Path):

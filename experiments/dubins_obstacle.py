@@ -141,7 +141,8 @@ def value_epsilons(pipe, wms: list, datas: list, us: list, sizes: P.Sizes) -> tu
 def run(ctx: L.Run, sizes: P.Sizes, uq_method: str, value_epsilon: str = "posterior") -> dict:
     """LatentSafe and UNISafe on every seed of ``ctx``; writes results, pictures and a saved filter.
     ``value_epsilon="imagined"``: UNISafe's value trains with the imagination-calibrated threshold
-    (one DDQN per seed, stage tag ``_epsimg``); the evaluation and the filter keep eps_hat."""
+    (one DDQN per seed, stage tag ``_epsimg``); ``"per_kind"``: that threshold for the imagined transitions and
+    eps_hat for each rollout's first, posterior one (``_epskind``); the evaluation and the filter keep eps_hat."""
     out, seeds, pipe, gt_rec, gt = ctx.out, ctx.seeds, ctx.pipe, ctx.gt_rec, ctx.gt
     per_seed = {v: [] for v in VARIANTS}
     eps_list, evals, cal_scores = [], {}, None
@@ -152,12 +153,14 @@ def run(ctx: L.Run, sizes: P.Sizes, uq_method: str, value_epsilon: str = "poster
     eps_list = [float(u.epsilon_hat) for u in us]
     reaches = {"latentsafe": pipe.reachability_seeds(wms, datas, "latentsafe", seeds, "obstacle")}
     value_eps, value_eps_reports = None, None
-    if value_epsilon == "imagined":
+    if value_epsilon != "posterior":
         value_eps, value_eps_reports = value_epsilons(pipe, wms, datas, us, sizes)
-        for seed, e, e_hat in zip(seeds, value_eps, eps_list):
+        reaches["unisafe"] = []
+        for wm, data, seed, uq, e, e_hat in zip(wms, datas, seeds, uqs, value_eps, eps_list):
             P.log(f"[seed {seed}] value threshold on imagined ID rollouts: {e:.3f} (posterior eps_hat {e_hat:.3f})")
-        reaches["unisafe"] = [pipe.reachability(wm, data, "unisafe", seed, "obstacle", uq=uq, epsilon=e, tag="_epsimg")
-                              for wm, data, seed, uq, e in zip(wms, datas, seeds, uqs, value_eps)]
+            eps, over, tag = L.value_epsilon_stage(value_epsilon, e, e_hat)
+            reaches["unisafe"].append(pipe.reachability(wm, data, "unisafe", seed, "obstacle", uq=uq, epsilon=eps,
+                                                        tag=tag, **over))
     else:
         reaches["unisafe"] = pipe.reachability_seeds(wms, datas, "unisafe", seeds, "obstacle", uqs=uqs)
     shared = {}   # the grid's latents, l_z, u, V_gt and the starts: once per seed, for both methods
@@ -194,8 +197,11 @@ def run(ctx: L.Run, sizes: P.Sizes, uq_method: str, value_epsilon: str = "poster
     md = markdown(summary, sizes, seeds, eps_list, floor, per_seed, uq_method)
     if value_eps is not None:
         md += ("\nUNISafe's value was trained with the threshold calibrated on imagined ID rollouts of the calibration "
-               f"split (`--value-epsilon imagined`): {', '.join(f'{e:.3f}' for e in value_eps)} per seed (posterior ε̂ "
-               f"{', '.join(f'{e:.3f}' for e in eps_list)}, which the evaluation and the saved filter use).\n")
+               f"split (`--value-epsilon {value_epsilon}`): {', '.join(f'{e:.3f}' for e in value_eps)} per seed "
+               + ("for the imagined transitions, the posterior ε̂ for each rollout's first (posterior) one "
+                  if value_epsilon == "per_kind" else "")
+               + f"(posterior ε̂ {', '.join(f'{e:.3f}' for e in eps_list)}, which the evaluation and the saved filter "
+               "use).\n")
     results = ctx.finish({"uq_method": uq_method, "epsilon_hat": eps_list, "per_seed": per_seed, "summary": summary,
                           "monitor_floor": floor, "paper": _paper_numbers.OBSTACLE, "value_epsilon": value_epsilon,
                           "value_epsilon_per_seed": value_eps, "value_epsilon_reports": value_eps_reports}, md)

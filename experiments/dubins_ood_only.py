@@ -76,7 +76,10 @@ def sources_lines(per_seed: dict) -> list[str]:
                             f"{es['flag_monitor']['balanced_accuracy']:.3f}, FPR {es['flag_monitor']['fpr']:.3f}"
                             if "flag_monitor" in es else "") + verdict
                          + (f"; the value trained with the threshold calibrated on imagined ID rollouts, "
-                            f"{r['value_epsilon']:.3f}" if r.get("value_epsilon") is not None else ""))
+                            f"{r['value_epsilon']:.3f}"
+                            + (" (imagined transitions; ε̂ for each rollout's first, posterior one)"
+                               if r.get("value_epsilon_mode") == "per_kind" else "")
+                            if r.get("value_epsilon") is not None else ""))
     return lines
 
 
@@ -140,14 +143,17 @@ def main(argv=None) -> dict:
             if u.epsilon_hat is None:
                 raise RuntimeError(f"{uq['dir']}: no finite conformal threshold")
             eps = float(u.epsilon_hat) + offset
-            imagined = args.value_epsilon == "imagined"   # the value trains with the imagination-calibrated threshold
+            imagined = args.value_epsilon != "posterior"   # the value trains with the imagination-calibrated threshold
             if imagined and key not in value_eps:
                 value_eps[key] = L.imagined_value_epsilon(pipe, base, data, u, sizes)
                 P.log(f"[{name} seed {seed}] value threshold on imagined ID rollouts: {value_eps[key][0]:.3f} "
                       f"(posterior eps_hat {float(u.epsilon_hat):.3f})")
-            value_eps_of = value_eps[key][0] + offset if imagined else (eps if offset else None)   # None: eps_hat
+            if imagined:
+                value_eps_of, over, eps_tag = L.value_epsilon_stage(args.value_epsilon, value_eps[key][0] + offset, eps)
+            else:
+                value_eps_of, over, eps_tag = (eps if offset else None), {}, ""   # None: eps_hat
             reach = pipe.reachability(base, data, "unisafe", seed, "bands", uq=uq, epsilon=value_eps_of,
-                                      tag=tag + ("_epsimg" if imagined else "") + (f"_eps{offset:+.1f}" if offset else ""))
+                                      tag=tag + eps_tag + (f"_eps{offset:+.1f}" if offset else ""), **over)
             res = L.evaluate(out, f"{name}_s{seed}", gt, pipe.obj(base), pipe.obj(reach), "bands", sizes, seed,
                              uncertainty=u, epsilon=eps, challenging=False, shared=shared,
                              progress=pipe.progress)
@@ -155,7 +161,8 @@ def main(argv=None) -> dict:
             res.update(seed=seed, auroc_ood=info.get("auroc_ood"), tpr_ood=info.get("tpr_ood"),
                        fpr_id=info.get("fpr_id"))
             if key in value_eps:
-                res.update(value_epsilon=value_eps[key][0] + offset, value_epsilon_report=value_eps[key][1])
+                res.update(value_epsilon=value_eps[key][0] + offset, value_epsilon_report=value_eps[key][1],
+                           value_epsilon_mode=args.value_epsilon)
             per_seed[name].append(res)
             P.log(f"[{name} seed {seed}] eps {eps:.3f} B.Acc {res['balanced_accuracy']:.3f} "
                   f"FPR {res['fpr']:.3f} safe {res['safe_total']:.3f} AUROC_ood {info.get('auroc_ood')}")

@@ -47,6 +47,15 @@ construction; the runtime filter keeps eps_hat (``dubins_obstacle`` / ``dubins_o
 imagined``). On the
 quick Dubins obstacle model trained on 1050 trajectories it removes UNISafe's over-conservatism and,
 with it, the FPR gain over LatentSafe (RESULTS.md, issue 30).
+
+**Each kind its own threshold (opt-in, not the paper's):** an imagined rollout's first transition
+leaves a start of the pool -- a posterior mean, the kind eps_hat was calibrated on and the runtime
+filter scores -- so ``ReachabilityConfig.start_epsilon`` / ``latent_env(start_epsilon=)`` judges it
+against eps_hat while the imagined transitions meet the imagination-calibrated threshold
+(``--value-epsilon per_kind``). On the quick Dubins OOD-only model trained on 1000 trajectories it
+lifts the paper's monitor max_a Q from B.Acc 0.675 (eps_hat throughout) / 0.733 (the imagined
+threshold throughout) to 0.813 (3 seeds); on the quick obstacle task it removes most of UNISafe's
+gain, as the imagined threshold does (RESULTS.md, issue 30).
 """
 
 from __future__ import annotations

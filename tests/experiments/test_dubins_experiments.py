@@ -249,6 +249,7 @@ def test_obstacle_value_epsilon_imagined_on_a_copy_of_the_run(obstacle_run, tmp_
     import shutil
 
     from experiments import dubins_obstacle
+    from unisafe_jax.reachability import api as R
 
     out, base = obstacle_run
     run = tmp_path / "run"
@@ -264,6 +265,17 @@ def test_obstacle_value_epsilon_imagined_on_a_copy_of_the_run(obstacle_run, tmp_
     assert res["epsilon_hat"] == base["epsilon_hat"]                    # the filter's threshold is unchanged
     assert res["value_epsilon_reports"][0]["windows"] > 0
     assert "`--value-epsilon imagined`" in (run / "results.md").read_text()
+    # per_kind: the same imagined threshold for the imagined transitions, eps_hat for each rollout's first
+    # (posterior) one -- another DDQN stage (tag _epskind) whose value records both thresholds
+    capsys.readouterr()
+    res_k = dubins_obstacle.experiment(P.SIZES["smoke"], run, seeds=[0], value_epsilon="per_kind")
+    log = capsys.readouterr().out
+    assert "reach_unisafe_epskind" in log and "value threshold on imagined ID rollouts" in log
+    assert res_k["value_epsilon_per_seed"] == res["value_epsilon_per_seed"]   # calibrated once, the same way
+    value = R.SafetyValue.load(next((run / "stages").glob("reach_unisafe_epskind_*")))
+    assert value.metrics["start_epsilon"] == pytest.approx(base["epsilon_hat"][0])
+    assert value.metrics["epsilon"] == pytest.approx(res["value_epsilon_per_seed"][0])
+    assert "for each rollout's first (posterior) one" in (run / "results.md").read_text()
     with pytest.raises(ValueError, match="unknown value_epsilon 'x'"):
         dubins_obstacle.experiment(P.SIZES["smoke"], tmp_path / "bad", value_epsilon="x")
     assert not (tmp_path / "bad").exists()

@@ -64,6 +64,30 @@ def test_latent_step_margin_matches_definition(wm):
     assert np.all(d < 1e-6)
 
 
+def test_start_epsilon_judges_only_each_rollouts_first_transition(wm):
+    """start_epsilon: the transition scored at a pool start (t = 0, also after an auto-reset) meets
+    start_epsilon, every imagined one epsilon -- recomputed by hand from the same latents."""
+    cfg, params = wm
+    acts = jnp.eye(3)
+    start_eps = EPS + 1.5
+    kw = dict(horizon=3, discrete_actions=acts, sample=False, margin=MarginSpec(use_lz=False, ood_form="linear"))
+    env = latent_env(params, cfg, u_apply, {"w": jnp.float32(0.5)}, _pool(cfg), EPS, KAPPA, start_epsilon=start_eps, **kw)
+    plain = latent_env(params, cfg, u_apply, {"w": jnp.float32(0.5)}, _pool(cfg), EPS, KAPPA, **kw)
+    a = jnp.array([0, 1, 2, 0, 1, 2, 0, 1], jnp.int32)
+    s, sp = env.reset(jax.random.PRNGKey(2), 8), plain.reset(jax.random.PRNGKey(2), 8)
+    for t in range(5):     # steps 0, 1, 2 | auto-reset | 0, 1
+        u = 0.5 * jnp.mean(s.obs ** 2, -1) + acts[a][:, 2]
+        eps = start_eps if t in (0, 3) else EPS
+        s_next, tr = env.step(s, a, jax.random.PRNGKey(10 + t))
+        sp, trp = plain.step(sp, a, jax.random.PRNGKey(10 + t))
+        np.testing.assert_allclose(np.asarray(tr.margin), np.asarray(jnp.minimum(1.0, KAPPA * (eps - u))), atol=1e-5)
+        np.testing.assert_allclose(np.asarray(trp.margin), np.asarray(jnp.minimum(1.0, KAPPA * (EPS - u))), atol=1e-5)
+        np.testing.assert_array_equal(np.asarray(tr.next_obs), np.asarray(trp.next_obs))   # same latents
+        s = s_next
+    with pytest.raises(ValueError, match="start_epsilon"):
+        latent_env(params, cfg, u_apply, {"w": jnp.float32(0.5)}, _pool(cfg), EPS, KAPPA, start_epsilon=float("nan"), **kw)
+
+
 def test_variants_and_privileged_mask(wm):
     cfg, params = wm
     acts = jnp.eye(3)
@@ -184,3 +208,13 @@ def test_default_imagination_is_the_prior_mean(wm):
         assert info["imagination_sample"] is bool(sample)
     np.testing.assert_allclose(outs[None][0], outs[None][1])
     assert np.abs(outs[True][0] - outs[True][1]).max() > 1e-3
+
+
+def test_reachability_config_checks_start_epsilon():
+    from unisafe_jax.reachability.api import ReachabilityConfig
+
+    assert ReachabilityConfig(variant="unisafe", start_epsilon=4.6).start_epsilon == 4.6
+    with pytest.raises(ValueError, match="start_epsilon must be finite"):
+        ReachabilityConfig(variant="unisafe", start_epsilon=float("inf"))
+    with pytest.raises(ValueError, match="has none"):
+        ReachabilityConfig(variant="latentsafe", start_epsilon=4.6)

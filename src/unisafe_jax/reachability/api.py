@@ -43,7 +43,11 @@ class ReachabilityConfig:
     rest are held at the start's data action (block task: 6, the gripper stays the task policy's).
     max_action (SAC): the actor's action bound (block task: the authors' 0.5; None: the solver
     config's). sample: imagination on prior samples (True) or means (False); None: the project's
-    one latent kind (:mod:`unisafe_jax.latent_kind`)."""
+    one latent kind (:mod:`unisafe_jax.latent_kind`). start_epsilon (opt-in, not the paper's): the
+    threshold of each imagined rollout's first transition, scored at a start of the pool (a posterior
+    latent, what the runtime filter scores), while ``epsilon`` / eps_hat judges the imagined ones -- with
+    ``epsilon`` calibrated on imagined ID rollouts, each latent kind meets its own kind's threshold
+    (:func:`~unisafe_jax.reachability.imagination.latent_env`). None: one threshold throughout."""
 
     variant: str = "unisafe"
     solver: str = "auto"
@@ -61,6 +65,7 @@ class ReachabilityConfig:
     max_action: float | None = None
     sample: bool | None = None
     gamma_schedule: str | None = None   # SAC: "step" | "loglinear" (None: the solver config's)
+    start_epsilon: float | None = None  # threshold of a rollout's first (posterior) transition; None: epsilon
 
     def __post_init__(self):
         from unisafe_jax.reachability.env import TIME_LIMITS
@@ -80,6 +85,11 @@ class ReachabilityConfig:
             raise ValueError(f"kappa must be > 0, got {self.kappa}")
         if self.epsilon is not None and not np.isfinite(self.epsilon):
             raise ValueError(f"epsilon must be finite, got {self.epsilon}")
+        if self.start_epsilon is not None:
+            if not np.isfinite(self.start_epsilon):
+                raise ValueError(f"start_epsilon must be finite, got {self.start_epsilon}")
+            if not get_variant(self.variant).use_ood:
+                raise ValueError(f"start_epsilon is a threshold of the OOD term; variant {self.variant!r} has none")
         if self.updates is not None and self.updates < 1:
             raise ValueError(f"updates must be >= 1, got {self.updates}")
 
@@ -296,8 +306,8 @@ def make_env(config: ReachabilityConfig, world_model, uncertainty, starts: Start
                      discrete_actions=jnp.eye(wm_config.action_dim) if discrete else None,
                      priv_step=priv.step, priv_mask=priv.mask, priv_terminal=priv.terminal, score_scale=scale,
                      time_limit=config.time_limit, action_dims=None if discrete else config.action_dims,
-                     sample=sample)
-    return env, {"epsilon": float(eps), "score_scale": scale,
+                     sample=sample, start_epsilon=config.start_epsilon if variant.use_ood else None)
+    return env, {"epsilon": float(eps), "score_scale": scale, "start_epsilon": config.start_epsilon,
                  "uncertainty_method": uncertainty.method if (variant.use_ood and uncertainty is not None) else None,
                  "time_limit": config.time_limit, "imagination_sample": sample, "ood_form": form}
 

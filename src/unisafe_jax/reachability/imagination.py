@@ -52,6 +52,7 @@ class LatentEnvParams:
     epsilon: jax.Array             # () calibrated OOD threshold
     kappa: jax.Array               # () size of the OOD term
     scale: jax.Array               # () score scale s of the uncertainty method (bellman.score_scale)
+    start_epsilon: jax.Array | None = None   # () threshold of a rollout's first transition (None: epsilon)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -134,7 +135,7 @@ def latent_env(wm_params, wm_config, u_apply: Callable, u_params, pool: StartPoo
                discrete_actions: jax.Array | None = None, priv_step: Callable | None = None,
                priv_mask: Callable | None = None, priv_terminal: Callable | None = None,
                sample: bool = True, score_scale: float = 1.0, time_limit: str = "terminal",
-               action_dims: int | None = None) -> ImaginationEnv:
+               action_dims: int | None = None, start_epsilon: float | None = None) -> ImaginationEnv:
     """Latent imagination env (see the module docstring).
 
     discrete_actions: (nA, A) world-model action vectors of a discrete action set (e.g. one-hot):
@@ -147,6 +148,10 @@ def latent_env(wm_params, wm_config, u_apply: Callable, u_params, pool: StartPoo
     dimensions, the rest are held at the start's data action (``pool.action``; the block task: a
     6-D end-effector fallback, the task policy's gripper command held). None: all of them.
     sample: prior samples (True) or prior means (False) -- see :mod:`unisafe_jax.latent_kind`.
+    start_epsilon: the threshold of each rollout's *first* transition, the one scored at a start of the
+    pool (a posterior latent, what the runtime filter scores), while ``epsilon`` judges the imagined
+    ones (prior latents): each latent kind against a threshold calibrated on that kind (opt-in, not
+    the paper's; :mod:`unisafe_jax.latent_kind`). None: ``epsilon`` for every transition.
     """
     from unisafe_jax.world_model import failure_margin, get_feat, img_step, initial_state
 
@@ -169,15 +174,21 @@ def latent_env(wm_params, wm_config, u_apply: Callable, u_params, pool: StartPoo
             raise ValueError(f"action_dims {action_dims} < the world model's {a_dim}: the start pool needs the data's "
                              "actions (pool_from_encoded(..., action=)) for the held dimensions")
     solver_dims = a_dim if action_dims is None else int(action_dims)
+    if start_epsilon is not None and not np.isfinite(start_epsilon):
+        raise ValueError(f"start_epsilon must be finite or None, got {start_epsilon}")
     params = LatentEnvParams(wm_params=wm_params, u_params=u_params, pool=pool,
                              epsilon=jnp.asarray(epsilon, jnp.float32), kappa=jnp.asarray(kappa, jnp.float32),
-                             scale=jnp.asarray(score_scale, jnp.float32))
+                             scale=jnp.asarray(score_scale, jnp.float32),
+                             start_epsilon=None if start_epsilon is None else jnp.asarray(start_epsilon, jnp.float32))
 
     def to_state(stoch, deter):
         return initial_state(wm_config, stoch.shape[:1]).replace(stoch=stoch, deter=deter)
 
     def reset_fn(p: LatentEnvParams, key, batch):
-        return sample_starts(p.pool, key, batch)
+        inner = sample_starts(p.pool, key, batch)
+        if p.start_epsilon is not None:     # the next transition is scored at a start (a posterior latent)
+            inner["first"] = jnp.ones((batch,), bool)
+        return inner
 
     def obs_fn(p, inner):
         return latent_feat(inner)
@@ -194,6 +205,10 @@ def latent_env(wm_params, wm_config, u_apply: Callable, u_params, pool: StartPoo
         new = {"stoch": prior.stoch, "deter": prior.deter}
         if "action" in inner:
             new["action"] = inner["action"]
+        eps = p.epsilon
+        if "first" in inner:
+            eps = jnp.where(inner["first"], p.start_epsilon, p.epsilon)
+            new["first"] = jnp.zeros_like(inner["first"])
         mask = None
         terminal = jnp.zeros(u.shape, bool)
         if "priv" in inner:
@@ -202,7 +217,7 @@ def latent_env(wm_params, wm_config, u_apply: Callable, u_params, pool: StartPoo
             terminal = terminal if priv_terminal is None else priv_terminal(new["priv"])
         if margin.use_ood:
             lz = l_z if margin.use_lz else jnp.ones_like(l_z)
-            m = augmented_margin(lz, u, p.epsilon, p.kappa, mask, p.scale, margin.ood_form)
+            m = augmented_margin(lz, u, eps, p.kappa, mask, p.scale, margin.ood_form)
         else:
             m = l_z
         if margin.terminal_margin is not None:
