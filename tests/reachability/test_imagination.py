@@ -218,3 +218,11 @@ def test_reachability_config_checks_start_epsilon():
         ReachabilityConfig(variant="unisafe", start_epsilon=float("inf"))
     with pytest.raises(ValueError, match="has none"):
         ReachabilityConfig(variant="latentsafe", start_epsilon=4.6)
+
+
+def test_fit_seeds_refuses_one_start_epsilon_for_several_seeds():
+    from unisafe_jax.reachability.api import ReachabilityConfig, fit_seeds
+
+    keys = jnp.stack([jax.random.PRNGKey(0), jax.random.PRNGKey(1)])
+    with pytest.raises(ValueError, match="fit the seeds one by one"):
+        fit_seeds(ReachabilityConfig(variant="unisafe", start_epsilon=4.0), keys, [None, None], None, [None, None])

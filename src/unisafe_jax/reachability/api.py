@@ -307,7 +307,9 @@ def make_env(config: ReachabilityConfig, world_model, uncertainty, starts: Start
                      priv_step=priv.step, priv_mask=priv.mask, priv_terminal=priv.terminal, score_scale=scale,
                      time_limit=config.time_limit, action_dims=None if discrete else config.action_dims,
                      sample=sample, start_epsilon=config.start_epsilon if variant.use_ood else None)
-    return env, {"epsilon": float(eps), "score_scale": scale, "start_epsilon": config.start_epsilon,
+    start = env.params.start_epsilon     # what the env judges a rollout's first transition by (None: eps)
+    return env, {"epsilon": float(eps), "score_scale": scale,
+                 "start_epsilon": None if start is None else float(start),
                  "uncertainty_method": uncertainty.method if (variant.use_ood and uncertainty is not None) else None,
                  "time_limit": config.time_limit, "imagination_sample": sample, "ood_form": form}
 
@@ -403,6 +405,9 @@ def fit_seeds(config: ReachabilityConfig, keys, world_models, uncertainties, sta
         raise ValueError(f"fit_seeds trains imagination variants; {variant.name!r} needs per-seed datasets: use fit")
     keys = jnp.asarray(keys)
     n = int(keys.shape[0])
+    if config.start_epsilon is not None and n > 1:
+        raise ValueError("fit_seeds: start_epsilon is one seed's posterior eps_hat, and one config serves every seed "
+                         "here: fit the seeds one by one (fit)")
     uncertainties = list(uncertainties) if uncertainties is not None else [None] * n
     if not (len(world_models) == len(uncertainties) == len(starts) == n):
         raise ValueError(f"fit_seeds: {n} keys but {len(world_models)} world models, {len(uncertainties)} "
