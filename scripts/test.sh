@@ -21,8 +21,18 @@ P2=$!
 # deadlock (both pool threads wait on work queued behind themselves); one thread per process is robust.
 status=0
 PJRT_NPROC=1 python -m pytest "${XDIST[@]}" tests/blocks tests/blocks_render "$@" || status=$?
-wait "$P2" || status=$?
+p2=0
+wait "$P2" || p2=$?
 echo "=== tests/sharding (ran alongside the MJX tests) ==="
 cat "$P2_LOG"
 rm -f "$P2_LOG"
+if [ "$p2" -eq 134 ]; then
+  # Seen once (2026-12-24, 2-core AMD EPYC): the 4-virtual-device XLA CPU process aborted (SIGABRT, no Python
+  # error) inside a jitted gather while the MJX tests ran beside it; alone it passed. Rerun it once, alone, and
+  # say so: an abort that repeats without the contention fails the script.
+  echo "=== tests/sharding aborted (SIGABRT) beside the MJX tests: rerunning it alone ==="
+  p2=0
+  XLA_FLAGS="$XLA_FLAGS --xla_force_host_platform_device_count=4" python -m pytest tests/sharding "$@" || p2=$?
+fi
+[ "$p2" -eq 0 ] || status=$p2
 exit "$status"
