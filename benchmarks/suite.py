@@ -26,6 +26,7 @@ BENCHMARKS = {
     "world_model_torch": ("benchmarks.bench_world_model_torch", [], "bench_world_model_torch.json"),
     "ensemble_jrd": ("benchmarks.bench_ensemble_jrd", ["--skip-trained"], "bench_ensemble_jrd.json"),
     "ensemble_jrd_torch": ("benchmarks.bench_ensemble_jrd_torch", [], "bench_ensemble_jrd_torch.json"),
+    "grid_uncertainty": ("benchmarks.bench_grid_uncertainty", [], "bench_grid_uncertainty.json"),
     "reachability": ("benchmarks.bench_reachability", [], "bench_reachability.json"),
     "render": ("benchmarks.bench_render", [], "bench_render.json"),
     "blocks_env": ("benchmarks.bench_blocks_env", [], "bench_blocks_env.json"),

@@ -144,6 +144,10 @@ def test_ood_only_smoke(tmp_path):
 
     st = tmp_path / "stages"
     wm = next(d for d in st.glob("world_model_dataset_ood_only_*") if "ens" not in d.name)
+    # the OOD-only data never enter the bands: no failure step, by design -- a note, not a warning
+    head = json.loads((wm / "world_model.json").read_text())["failure_head"]
+    assert head["train_failure_steps"] == head["held_failure_steps"] == 0
+    assert head["warnings"] == [] and "OOD only" in head["note"]
     uq = sorted(st.glob(f"uncertainty_*_{wm.name}"))
     data = next(st.glob("dataset_ood_only_*"))
     drift = imagination_drift.main(["--world-model", str(wm), "--data", str(data), "--preset", "smoke",

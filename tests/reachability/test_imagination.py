@@ -88,6 +88,37 @@ def test_start_epsilon_judges_only_each_rollouts_first_transition(wm):
         latent_env(params, cfg, u_apply, {"w": jnp.float32(0.5)}, _pool(cfg), EPS, KAPPA, start_epsilon=float("nan"), **kw)
 
 
+def test_start_epsilon_follows_each_rows_own_resets(wm):
+    """Rows whose rollouts end at different steps (a privileged exit, x += 0.4 per step out of x <= 1):
+    each row's transition right after its own reset meets start_epsilon, the others epsilon. The
+    expected threshold is tracked by hand from each row's done flags, not from the env's state."""
+    cfg, params = wm
+    acts = jnp.eye(3)
+    start_eps = EPS + 1.5
+    priv = jnp.stack([jnp.linspace(-0.6, 0.9, 16), jnp.zeros(16)], -1)
+    env = latent_env(params, cfg, u_apply, {"w": jnp.float32(0.5)}, _pool(cfg, priv=priv), EPS, KAPPA,
+                     start_epsilon=start_eps, horizon=6, discrete_actions=acts, sample=False,
+                     margin=MarginSpec(use_lz=False, ood_form="linear"),
+                     priv_step=lambda p, a: p.at[:, 0].add(0.4), priv_terminal=lambda p: p[:, 0] > 1.0)
+    n = 32
+    s = env.reset(jax.random.PRNGKey(2), n)
+    a = jnp.array([0, 1, 2, 0] * (n // 4), jnp.int32)
+    at_start = np.ones(n, bool)                      # every row starts at a pool latent
+    staggered = set()
+    for t in range(8):
+        u = 0.5 * jnp.mean(s.obs ** 2, -1) + acts[a][:, 2]
+        eps = np.where(at_start, start_eps, EPS)
+        exits = np.asarray(s.inner["priv"][:, 0]) + 0.4 > 1.0    # the exit itself is terminal with margin +1
+        s, tr = env.step(s, a, jax.random.PRNGKey(20 + t))
+        want = np.where(exits, 1.0, np.minimum(1.0, KAPPA * (eps - np.asarray(u))))
+        np.testing.assert_allclose(np.asarray(tr.margin), want, atol=1e-5, err_msg=f"step {t}")
+        done = np.asarray(tr.done)
+        if done.any() and not done.all():
+            staggered.add(t)
+        at_start = done                              # the next transition of a finished row is at its new start
+    assert len(staggered) >= 2                       # rows really did reset at different steps
+
+
 def test_variants_and_privileged_mask(wm):
     cfg, params = wm
     acts = jnp.eye(3)

@@ -1,5 +1,7 @@
 """``Uncertainty.score_all_actions``: every action for every latent, in fixed-size chunks."""
 
+import dataclasses
+
 import jax
 import numpy as np
 import pytest
@@ -53,3 +55,49 @@ def test_no_latents_give_an_empty_table_and_numpy_ints_are_a_batch():
 def test_a_bad_batch_is_refused(bad):
     with pytest.raises(ValueError, match="batch must be a positive int"):
         _uncertainty().score_all_actions(np.zeros((4, 6), np.float32), np.eye(2, dtype=np.float32), batch=bad)
+
+
+def test_score_in_batches_compiles_once_for_a_ragged_last_chunk():
+    from unisafe_jax.uncertainty.interface import jitted_pure, score_in_batches
+
+    u = _uncertainty("jrd")
+    fn = jitted_pure(u.method, u.model_config)
+    fn.clear_cache()
+    rng = np.random.default_rng(4)
+    feat = rng.normal(size=(23, 6)).astype(np.float32)
+    act = np.eye(2, dtype=np.float32)[rng.integers(0, 2, 23)]
+    out = score_in_batches(u, feat, act, batch=5)           # 5 + 5 + 5 + 5 + 3 (padded to 5)
+    assert fn._cache_size() == 1
+    np.testing.assert_allclose(out, np.asarray(u.score(feat, act)), rtol=1e-5, atol=1e-5)
+    assert score_in_batches(u, feat[:0], act[:0]).shape == (0,)
+
+
+def test_apply_in_chunks_pads_numpy_and_jax_rows_alike():
+    import jax.numpy as jnp
+
+    from unisafe_jax.uncertainty.interface import apply_in_chunks
+
+    seen = []
+
+    def fn(x, y):
+        seen.append(x.shape[0])
+        return x[:, 0] * 10 + y
+    x = np.arange(14, dtype=np.float32).reshape(7, 2)
+    y = jnp.arange(7, dtype=jnp.float32)
+    out = np.asarray(apply_in_chunks(fn, x, y, batch=3))
+    np.testing.assert_array_equal(out, x[:, 0] * 10 + np.arange(7))
+    assert seen == [3, 3, 3]                                # the last chunk (1 row) padded to 3
+    assert np.asarray(apply_in_chunks(fn, x[:2], y[:2], batch=3)).shape == (2,) and seen[-1] == 2
+
+
+def test_a_loaded_ensemble_lives_on_the_device(tmp_path):
+    """Numpy parameters would be copied to the device on every scoring call (the grid pass of an
+    H100 evaluation: 1.28 s instead of 0.13 s in 256-latent chunks)."""
+    u = dataclasses.replace(_uncertainty(), epsilon_hat=1.5)
+    u.save(tmp_path / "u")
+    back = Uncertainty.load(tmp_path / "u")
+    leaves = jax.tree.leaves(back.params)
+    assert leaves and all(isinstance(x, jax.Array) for x in leaves)
+    feat = np.random.default_rng(5).normal(size=(9, 6)).astype(np.float32)
+    np.testing.assert_allclose(np.asarray(back.score_all_actions(feat, np.eye(2, dtype=np.float32))),
+                               np.asarray(u.score_all_actions(feat, np.eye(2, dtype=np.float32))), rtol=1e-6)

@@ -306,11 +306,11 @@ def make_env(config: ReachabilityConfig, world_model, uncertainty, starts: Start
                      discrete_actions=jnp.eye(wm_config.action_dim) if discrete else None,
                      priv_step=priv.step, priv_mask=priv.mask, priv_terminal=priv.terminal, score_scale=scale,
                      time_limit=config.time_limit, action_dims=None if discrete else config.action_dims,
-                     sample=sample, start_epsilon=config.start_epsilon if variant.use_ood else None)
+                     sample=sample, start_epsilon=config.start_epsilon)   # the config refuses one without use_ood
     start = env.params.start_epsilon     # what the env judges a rollout's first transition by (None: eps)
     return env, {"epsilon": float(eps), "score_scale": scale,
                  "start_epsilon": None if start is None else float(start),
-                 "uncertainty_method": uncertainty.method if (variant.use_ood and uncertainty is not None) else None,
+                 "uncertainty_method": uncertainty.method if variant.use_ood else None,
                  "time_limit": config.time_limit, "imagination_sample": sample, "ood_form": form}
 
 

@@ -148,11 +148,13 @@ class Uncertainty:
         Dubins pipeline's ensemble (K = 10, d_in 547) on the paper's 20 808-state evaluation grid x 3
         actions, XLA's CPU program needs 25.1 GiB of temporaries (more than a 24-GiB machine has) against
         2.5 GiB per 2048-latent chunk; with K = 5, peak RSS 8.7 GiB in one call against 2.2 GiB in
-        4096-latent chunks (43 / 37 s on 2 cores)."""
+        4096-latent chunks (43 / 37 s on 2 cores). On a GPU the first call's compilation is mostly XLA's
+        GEMM autotuning, which grows with the chunk: the same grid on an H100 takes 117 s one-shot, 19 s in
+        2048-latent chunks, 7 s in 512, then 75-90 ms warm (``benchmarks.bench_grid_uncertainty``)."""
         import chex
         import jax.numpy as jnp
 
-        from unisafe_jax.uncertainty.interface import make_uncertainty_fn_all_actions
+        from unisafe_jax.uncertainty.interface import apply_in_chunks, make_uncertainty_fn_all_actions
 
         chex.assert_rank([feat, actions], 2)
         if batch is not None:
@@ -164,18 +166,9 @@ class Uncertainty:
                 raise ValueError(f"score_all_actions: batch must be a positive int or None, got {batch!r}")
             batch = operator.index(batch)
         fn = make_uncertainty_fn_all_actions(self.method, self.params, self.model_config)
-        n = feat.shape[0]
-        if batch is None or n <= batch:
+        if batch is None:
             return fn(feat, actions)
-        feat = jnp.asarray(feat)
-        chunks = []
-        for s in range(0, n, batch):
-            part = feat[s:s + batch]
-            rows = part.shape[0]
-            if rows < batch:   # pad the last chunk: the same shape, the same compiled program
-                part = jnp.concatenate([part, jnp.broadcast_to(part[-1:], (batch - rows, part.shape[1]))])
-            chunks.append(fn(part, actions)[:rows])
-        return jnp.concatenate(chunks)
+        return apply_in_chunks(lambda f: fn(f, actions), jnp.asarray(feat), batch=batch)
 
     def fast(self) -> "Uncertainty":
         """Ensembles in their padded-bf16 inference form (GPU speed; epsilon_hat stays float32's)."""

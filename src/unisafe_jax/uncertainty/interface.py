@@ -38,16 +38,38 @@ METHODS = ("jrd", "jrd_abs", "pairwise_cs", "total", "max_aleatoric", "density_z
 ENSEMBLE_METHODS = ("jrd", "jrd_abs", "pairwise_cs", "total", "max_aleatoric")
 
 
+def apply_in_chunks(fn: Callable, *arrays, batch: int):
+    """``fn(*chunks)`` over the rows of ``arrays`` (each (B, ...)), ``batch`` rows per call, the last chunk
+    padded with copies of its final row so that every call has one shape (one compilation for any B);
+    the padded rows are dropped -> ``fn``'s rows concatenated, (B, ...). ``B <= batch``: one call, unpadded."""
+    import numpy as np
+
+    n = arrays[0].shape[0]
+    if n <= batch:
+        return fn(*arrays)
+    outs = []
+    for s in range(0, n, batch):
+        parts = [a[s:s + batch] for a in arrays]
+        rows = parts[0].shape[0]
+        if rows < batch:
+            parts = [np.concatenate([p, np.broadcast_to(p[-1:], (batch - rows,) + p.shape[1:])])
+                     if isinstance(p, np.ndarray) else
+                     jnp.concatenate([p, jnp.broadcast_to(p[-1:], (batch - rows,) + p.shape[1:])]) for p in parts]
+        outs.append(fn(*parts)[:rows])
+    return jnp.concatenate(outs)
+
+
 def score_in_batches(uncertainty, feat, action, batch: int = 4096):
     """``uncertainty.score`` (anything with ``score(z (B, F), a (B, A)) -> (B,)``) of latents (..., F)
-    and actions (..., A) of any leading shape, ``batch`` rows at a time -> numpy float32 (...)."""
+    and actions (..., A) of any leading shape, ``batch`` rows at a time (:func:`apply_in_chunks`: one
+    compiled shape) -> numpy float32 (...)."""
     import numpy as np
 
     feat, action = np.asarray(feat), np.asarray(action)
     f, a = feat.reshape(-1, feat.shape[-1]), action.reshape(-1, action.shape[-1])
-    out = np.empty(f.shape[0], np.float32)
-    for s in range(0, f.shape[0], batch):
-        out[s:s + batch] = np.asarray(uncertainty.score(f[s:s + batch], a[s:s + batch]))
+    if f.shape[0] == 0:
+        return np.zeros(feat.shape[:-1], np.float32)
+    out = np.asarray(apply_in_chunks(uncertainty.score, f, a, batch=batch), np.float32)
     return out.reshape(feat.shape[:-1])
 
 
@@ -175,6 +197,10 @@ def load_uncertainty_params(out_dir, world_model_dir=None, fast: bool = False) -
         from unisafe_jax.world_model import load_world_model
 
         params, config = load_world_model(world_model_dir or info["world_model"])
+    # on the default device once: numpy leaves would be copied to the device on every scoring call (on
+    # an H100, the evaluation grid pass in 256-latent chunks took 1.28 s with numpy parameters, 0.13 s with
+    # device arrays; benchmarks.bench_grid_uncertainty)
+    params = jax.device_put(params)
     return {"method": method, "params": params, "config": config, "epsilon_hat": info["epsilon_hat"],
             "score_scale": float(info.get("score_scale", 1.0)), "report": info}
 

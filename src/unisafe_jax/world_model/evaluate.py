@@ -127,11 +127,15 @@ MIN_FAILURE_STEPS = 20     # fewer failure steps than this in a split: the failu
 CHANCE_BALANCED_ACCURACY = 0.6
 
 
-def failure_head_report(train: Trajectories, held: Trajectories, evaluation: dict) -> dict:
+def failure_head_report(train: Trajectories, held: Trajectories, evaluation: dict,
+                        failures_expected: bool = True) -> dict:
     """Class balance of the training and held-out splits beside the head's held-out balanced
     accuracy, with ``warnings`` (a list of sentences; empty when all is well): too few failure steps
     to learn from or to score on, or a head at chance (balanced accuracy < 0.6, e.g. "all safe").
-    ``evaluation``: the dict of :func:`evaluate_world_model`."""
+    ``evaluation``: the dict of :func:`evaluate_world_model`. ``failures_expected=False`` (data whose
+    failures are OOD only, e.g. the Dubins OOD-only setting, which never enters the bands): splits
+    with no failure step are what the data are meant to be, so they raise no warning (a ``note``
+    says so instead); failure steps that are there are still checked."""
     def counts(t):
         lab = np.asarray(t.label)[t.valid_mask()]
         return int(np.sum(lab < 0)), int(lab.size)
@@ -139,10 +143,15 @@ def failure_head_report(train: Trajectories, held: Trajectories, evaluation: dic
     (tf, tn), (hf, hn) = counts(train), counts(held)
     bacc = evaluation.get("failure_balanced_accuracy", float("nan"))
     warn = []
-    if tf < MIN_FAILURE_STEPS:
+    by_design = not failures_expected and tf == 0 and hf == 0
+    if by_design:
+        pass
+    elif tf < MIN_FAILURE_STEPS:
         warn.append(f"the training split has {tf} failure steps of {tn} (< {MIN_FAILURE_STEPS}): the failure "
                     "head cannot learn the failure set; collect more failing (random) trajectories")
-    if hf == 0:
+    if by_design:
+        pass
+    elif hf == 0:
         warn.append("the held-out split has no failure step: the head's balanced accuracy is undefined")
     elif hf < MIN_FAILURE_STEPS:
         warn.append(f"the held-out split has only {hf} failure steps: its balanced accuracy is noisy")
@@ -152,7 +161,10 @@ def failure_head_report(train: Trajectories, held: Trajectories, evaluation: dic
                     f"predicted failure on {c.get('tn', 0) + c.get('fn', 0)} of {hn} steps)")
     return {"train_failure_steps": tf, "train_steps": tn, "train_failure_fraction": tf / max(tn, 1),
             "held_failure_steps": hf, "held_steps": hn, "held_failure_fraction": hf / max(hn, 1),
-            "balanced_accuracy": bacc, "warnings": warn}
+            "balanced_accuracy": bacc, "warnings": warn,
+            **({"note": "no failure step in either split, as the data are meant to be: this task's failures "
+                        "are OOD only (the failure head learns 'safe'; the uncertainty marks the failure set)"}
+               if by_design else {})}
 
 
 def open_loop_frames(params, config: WorldModelConfig, traj: Trajectories, index: int, key, context: int = 5,

@@ -1,0 +1,119 @@
+"""The Dubins evaluation's grid pass of the uncertainty: u of every action at every grid latent.
+
+    python -m benchmarks.bench_grid_uncertainty --preset paper --out results/bench_grid_uncertainty
+
+What ``experiments._dubins_loop.evaluate`` runs once per seed and method (its ``u`` part):
+``Uncertainty.score_all_actions(feat (B, F), eye(3))`` on the evaluation grid's latents, B = eval_xy² ×
+eval_theta (paper: 51² × 8 = 20 808 latents × 3 actions), with the pipeline's Dubins ensemble
+(K = 10 members, d_in = feat + 3, d_out = deter, the preset's hidden widths) at random weights: the
+time does not depend on the weights. Each row times the first call (compilation included) and the
+median of warm calls, for the one-shot call and fixed-size chunks, and splits the warm time into
+the members' forward pass and the divergence. Writes ``bench_grid_uncertainty.json``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from unisafe_jax.cli import base_parser, ensure_out_dir, select_preset, with_devices
+from unisafe_jax.io import device_info, device_line, write_json
+
+# world-model preset (feat and deter sizes), uncertainty preset (hidden widths), grid, chunk sizes
+PRESETS = {
+    "smoke": dict(wm="smoke", uq="smoke", eval_xy=9, eval_theta=2, chunks=(None, 64), reps=2),
+    "quick": dict(wm="quick", uq="quick", eval_xy=31, eval_theta=8, chunks=(None, 2048), reps=3),
+    "paper": dict(wm="paper", uq="paper", eval_xy=51, eval_theta=8, chunks=(2048, None, 8192), reps=3),
+}
+METHODS = ("pairwise_cs", "jrd_abs")
+NUM_MEMBERS = 10   # the Dubins pipeline's ensemble (uncertainty.api.train_method)
+
+
+def ensemble_config(preset: dict):
+    """The pipeline's Dubins ensemble config for a preset -> (EnsembleConfig, feat dim)."""
+    from unisafe_jax.uncertainty.api import uncertainty_preset
+    from unisafe_jax.uncertainty.ensemble import EnsembleConfig
+    from unisafe_jax.world_model import stoch_dim, world_model_preset
+
+    spec = (("image", (64, 64, 3), "uint8"),)   # the image size does not change feat
+    wm = world_model_preset(preset["wm"], spec, 3)
+    f_dim = stoch_dim(wm) + wm.deter
+    uq = uncertainty_preset(preset["uq"])
+    return EnsembleConfig(num_members=NUM_MEMBERS, d_in=f_dim + 3, d_out=wm.deter,
+                          hidden_mults=tuple(uq.hidden_mults)), f_dim
+
+
+def _timed(fn, reps: int) -> dict:
+    t = time.perf_counter()
+    jax.block_until_ready(fn())
+    first = time.perf_counter() - t
+    warm = []
+    for _ in range(reps):
+        t = time.perf_counter()
+        jax.block_until_ready(fn())
+        warm.append(time.perf_counter() - t)
+    return {"first_s": first, "warm_median_s": float(np.median(warm)), "warm_min_s": float(np.min(warm))}
+
+
+def bench(preset: dict, key) -> dict:
+    """Rows of timings for every method x chunk size (see the module docstring)."""
+    from unisafe_jax.uncertainty.api import Uncertainty
+    from unisafe_jax.uncertainty.ensemble import ensemble_apply_logvar, init_ensemble
+
+    config, f_dim = ensemble_config(preset)
+    params = init_ensemble(config, key)
+    b = preset["eval_xy"] ** 2 * preset["eval_theta"]
+    feat = jax.random.normal(jax.random.fold_in(key, 1), (b, f_dim))
+    actions = np.eye(3, dtype=np.float32)
+    x = jnp.concatenate([jnp.repeat(feat, 3, 0), jnp.tile(jnp.asarray(actions), (b, 1))], -1)
+    rows = []
+    if None in preset["chunks"]:   # the members alone, one shot
+        members = jax.jit(lambda p, x: ensemble_apply_logvar(p, config, x))
+        rows.append({"part": "members_forward", "latents": b, "queries": 3 * b,
+                     **_timed(lambda: members(params, x), preset["reps"])})
+        _print(rows[-1])
+    host_params = jax.device_get(params)   # numpy leaves, as a loaded stage may hold them
+    for method in preset.get("methods", METHODS):
+        for where, p in (("device", params), ("host", host_params)):
+            u = Uncertainty(method=method, params=p, model_config=config)
+            for chunk in preset["chunks"]:
+                r = _timed(lambda: np.asarray(u.score_all_actions(feat, actions, batch=chunk)), preset["reps"])
+                rows.append({"part": "score_all_actions", "method": method, "params": where, "batch": chunk,
+                             "latents": b, "queries": 3 * b, "queries_per_s_warm": 3 * b / r["warm_median_s"],
+                             "result_devices": sorted(str(d) for d in
+                                                      u.score_all_actions(feat[:8], actions).devices()), **r})
+                _print(rows[-1])
+    return {"ensemble": dataclasses.asdict(config), "feat_dim": f_dim, "rows": rows}
+
+
+def _print(r: dict) -> None:
+    print(f"{r['part']:18s} {r.get('method', ''):12s} {r.get('params', ''):6s} batch {str(r.get('batch', '-')):>5s}: "
+          f"first {r['first_s']:7.2f} s, warm {r['warm_median_s'] * 1e3:9.1f} ms"
+          + (f" ({r['queries_per_s_warm']:,.0f} q/s)" if "queries_per_s_warm" in r else ""), flush=True)
+
+
+@with_devices
+def main(argv=None):
+    parser = base_parser(__doc__.splitlines()[0], default_preset="quick")
+    parser.add_argument("--chunks", default=None,
+                        help="comma-separated latents per call ('none': one shot); default: the preset's")
+    parser.add_argument("--methods", default=",".join(METHODS))
+    args = parser.parse_args(argv)
+    p = dict(select_preset(PRESETS, args.preset))
+    if args.chunks:
+        p["chunks"] = tuple(None if c.strip().lower() == "none" else int(c) for c in args.chunks.split(","))
+    p["methods"] = tuple(m.strip() for m in args.methods.split(",") if m.strip())
+    out = ensure_out_dir(args.out, args, on_change="history")
+    info = device_info()
+    res = {"preset": args.preset, **bench(p, jax.random.PRNGKey(args.seed)), "device": info}
+    write_json(out / "bench_grid_uncertainty.json", res)
+    print(device_line(info))
+    return res
+
+
+if __name__ == "__main__":
+    main()
