@@ -7,8 +7,11 @@ What ``experiments._dubins_loop.evaluate`` runs once per seed and method (its ``
 eval_theta (paper: 51² × 8 = 20 808 latents × 3 actions), with the pipeline's Dubins ensemble
 (K = 10 members, d_in = feat + 3, d_out = deter, the preset's hidden widths) at random weights: the
 time does not depend on the weights. Each row times the first call (compilation included) and the
-median of warm calls, for the one-shot call and fixed-size chunks, and splits the warm time into
-the members' forward pass and the divergence. Writes ``bench_grid_uncertainty.json``.
+median of warm calls, for the one-shot call and fixed-size chunks, with the parameters as device
+arrays and as numpy arrays (what a stage loaded from disk held), beside the members' forward pass
+alone (one shot, when the chunks include it), and records how far each chunk size's scores are from the
+method's first row's (chunking can change the last digits: a matmul's blocking depends on its rows).
+Writes ``bench_grid_uncertainty.json``.
 """
 
 from __future__ import annotations
@@ -80,10 +83,15 @@ def bench(preset: dict, key) -> dict:
     for method in preset.get("methods", METHODS):
         for where, p in (("device", params), ("host", host_params)):
             u = Uncertainty(method=method, params=p, model_config=config)
+            ref = None     # the scores of the method's first row: do other chunk sizes change the digits?
             for chunk in preset["chunks"]:
                 r = _timed(lambda: np.asarray(u.score_all_actions(feat, actions, batch=chunk)), preset["reps"])
+                scores = np.asarray(u.score_all_actions(feat, actions, batch=chunk))
+                ref = (chunk, scores) if ref is None else ref
                 rows.append({"part": "score_all_actions", "method": method, "params": where, "batch": chunk,
                              "latents": b, "queries": 3 * b, "queries_per_s_warm": 3 * b / r["warm_median_s"],
+                             "reference_batch": ref[0], "max_abs_diff_vs_reference": float(np.abs(scores - ref[1]).max()),
+                             "bitwise_equal_to_reference": bool(np.array_equal(scores, ref[1])),
                              "result_devices": sorted(str(d) for d in
                                                       u.score_all_actions(feat[:8], actions).devices()), **r})
                 _print(rows[-1])
@@ -93,7 +101,8 @@ def bench(preset: dict, key) -> dict:
 def _print(r: dict) -> None:
     print(f"{r['part']:18s} {r.get('method', ''):12s} {r.get('params', ''):6s} batch {str(r.get('batch', '-')):>5s}: "
           f"first {r['first_s']:7.2f} s, warm {r['warm_median_s'] * 1e3:9.1f} ms"
-          + (f" ({r['queries_per_s_warm']:,.0f} q/s)" if "queries_per_s_warm" in r else ""), flush=True)
+          + (f" ({r['queries_per_s_warm']:,.0f} q/s; max |diff| vs batch {r['reference_batch']}: "
+             f"{r['max_abs_diff_vs_reference']:.2g})" if "queries_per_s_warm" in r else ""), flush=True)
 
 
 @with_devices

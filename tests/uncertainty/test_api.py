@@ -88,6 +88,23 @@ def test_apply_in_chunks_pads_numpy_and_jax_rows_alike():
     np.testing.assert_array_equal(out, x[:, 0] * 10 + np.arange(7))
     assert seen == [3, 3, 3]                                # the last chunk (1 row) padded to 3
     assert np.asarray(apply_in_chunks(fn, x[:2], y[:2], batch=3)).shape == (2,) and seen[-1] == 2
+    # rows of any trailing shape; numpy results stay numpy
+    cube = np.arange(5 * 2 * 3, dtype=np.float32).reshape(5, 2, 3)
+    got = apply_in_chunks(lambda c: c.sum(-1), cube, batch=2)
+    assert isinstance(got, np.ndarray)
+    np.testing.assert_array_equal(got, cube.sum(-1))
+
+
+def test_apply_in_chunks_refuses_rows_that_do_not_match_and_a_bad_batch():
+    from unisafe_jax.uncertainty.interface import apply_in_chunks, score_in_batches
+
+    with pytest.raises(ValueError, match="one number of rows"):
+        apply_in_chunks(lambda a, b: a, np.zeros((7, 2)), np.zeros((6, 2)), batch=3)
+    for bad in (0, -2, True):
+        with pytest.raises(ValueError, match="batch must be a positive int"):
+            apply_in_chunks(lambda a: a, np.zeros((7, 2)), batch=bad)
+    with pytest.raises(ValueError, match="7 latents but 6 actions"):   # padded alike, it would score silently
+        score_in_batches(_uncertainty(), np.zeros((7, 6), np.float32), np.zeros((6, 2), np.float32), batch=3)
 
 
 def test_a_loaded_ensemble_lives_on_the_device(tmp_path):

@@ -18,3 +18,6 @@ def test_the_benchmarked_ensemble_is_the_pipelines_and_every_row_is_timed(tmp_pa
     scored = [(r["params"], r["batch"]) for r in rows[1:]]
     assert scored == [("device", None), ("device", 16), ("host", None), ("host", 16)]
     assert all(r["first_s"] > 0 and r["warm_median_s"] > 0 for r in rows) and res["preset"] == "smoke"
+    # each row's scores against its method's first row (one shot here): equal within float32 rounding
+    assert [r["reference_batch"] for r in rows[1:]] == [None] * 4
+    assert rows[1]["bitwise_equal_to_reference"] and all(r["max_abs_diff_vs_reference"] < 1e-3 for r in rows[1:])

@@ -41,11 +41,24 @@ def test_no_failures_warn_unless_the_task_has_none_by_design():
     assert quiet["train_failure_steps"] == quiet["held_failure_steps"] == 0
 
 
-def test_failures_that_are_there_are_still_checked_when_none_were_expected():
+def test_failures_where_none_were_expected_are_a_warning():
     train, held = moving_dot(64, seed=0), moving_dot(32, seed=1)
+    rep = failure_head_report(train, held, GOOD, failures_expected=False)
+    assert len(rep["warnings"]) == 1 and "although this data should have none" in rep["warnings"][0]
+    assert "note" not in rep
+    # failures in the training split only: still wrong labels
+    rep = failure_head_report(train, _all_safe(held), {"failure_balanced_accuracy": float("nan")},
+                              failures_expected=False)
+    assert any("should have none" in w for w in rep["warnings"]) and "note" not in rep
+    # and a head at chance is reported in either case
     at_chance = {"failure_balanced_accuracy": 0.5, "failure_counts": {"tp": 100, "fp": 30, "tn": 0, "fn": 0}}
     rep = failure_head_report(train, held, at_chance, failures_expected=False)
-    assert len(rep["warnings"]) == 1 and "at chance" in rep["warnings"][0] and "note" not in rep
-    # only the held-out split lacks failures: still a warning (its balanced accuracy is undefined)
-    rep = failure_head_report(train, _all_safe(held), {"failure_balanced_accuracy": float("nan")}, failures_expected=False)
-    assert any("no failure step" in w for w in rep["warnings"])
+    assert any("at chance" in w for w in rep["warnings"])
+
+
+def test_an_empty_split_is_not_taken_for_a_design_without_failures():
+    train, held = _all_safe(moving_dot(16, seed=0)), _all_safe(moving_dot(8, seed=1))
+    empty = dataclasses.replace(held, length=np.zeros_like(held.length))
+    rep = failure_head_report(train, empty, {"failure_balanced_accuracy": float("nan")}, failures_expected=False)
+    assert rep["held_steps"] == 0 and "note" not in rep
+    assert any("no valid step" in w for w in rep["warnings"])

@@ -149,8 +149,9 @@ class Uncertainty:
         actions, XLA's CPU program needs 25.1 GiB of temporaries (more than a 24-GiB machine has) against
         2.5 GiB per 2048-latent chunk; with K = 5, peak RSS 8.7 GiB in one call against 2.2 GiB in
         4096-latent chunks (43 / 37 s on 2 cores). On a GPU the first call's compilation is mostly XLA's
-        GEMM autotuning, which grows with the chunk: the same grid on an H100 takes 117 s one-shot, 19 s in
-        2048-latent chunks, 7 s in 512, then 75-90 ms warm (``benchmarks.bench_grid_uncertainty``)."""
+        GEMM autotuning, which grows with the chunk: on an H100 the same grid's first call takes ~19 s in
+        2048-latent chunks, 7 s in 512, 117 s for the members' one-shot matmuls, then 83-97 ms warm
+        (``benchmarks.bench_grid_uncertainty``); chunk sizes differ in the scores' last digits."""
         import chex
         import jax.numpy as jnp
 

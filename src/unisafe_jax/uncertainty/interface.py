@@ -39,12 +39,20 @@ ENSEMBLE_METHODS = ("jrd", "jrd_abs", "pairwise_cs", "total", "max_aleatoric")
 
 
 def apply_in_chunks(fn: Callable, *arrays, batch: int):
-    """``fn(*chunks)`` over the rows of ``arrays`` (each (B, ...)), ``batch`` rows per call, the last chunk
-    padded with copies of its final row so that every call has one shape (one compilation for any B);
-    the padded rows are dropped -> ``fn``'s rows concatenated, (B, ...). ``B <= batch``: one call, unpadded."""
+    """``fn(*chunks)`` over the rows of ``arrays`` (each (B, ...), one B), ``batch`` rows per call, the last
+    chunk padded with copies of its final row so that every call has one shape (one compilation for any
+    B); the padded rows are dropped -> ``fn``'s rows concatenated, (B, ...) (numpy if every chunk's result
+    is). ``B <= batch``: one call, unpadded."""
+    import operator
+
     import numpy as np
 
-    n = arrays[0].shape[0]
+    if isinstance(batch, bool) or operator.index(batch) < 1:
+        raise ValueError(f"apply_in_chunks: batch must be a positive int, got {batch!r}")
+    sizes = {a.shape[0] for a in arrays}
+    if len(sizes) != 1:
+        raise ValueError(f"apply_in_chunks: the arrays must have one number of rows, got {[a.shape[0] for a in arrays]}")
+    n = sizes.pop()
     if n <= batch:
         return fn(*arrays)
     outs = []
@@ -56,7 +64,7 @@ def apply_in_chunks(fn: Callable, *arrays, batch: int):
                      if isinstance(p, np.ndarray) else
                      jnp.concatenate([p, jnp.broadcast_to(p[-1:], (batch - rows,) + p.shape[1:])]) for p in parts]
         outs.append(fn(*parts)[:rows])
-    return jnp.concatenate(outs)
+    return (np.concatenate if all(isinstance(o, np.ndarray) for o in outs) else jnp.concatenate)(outs)
 
 
 def score_in_batches(uncertainty, feat, action, batch: int = 4096):
@@ -69,7 +77,11 @@ def score_in_batches(uncertainty, feat, action, batch: int = 4096):
     f, a = feat.reshape(-1, feat.shape[-1]), action.reshape(-1, action.shape[-1])
     if f.shape[0] == 0:
         return np.zeros(feat.shape[:-1], np.float32)
-    out = np.asarray(apply_in_chunks(uncertainty.score, f, a, batch=batch), np.float32)
+    if f.shape[0] != a.shape[0]:
+        raise ValueError(f"score_in_batches: {f.shape[0]} latents but {a.shape[0]} actions "
+                         f"(feat {feat.shape}, action {action.shape})")
+    # each chunk back to numpy: one chunk on the device at a time
+    out = np.asarray(apply_in_chunks(lambda x, y: np.asarray(uncertainty.score(x, y)), f, a, batch=batch), np.float32)
     return out.reshape(feat.shape[:-1])
 
 

@@ -135,7 +135,8 @@ def failure_head_report(train: Trajectories, held: Trajectories, evaluation: dic
     ``evaluation``: the dict of :func:`evaluate_world_model`. ``failures_expected=False`` (data whose
     failures are OOD only, e.g. the Dubins OOD-only setting, which never enters the bands): splits
     with no failure step are what the data are meant to be, so they raise no warning (a ``note``
-    says so instead); failure steps that are there are still checked."""
+    says so instead); failure steps found there are a warning (wrong labels), and a head at chance
+    is one in either case."""
     def counts(t):
         lab = np.asarray(t.label)[t.valid_mask()]
         return int(np.sum(lab < 0)), int(lab.size)
@@ -143,18 +144,21 @@ def failure_head_report(train: Trajectories, held: Trajectories, evaluation: dic
     (tf, tn), (hf, hn) = counts(train), counts(held)
     bacc = evaluation.get("failure_balanced_accuracy", float("nan"))
     warn = []
-    by_design = not failures_expected and tf == 0 and hf == 0
-    if by_design:
-        pass
-    elif tf < MIN_FAILURE_STEPS:
-        warn.append(f"the training split has {tf} failure steps of {tn} (< {MIN_FAILURE_STEPS}): the failure "
-                    "head cannot learn the failure set; collect more failing (random) trajectories")
-    if by_design:
-        pass
-    elif hf == 0:
-        warn.append("the held-out split has no failure step: the head's balanced accuracy is undefined")
-    elif hf < MIN_FAILURE_STEPS:
-        warn.append(f"the held-out split has only {hf} failure steps: its balanced accuracy is noisy")
+    by_design = not failures_expected and tf == 0 and hf == 0 and tn > 0 and hn > 0
+    if not failures_expected:
+        if tf or hf:
+            warn.append(f"failure steps found although this data should have none (training {tf}, held-out "
+                        f"{hf}): check the data's labels")
+        elif not (tn and hn):
+            warn.append(f"a split has no valid step (training {tn}, held-out {hn})")
+    else:
+        if tf < MIN_FAILURE_STEPS:
+            warn.append(f"the training split has {tf} failure steps of {tn} (< {MIN_FAILURE_STEPS}): the failure "
+                        "head cannot learn the failure set; collect more failing (random) trajectories")
+        if hf == 0:
+            warn.append("the held-out split has no failure step: the head's balanced accuracy is undefined")
+        elif hf < MIN_FAILURE_STEPS:
+            warn.append(f"the held-out split has only {hf} failure steps: its balanced accuracy is noisy")
     if np.isfinite(bacc) and bacc < CHANCE_BALANCED_ACCURACY:
         c = evaluation.get("failure_counts", {})
         warn.append(f"the failure head is at chance on held-out data (balanced accuracy {bacc:.2f}; "
