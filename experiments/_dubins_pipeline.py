@@ -25,7 +25,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from unisafe_jax.io import read_json, write_json
+from unisafe_jax.io import write_json
 from unisafe_jax.stages import StageCache
 
 PRESET_NAMES = ("smoke", "quick", "paper")
@@ -216,8 +216,8 @@ def world_model_summary(wm, train, held, source: str, data_dir: Path, key, probe
     from unisafe_jax.evaluation.dubins_imagination import latent_pose_probe
 
     pose = latent_pose_probe(wm.params, wm.config, probe_data, jax.random.fold_in(key, 3), fit_traj=train)
-    setting = read_json(data_dir / "dataset.json").get("setting") if (data_dir / "dataset.json").exists() else None
-    head = failure_head_report(train, held, ev, failures_expected=setting != "ood_only")
+    # the OOD-only data never enter the failure set (the bands): no failure step, by design
+    head = failure_head_report(train, held, ev, failures_expected=train.meta.get("setting") != "ood_only")
     for w in head["warnings"]:
         warnings.warn(f"world model on {data_dir.name}: {w}", stacklevel=2)
         log(f"WARNING: world model on {data_dir.name}: failure head: {w}")

@@ -95,7 +95,7 @@ def main(argv=None):
             probe_data = imagination_data(Path(args.data))
     ev = evaluate_model(wm, held, jax.random.fold_in(key, 1), horizon=args.horizon, probes=probes,
                         probe_data=probe_data)
-    head = failure_head_report(train, held, ev)
+    head = failure_head_report(train, held, ev, failures_expected=train.meta.get("setting") != "ood_only")
     for w_ in head["warnings"]:
         print(f"WARNING: failure head: {w_}", flush=True)
     strip = None
