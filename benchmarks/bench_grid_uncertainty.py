@@ -50,16 +50,17 @@ def ensemble_config(preset: dict):
                           hidden_mults=tuple(uq.hidden_mults)), f_dim
 
 
-def _timed(fn, reps: int) -> dict:
+def _timed(fn, reps: int) -> tuple[dict, object]:
+    """-> (first-call and warm timings, the last call's output)."""
     t = time.perf_counter()
-    jax.block_until_ready(fn())
+    out = jax.block_until_ready(fn())
     first = time.perf_counter() - t
     warm = []
     for _ in range(reps):
         t = time.perf_counter()
-        jax.block_until_ready(fn())
+        out = jax.block_until_ready(fn())
         warm.append(time.perf_counter() - t)
-    return {"first_s": first, "warm_median_s": float(np.median(warm)), "warm_min_s": float(np.min(warm))}
+    return {"first_s": first, "warm_median_s": float(np.median(warm)), "warm_min_s": float(np.min(warm))}, out
 
 
 def bench(preset: dict, key) -> dict:
@@ -72,12 +73,12 @@ def bench(preset: dict, key) -> dict:
     b = preset["eval_xy"] ** 2 * preset["eval_theta"]
     feat = jax.random.normal(jax.random.fold_in(key, 1), (b, f_dim))
     actions = np.eye(3, dtype=np.float32)
-    x = jnp.concatenate([jnp.repeat(feat, 3, 0), jnp.tile(jnp.asarray(actions), (b, 1))], -1)
     rows = []
     if None in preset["chunks"]:   # the members alone, one shot
+        x = jnp.concatenate([jnp.repeat(feat, 3, 0), jnp.tile(jnp.asarray(actions), (b, 1))], -1)
         members = jax.jit(lambda p, x: ensemble_apply_logvar(p, config, x))
         rows.append({"part": "members_forward", "latents": b, "queries": 3 * b,
-                     **_timed(lambda: members(params, x), preset["reps"])})
+                     **_timed(lambda: members(params, x), preset["reps"])[0]})
         _print(rows[-1])
     host_params = jax.device_get(params)   # numpy leaves, as a loaded stage may hold them
     for method in preset.get("methods", METHODS):
@@ -85,8 +86,7 @@ def bench(preset: dict, key) -> dict:
             u = Uncertainty(method=method, params=p, model_config=config)
             ref = None     # the scores of the method's first row: do other chunk sizes change the digits?
             for chunk in preset["chunks"]:
-                r = _timed(lambda: np.asarray(u.score_all_actions(feat, actions, batch=chunk)), preset["reps"])
-                scores = np.asarray(u.score_all_actions(feat, actions, batch=chunk))
+                r, scores = _timed(lambda: np.asarray(u.score_all_actions(feat, actions, batch=chunk)), preset["reps"])
                 ref = (chunk, scores) if ref is None else ref
                 rows.append({"part": "score_all_actions", "method": method, "params": where, "batch": chunk,
                              "latents": b, "queries": 3 * b, "queries_per_s_warm": 3 * b / r["warm_median_s"],
@@ -114,7 +114,16 @@ def main(argv=None):
     args = parser.parse_args(argv)
     p = dict(select_preset(PRESETS, args.preset))
     if args.chunks:
-        p["chunks"] = tuple(None if c.strip().lower() == "none" else int(c) for c in args.chunks.split(","))
+        try:
+            p["chunks"] = tuple(None if c.strip().lower() == "none" else int(c) for c in args.chunks.split(","))
+        except ValueError:
+            parser.error(f"--chunks {args.chunks!r}: give comma-separated positive ints or 'none'")
+        if any(c is not None and c < 1 for c in p["chunks"]):
+            parser.error(f"--chunks {args.chunks!r}: chunk sizes must be >= 1")
+    from unisafe_jax.uncertainty.interface import ENSEMBLE_METHODS
+    bad = [m for m in args.methods.split(",") if m.strip() and m.strip() not in ENSEMBLE_METHODS]
+    if bad:
+        parser.error(f"--methods: {bad} are not ensemble methods {list(ENSEMBLE_METHODS)}")
     p["methods"] = tuple(m.strip() for m in args.methods.split(",") if m.strip())
     out = ensure_out_dir(args.out, args, on_change="history")
     info = device_info()

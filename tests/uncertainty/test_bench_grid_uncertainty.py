@@ -21,3 +21,13 @@ def test_the_benchmarked_ensemble_is_the_pipelines_and_every_row_is_timed(tmp_pa
     # each row's scores against its method's first row (one shot here): equal within float32 rounding
     assert [r["reference_batch"] for r in rows[1:]] == [None] * 4
     assert rows[1]["bitwise_equal_to_reference"] and all(r["max_abs_diff_vs_reference"] < 1e-3 for r in rows[1:])
+
+
+def test_bad_chunks_and_methods_are_named(tmp_path, capsys):
+    import pytest
+
+    for argv, msg in ((["--chunks", "512,abc"], "comma-separated positive ints"), (["--chunks", "0"], ">= 1"),
+                      (["--methods", "density_z"], "not ensemble methods")):
+        with pytest.raises(SystemExit):
+            bg.main(["--preset", "smoke", "--out", str(tmp_path / "x"), *argv])
+        assert msg in capsys.readouterr().err

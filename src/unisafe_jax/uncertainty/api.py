@@ -18,7 +18,6 @@ saves / loads itself; ensembles, spline flows and EnsembleRSSM sit behind the on
 from __future__ import annotations
 
 import dataclasses
-import operator
 import time
 from pathlib import Path
 from typing import Any
@@ -158,18 +157,10 @@ class Uncertainty:
         from unisafe_jax.uncertainty.interface import apply_in_chunks, make_uncertainty_fn_all_actions
 
         chex.assert_rank([feat, actions], 2)
-        if batch is not None:
-            try:
-                ok = not isinstance(batch, bool) and operator.index(batch) >= 1
-            except TypeError:
-                ok = False
-            if not ok:
-                raise ValueError(f"score_all_actions: batch must be a positive int or None, got {batch!r}")
-            batch = operator.index(batch)
         fn = make_uncertainty_fn_all_actions(self.method, self.params, self.model_config)
         if batch is None:
             return fn(feat, actions)
-        return apply_in_chunks(lambda f: fn(f, actions), jnp.asarray(feat), batch=batch)
+        return apply_in_chunks(lambda f: fn(f, actions), jnp.asarray(feat), batch=batch)   # checks batch
 
     def fast(self) -> "Uncertainty":
         """Ensembles in their padded-bf16 inference form (GPU speed; epsilon_hat stays float32's)."""

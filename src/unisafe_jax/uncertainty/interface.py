@@ -47,8 +47,13 @@ def apply_in_chunks(fn: Callable, *arrays, batch: int):
 
     import numpy as np
 
-    if isinstance(batch, bool) or operator.index(batch) < 1:
+    try:
+        ok = not isinstance(batch, bool) and operator.index(batch) >= 1
+    except TypeError:
+        ok = False
+    if not ok:
         raise ValueError(f"apply_in_chunks: batch must be a positive int, got {batch!r}")
+    batch = operator.index(batch)
     sizes = {a.shape[0] for a in arrays}
     if len(sizes) != 1:
         raise ValueError(f"apply_in_chunks: the arrays must have one number of rows, got {[a.shape[0] for a in arrays]}")
