@@ -56,6 +56,10 @@ class Run:
 
 
 BUDGET_LABELS = {"world_model": "world model", "uncertainty": "ensemble / flow", "reachability": "DDQN"}
+# --time-budget keeps these stages at their preset length while it cuts the others (experiments._plan):
+# the ensemble costs ~10 % of a paper-size run on one H100, and its length is what the OOD score needs
+# (paper-size OOD-only, log |JRD| at 1 500 / 30 000 steps: AUROC on OOD transitions 0.956 / 0.993).
+KEEP_WHOLE = ("uncertainty",)
 
 
 def start(parser, args, sizes: Sizes, failure: str, experiment: str, variants: int = 2, methods: int = 1,
@@ -103,7 +107,7 @@ def _start_budgeted(args, sizes: Sizes, failure: str, experiment: str, variants:
     setting = "ood_only" if failure == "bands" else "obstacle"
     key = budget_key(experiment, sizes, seeds, variants, methods, estimate_kw)
     probe = lambda: _budget.estimate(sizes, len(seeds), variants, methods, setting=setting, gt=run.gt, **estimate_kw)
-    rec = _plan.budget_plan(run.out, key, args.time_budget, probe, log=log, started=t0)
+    rec = _plan.budget_plan(run.out, key, args.time_budget, probe, log=log, started=t0, keep_full=KEEP_WHOLE)
     print(_budget.table(rec["estimate"], "plots and disk writes"), flush=True)
     print(_plan.plan_table(rec["plan"]), flush=True)
     if getattr(args, "dry_run", False):

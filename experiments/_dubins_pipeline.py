@@ -109,8 +109,9 @@ def add_budget_args(parser) -> None:
                         "also the data and evaluation, and the plan, kept in DIR/time_budget.json)")
     g.add_argument("--time-budget", type=float, default=None, metavar="MINUTES",
                    help="fit the whole run into MINUTES on this device: the stage rates are measured (the "
-                        "--dry-run probe, data and evaluation included) and the training lengths (world model, "
-                        "ensemble, DDQN) scaled by one common fraction <= 1 (experiments/_plan.py); the plan "
+                        "--dry-run probe, data and evaluation included) and the world model's and DDQN's training "
+                        "lengths scaled by one common fraction <= 1, the ensemble kept at its preset length "
+                        "when the budget holds it (experiments/_plan.py); the plan "
                         "is kept in DIR/time_budget.json and reused by a resumed run")
 
 

@@ -9,8 +9,13 @@ below one chunk is kept as it is, a single short chunk) -- and
 a budget in seconds, and returns the plan: every training length scaled by **one common fraction**
 ``f = min(1, (budget (1 - margin) - elapsed - fixed) / sum(steps * step_s))``, so the ratios
 between the stages stay the paper's (world model : ensemble : value function) and no stage runs
-longer than its preset. Data, encoding and evaluation keep the preset's sizes (they are fixed
-work); the safety margin covers what the probe does not time (plots, checkpoints, disk writes,
+longer than its preset. The stages named in ``keep_full`` are the exception: they train their
+preset length (counted as fixed work) whenever the budget holds that and leaves every other stage
+its minimum, and the common fraction scales the rest; otherwise every stage is scaled as above.
+The Dubins experiments keep the ensemble whole: it costs ~10 % of a paper-size run on one H100,
+and its length is what the OOD score needs (RESULTS.md, ninth session: log |JRD| at 1 500 of the
+paper's 30 000 steps flagged 0.36 of the in-band grid states, at 30 000 0.86). Data, encoding and
+evaluation keep the preset's sizes (they are fixed work); the safety margin covers what the probe does not time (plots, checkpoints, disk writes,
 rates that drift). A budget that cannot hold the fixed work, or leaves a stage fewer than its
 ``min_steps``, is refused by :class:`BudgetError` naming what does not fit.
 
@@ -51,12 +56,36 @@ class StageRate:
 
 
 def plan_budget(stages: Sequence[StageRate], budget_s: float, margin: float = DEFAULT_MARGIN,
-                elapsed_s: float = 0.0) -> dict:
+                elapsed_s: float = 0.0, keep_full: Sequence[str] = ()) -> dict:
     """The plan (a JSON-able dict) of ``stages`` inside ``budget_s`` seconds; see the module docstring.
 
     Returns ``budget_s``, ``margin``, ``elapsed_s`` (already spent, e.g. by the probe), ``usable_s``,
-    ``fraction`` (the common scale, <= 1), ``steps`` {stage: scaled length} and ``preset_steps`` of
-    the training stages, ``seconds`` {stage: planned seconds} and ``planned_s`` (their sum)."""
+    ``fraction`` (the common scale of the scaled stages, <= 1), ``steps`` {stage: length} and
+    ``preset_steps`` of the training stages, ``kept_full`` (the ``keep_full`` stages that kept their
+    preset length while others were cut; empty when none did or every stage runs whole),
+    ``seconds`` {stage: planned seconds} and ``planned_s`` (their sum)."""
+    names = [s.name for s in stages]
+    unknown = sorted(set(keep_full) - set(names))
+    if unknown:
+        raise ValueError(f"keep_full names no stage of the plan: {unknown} (stages: {names})")
+    whole = _common_plan(stages, budget_s, margin, elapsed_s)   # raises what any plan would
+    keep = {s.name for s in stages if s.name in set(keep_full) and s.steps > 0}
+    if not keep or whole["fraction"] >= 1.0:
+        return whole
+    as_fixed = [StageRate(s.name, 0, 0.0, s.fixed_s + s.steps * s.step_s) if s.name in keep else s for s in stages]
+    try:
+        plan = _common_plan(as_fixed, budget_s, margin, elapsed_s)
+    except BudgetError:          # the kept stages at full length do not fit: scale everything
+        return whole
+    train = [s for s in stages if s.steps > 0]
+    plan["steps"] = {s.name: (s.steps if s.name in keep else plan["steps"][s.name]) for s in train}
+    plan["preset_steps"] = {s.name: s.steps for s in train}
+    plan["kept_full"] = [s.name for s in train if s.name in keep]
+    return plan
+
+
+def _common_plan(stages: Sequence[StageRate], budget_s: float, margin: float, elapsed_s: float) -> dict:
+    """:func:`plan_budget` without ``keep_full``: one common fraction for every training stage."""
     if not (math.isfinite(budget_s) and budget_s > 0):
         raise BudgetError(f"the time budget must be a positive number of seconds, got {budget_s}")
     if not 0.0 <= margin < 1.0:
@@ -92,7 +121,7 @@ def plan_budget(stages: Sequence[StageRate], budget_s: float, margin: float = DE
             seconds[s.name] = s.fixed_s
     return {"budget_s": float(budget_s), "margin": float(margin), "elapsed_s": float(elapsed_s),
             "usable_s": float(usable), "fraction": float(frac), "steps": steps,
-            "preset_steps": {s.name: s.steps for s in train}, "seconds": seconds,
+            "preset_steps": {s.name: s.steps for s in train}, "kept_full": [], "seconds": seconds,
             "planned_s": float(sum(seconds.values()))}
 
 
@@ -118,7 +147,9 @@ def plan_table(plan: dict) -> str:
     """The plan as printed before a budgeted run."""
     lines = [f"Time budget {plan['budget_s'] / 60:.1f} min ({100 * plan['margin']:.0f} % margin"
              + (f", {plan['elapsed_s']:.0f} s spent probing" if plan["elapsed_s"] else "")
-             + f"): training lengths x {plan['fraction']:.3f} of the preset's; planned {plan['planned_s'] / 60:.1f} min "
+             + f"): training lengths x {plan['fraction']:.3f} of the preset's"
+             + "".join(f", {k} kept whole" for k in plan.get("kept_full", []))
+             + f"; planned {plan['planned_s'] / 60:.1f} min "
              f"of {plan['usable_s'] / 60:.1f} usable."]
     for name, sec in plan["seconds"].items():
         if name in plan["steps"]:
@@ -132,7 +163,10 @@ def departure_line(plan: dict, labels: Mapping[str, str] | None = None) -> str:
     """The results.md line recording what the budget changed."""
     labels = dict(labels or {})
     changed = ", ".join(f"{labels.get(k, k)} {n} of {plan['preset_steps'][k]} steps" for k, n in plan["steps"].items())
-    return (f"Departure (`--time-budget {plan['budget_s'] / 60:g}`): the training lengths are {plan['fraction']:.3f} "
+    kept = [labels.get(k, k) for k in plan.get("kept_full", [])]
+    scaled = ("the training lengths are" if not kept else
+              f"the {' and the '.join(kept)} kept at its preset length, the other training lengths are")
+    return (f"Departure (`--time-budget {plan['budget_s'] / 60:g}`): {scaled} {plan['fraction']:.3f} "
             f"of the preset's ({changed}), chosen from rates measured on this device so the run fits the budget; "
             "data, evaluation and every other size are the preset's.")
 
@@ -153,7 +187,7 @@ def scaled_sizes(sizes, plan: dict):
 
 
 def budget_plan(out, key: dict, budget_min: float, probe, margin: float = DEFAULT_MARGIN, log=print,
-                started: float | None = None) -> dict:
+                started: float | None = None, keep_full: Sequence[str] = ()) -> dict:
     """The plan of a budgeted run, kept in ``out/time_budget.json``: the measured rates
     (``probe() -> estimate``) are reused while ``key`` (experiment, preset, seeds, sizes, device) is
     unchanged, and so is the plan of each budget already planned -- a resumed run must get the same
@@ -186,7 +220,7 @@ def budget_plan(out, key: dict, budget_min: float, probe, margin: float = DEFAUL
     else:
         log(f"time budget: planning {name} from the rates measured {saved['measured']} ({path})")
     elapsed = 0.0 if started is None else time.perf_counter() - started
-    plan = plan_budget(rows_to_stages(saved["estimate"]["rows"]), 60.0 * budget_min, margin, elapsed)
+    plan = plan_budget(rows_to_stages(saved["estimate"]["rows"]), 60.0 * budget_min, margin, elapsed, keep_full)
     saved["plans"][name] = plan
     write_json(path, saved)
     return {"key": key, "plan": plan, "estimate": saved["estimate"], "measured": saved["measured"]}

@@ -99,3 +99,46 @@ def test_plan_is_kept_and_reused_and_scales_the_sizes(tmp_path):
     assert (sizes.wm_steps, sizes.uq_steps, sizes.reach_updates) == (500, 240, 1000)
     assert sizes.num_expert == SIZES["smoke"].num_expert
     assert "500 of 1000" in departure_line(rec["plan"]) and "x 0.500" in plan_table(rec["plan"])
+
+
+def test_keep_full_trains_the_named_stage_whole_and_scales_the_rest_by_hand():
+    # the ensemble at its 500 steps is fixed work (2 s + 1 s): 41 s fixed, 9.5 s left for the 20 s of
+    # world model + DDQN training -> fraction 0.475: world model 475 -> 400 (chunks of 100), DDQN 950 -> 940
+    plan = plan_budget(STAGES, 50.5, margin=0.0, keep_full=("uncertainty",))
+    assert plan["fraction"] == pytest.approx(9.5 / 20.0)
+    assert plan["steps"] == {"world_model": 400, "uncertainty": 500, "reachability": 940}
+    assert list(plan["steps"]) == ["world_model", "uncertainty", "reachability"]
+    assert plan["preset_steps"] == {"world_model": 1000, "uncertainty": 500, "reachability": 2000}
+    assert plan["kept_full"] == ["uncertainty"]
+    assert plan["seconds"]["uncertainty"] == pytest.approx(3.0)
+    assert plan["planned_s"] == pytest.approx(41.0 + 400 * 0.010 + 940 * 0.005)
+    assert "ensemble kept at its preset length" in departure_line(plan, {"uncertainty": "ensemble"})
+    assert "uncertainty kept whole" in plan_table(plan)
+    # without keep_full the same budget halves the ensemble too (the common fraction)
+    assert plan_budget(STAGES, 50.5, margin=0.0)["steps"]["uncertainty"] == 240
+
+
+def test_keep_full_falls_back_to_the_common_fraction_when_the_whole_stage_does_not_fit():
+    # 40.9 s: the whole ensemble (3 s) beside 40 s of other fixed work does not fit; everything is scaled
+    # by 0.9 / 21: world model 42 (below one chunk, kept), ensemble 21 -> 20, DDQN 85 -> 80
+    plan = plan_budget(STAGES, 40.9, margin=0.0, keep_full=("uncertainty",))
+    assert plan["kept_full"] == [] and plan["fraction"] == pytest.approx(0.9 / 21.0)
+    assert plan["steps"] == {"world_model": 42, "uncertainty": 20, "reachability": 80}
+    # a budget that holds every stage whole: nothing is "kept", the preset is the plan
+    whole = plan_budget(STAGES, 61.0, margin=0.0, keep_full=("uncertainty",))
+    assert whole["kept_full"] == [] and whole["steps"] == whole["preset_steps"]
+    with pytest.raises(ValueError, match="keep_full names no stage"):
+        plan_budget(STAGES, 50.5, keep_full=("ensemble",))
+
+
+def test_the_dubins_experiments_keep_the_ensemble_whole(tmp_path):
+    from experiments._dubins_loop import KEEP_WHOLE
+    from experiments._dubins_pipeline import SIZES
+
+    rows = {s.name: ({"steps": s.steps, "fixed_s": s.fixed_s, "seconds": s.fixed_s + s.steps * s.step_s,
+                      "quantum": s.quantum} if s.steps else {"trains": False, "fixed_s": s.fixed_s, "seconds": s.fixed_s})
+            for s in STAGES}
+    rec = budget_plan(tmp_path, {"experiment": "x"}, 50.5 / 60, lambda: {"rows": rows, "device": "fake"},
+                      margin=0.0, log=lambda m: None, keep_full=KEEP_WHOLE)
+    sizes = scaled_sizes(SIZES["smoke"], rec["plan"])
+    assert (sizes.wm_steps, sizes.uq_steps, sizes.reach_updates) == (400, 500, 940)

@@ -29,7 +29,8 @@ def _seed_rates(out):
 
 def test_dry_run_with_a_budget_prints_the_plan(tmp_path, capsys):
     _seed_rates(tmp_path)
-    # 55 min x 0.85 = 2805 s usable - 1200 s fixed = 1605 s (less the ground truth's seconds) of 3200
+    # 55 min x 0.85 = 2805 s usable - 1200 s fixed - 200 s of whole ensemble = 1405 s (less the ground
+    # truth's seconds) for 3000 s of world model + DDQN
     with pytest.raises(SystemExit) as e:
         dubins_obstacle.main(["--preset", "smoke", "--out", str(tmp_path), "--time-budget", "55", "--dry-run"])
     assert e.value.code == 0
@@ -37,8 +38,10 @@ def test_dry_run_with_a_budget_prints_the_plan(tmp_path, capsys):
     assert "Time budget 55.0 min" in text
     saved = json.loads((tmp_path / "time_budget.json").read_text())
     plan = saved["plans"]["55 min, margin 0.15"]
-    assert 0.45 < plan["fraction"] <= 1605 / 3200 and plan["steps"]["world_model"] in (9, 10)
+    assert 0.45 < plan["fraction"] <= 1405 / 3000 and plan["steps"]["world_model"] in (9, 10)
     assert plan["steps"]["reachability"] < 50 or plan["steps"]["reachability"] == 50
+    # the ensemble (200 s of the 3200) trains whole; the common fraction cuts the others
+    assert plan["kept_full"] == ["uncertainty"] and plan["steps"]["uncertainty"] == 20
     assert plan["planned_s"] <= plan["usable_s"]
     assert not any((tmp_path / "stages").glob("world_model*"))                        # nothing trained
 
