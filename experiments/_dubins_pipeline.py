@@ -111,7 +111,7 @@ def add_budget_args(parser) -> None:
                    help="fit the whole run into MINUTES on this device: the stage rates are measured (the "
                         "--dry-run probe, data and evaluation included) and the world model's and DDQN's training "
                         "lengths scaled by one common fraction <= 1, the ensemble kept at its preset length "
-                        "when the budget holds it (experiments/_plan.py); the plan "
+                        "when that costs them at most a quarter of theirs (experiments/_plan.py); the plan "
                         "is kept in DIR/time_budget.json and reused by a resumed run")
 
 

@@ -10,11 +10,13 @@ a budget in seconds, and returns the plan: every training length scaled by **one
 ``f = min(1, (budget (1 - margin) - elapsed - fixed) / sum(steps * step_s))``, so the ratios
 between the stages stay the paper's (world model : ensemble : value function) and no stage runs
 longer than its preset. The stages named in ``keep_full`` are the exception: they train their
-preset length (counted as fixed work) whenever the budget holds that and leaves every other stage
-its minimum, and the common fraction scales the rest; otherwise every stage is scaled as above.
-The Dubins experiments keep the ensemble whole: it costs ~10 % of a paper-size run on one H100,
-and its length is what the OOD score needs (RESULTS.md, ninth session: log |JRD| at 1 500 of the
-paper's 30 000 steps flagged 0.36 of the in-band grid states, at 30 000 0.86). Data, encoding and
+preset length (counted as fixed work) when that costs at most ``keep_full_share`` (default a
+quarter) of the training time the budget leaves -- so the other stages lose at most that share of
+the length the common fraction would give them -- and the common fraction scales the rest; otherwise
+every stage is scaled as above. The Dubins experiments keep the ensemble whole: on one H100 it is
+4-8 % of a paper-size run, and the paper's score needs its length (RESULTS.md, ninth session: with
+the world model fixed, log |JRD| at 1 500 of the paper's 30 000 steps flagged 0.36 of the in-band
+grid states, at 30 000 0.86; our pairwise C-S score lost with length there). Data, encoding and
 evaluation keep the preset's sizes (they are fixed work); the safety margin covers what the probe does not time (plots, checkpoints, disk writes,
 rates that drift). A budget that cannot hold the fixed work, or leaves a stage fewer than its
 ``min_steps``, is refused by :class:`BudgetError` naming what does not fit.
@@ -56,7 +58,7 @@ class StageRate:
 
 
 def plan_budget(stages: Sequence[StageRate], budget_s: float, margin: float = DEFAULT_MARGIN,
-                elapsed_s: float = 0.0, keep_full: Sequence[str] = ()) -> dict:
+                elapsed_s: float = 0.0, keep_full: Sequence[str] = (), keep_full_share: float = 0.25) -> dict:
     """The plan (a JSON-able dict) of ``stages`` inside ``budget_s`` seconds; see the module docstring.
 
     Returns ``budget_s``, ``margin``, ``elapsed_s`` (already spent, e.g. by the probe), ``usable_s``,
@@ -68,14 +70,25 @@ def plan_budget(stages: Sequence[StageRate], budget_s: float, margin: float = DE
     unknown = sorted(set(keep_full) - set(names))
     if unknown:
         raise ValueError(f"keep_full names no stage of the plan: {unknown} (stages: {names})")
-    whole = _common_plan(stages, budget_s, margin, elapsed_s)   # raises what any plan would
+    if not 0.0 <= keep_full_share <= 1.0:
+        raise ValueError(f"keep_full_share must be in [0, 1], got {keep_full_share}")
     keep = {s.name for s in stages if s.name in set(keep_full) and s.steps > 0}
-    if not keep or whole["fraction"] >= 1.0:
+    try:
+        whole = _common_plan(stages, budget_s, margin, elapsed_s)
+    except BudgetError as err:   # e.g. a kept stage cut below its minimum: keeping it whole may still fit
+        whole, refused = None, err
+    if whole is not None and (not keep or whole["fraction"] >= 1.0):
         return whole
     as_fixed = [StageRate(s.name, 0, 0.0, s.fixed_s + s.steps * s.step_s) if s.name in keep else s for s in stages]
+    kept_s = sum(s.steps * s.step_s for s in stages if s.name in keep)
+    training_s = budget_s * (1.0 - margin) - elapsed_s - sum(s.fixed_s for s in stages)
     try:
+        if not keep or kept_s > keep_full_share * training_s:
+            raise BudgetError("the kept stages would take more than their share")
         plan = _common_plan(as_fixed, budget_s, margin, elapsed_s)
-    except BudgetError:          # the kept stages at full length do not fit: scale everything
+    except BudgetError:          # the kept stages whole do not fit, or cost the others too much: scale all
+        if whole is None:
+            raise refused from None
         return whole
     train = [s for s in stages if s.steps > 0]
     plan["steps"] = {s.name: (s.steps if s.name in keep else plan["steps"][s.name]) for s in train}
@@ -165,7 +178,8 @@ def departure_line(plan: dict, labels: Mapping[str, str] | None = None) -> str:
     changed = ", ".join(f"{labels.get(k, k)} {n} of {plan['preset_steps'][k]} steps" for k, n in plan["steps"].items())
     kept = [labels.get(k, k) for k in plan.get("kept_full", [])]
     scaled = ("the training lengths are" if not kept else
-              f"the {' and the '.join(kept)} kept at its preset length, the other training lengths are")
+              f"the {' and the '.join(kept)} kept at {'its' if len(kept) == 1 else 'their'} preset length, "
+              "the other training lengths are")
     return (f"Departure (`--time-budget {plan['budget_s'] / 60:g}`): {scaled} {plan['fraction']:.3f} "
             f"of the preset's ({changed}), chosen from rates measured on this device so the run fits the budget; "
             "data, evaluation and every other size are the preset's.")

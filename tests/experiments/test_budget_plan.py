@@ -119,7 +119,7 @@ def test_keep_full_trains_the_named_stage_whole_and_scales_the_rest_by_hand():
 
 
 def test_keep_full_falls_back_to_the_common_fraction_when_the_whole_stage_does_not_fit():
-    # 40.9 s: the whole ensemble (3 s) beside 40 s of other fixed work does not fit; everything is scaled
+    # 40.9 s: the whole ensemble (3 s) beside 38 s of other fixed work does not fit; everything is scaled
     # by 0.9 / 21: world model 42 (below one chunk, kept), ensemble 21 -> 20, DDQN 85 -> 80
     plan = plan_budget(STAGES, 40.9, margin=0.0, keep_full=("uncertainty",))
     assert plan["kept_full"] == [] and plan["fraction"] == pytest.approx(0.9 / 21.0)
@@ -129,6 +129,28 @@ def test_keep_full_falls_back_to_the_common_fraction_when_the_whole_stage_does_n
     assert whole["kept_full"] == [] and whole["steps"] == whole["preset_steps"]
     with pytest.raises(ValueError, match="keep_full names no stage"):
         plan_budget(STAGES, 50.5, keep_full=("ensemble",))
+    with pytest.raises(ValueError, match="keep_full_share"):
+        plan_budget(STAGES, 50.5, keep_full=("uncertainty",), keep_full_share=1.5)
+
+
+def test_keep_full_gives_way_when_it_would_cost_the_other_stages_more_than_its_share():
+    # 43 s: 3 s of training time; the whole ensemble's 1 s is a third of it (> the default quarter), so the common
+    # fraction 3 / 21 scales everything: world model 142 -> 100, ensemble 71 -> 60, DDQN 285 -> 280
+    plan = plan_budget(STAGES, 43.0, margin=0.0, keep_full=("uncertainty",))
+    assert plan["kept_full"] == [] and plan["fraction"] == pytest.approx(3.0 / 21.0)
+    assert plan["steps"] == {"world_model": 100, "uncertainty": 60, "reachability": 280}
+    # a larger share allows it: 2 s left for 20 s of world model + DDQN -> fraction 0.1
+    wide = plan_budget(STAGES, 43.0, margin=0.0, keep_full=("uncertainty",), keep_full_share=0.5)
+    assert wide["kept_full"] == ["uncertainty"] and wide["fraction"] == pytest.approx(0.1)
+    assert wide["steps"] == {"world_model": 100, "uncertainty": 500, "reachability": 200}
+
+
+def test_a_plan_saved_before_keep_full_still_prints():
+    old = plan_budget(STAGES, 50.5, margin=0.0)
+    del old["kept_full"]
+    assert "kept" not in departure_line(old) and "kept" not in plan_table(old)
+    two = {**plan_budget(STAGES, 50.5, margin=0.0), "kept_full": ["uncertainty", "reachability"]}
+    assert "kept at their preset length" in departure_line(two)
 
 
 def test_the_dubins_experiments_keep_the_ensemble_whole(tmp_path):
