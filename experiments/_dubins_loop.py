@@ -57,10 +57,7 @@ class Run:
 
 BUDGET_LABELS = {"world_model": "world model", "uncertainty": "ensemble / flow", "reachability": "DDQN"}
 # --time-budget keeps these stages at their preset length while it cuts the others, when that costs them at
-# most a quarter of their length (experiments._plan): on one H100 the ensemble is 4-8 % of a paper-size run,
-# and the paper's score needs its length (paper-size OOD-only, world model fixed, log |JRD| at 1 500 / 30 000
-# steps: in-band grid states flagged 0.36 / 0.86, AUROC on OOD transitions 0.956 / 0.993; one seed; our
-# pairwise C-S lost with length there: 0.33 / 0.10 flagged).
+# most a quarter of their length (experiments._plan.plan_budget's keep_full: why, there).
 KEEP_WHOLE = ("uncertainty",)
 
 

@@ -17,8 +17,8 @@ every stage is scaled as above. The Dubins experiments keep the ensemble whole: 
 4-8 % of a paper-size run, and the paper's score needs its length (RESULTS.md, ninth session: with
 the world model fixed, log |JRD| at 1 500 of the paper's 30 000 steps flagged 0.36 of the in-band
 grid states, at 30 000 0.86; our pairwise C-S score lost with length there). Data, encoding and
-evaluation keep the preset's sizes (they are fixed work); the safety margin covers what the probe does not time (plots, checkpoints, disk writes,
-rates that drift). A budget that cannot hold the fixed work, or leaves a stage fewer than its
+evaluation keep the preset's sizes (they are fixed work); the safety margin covers what the probe
+does not time (plots, checkpoints, disk writes, rates that drift). A budget that cannot hold the fixed work, or leaves a stage fewer than its
 ``min_steps``, is refused by :class:`BudgetError` naming what does not fit.
 
 The rate tables come from the ``--dry-run`` probes (``experiments._budget`` for the Dubins
@@ -74,21 +74,23 @@ def plan_budget(stages: Sequence[StageRate], budget_s: float, margin: float = DE
         raise ValueError(f"keep_full_share must be in [0, 1], got {keep_full_share}")
     keep = {s.name for s in stages if s.name in set(keep_full) and s.steps > 0}
     try:
-        whole = _common_plan(stages, budget_s, margin, elapsed_s)
+        whole, refused = _common_plan(stages, budget_s, margin, elapsed_s), None
     except BudgetError as err:   # e.g. a kept stage cut below its minimum: keeping it whole may still fit
         whole, refused = None, err
-    if whole is not None and (not keep or whole["fraction"] >= 1.0):
-        return whole
-    as_fixed = [StageRate(s.name, 0, 0.0, s.fixed_s + s.steps * s.step_s) if s.name in keep else s for s in stages]
-    kept_s = sum(s.steps * s.step_s for s in stages if s.name in keep)
-    training_s = budget_s * (1.0 - margin) - elapsed_s - sum(s.fixed_s for s in stages)
-    try:
-        if not keep or kept_s > keep_full_share * training_s:
-            raise BudgetError("the kept stages would take more than their share")
-        plan = _common_plan(as_fixed, budget_s, margin, elapsed_s)
-    except BudgetError:          # the kept stages whole do not fit, or cost the others too much: scale all
-        if whole is None:
-            raise refused from None
+    plan = None
+    if keep and (whole is None or whole["fraction"] < 1.0):
+        kept_s = sum(s.steps * s.step_s for s in stages if s.name in keep)
+        training_s = budget_s * (1.0 - margin) - elapsed_s - sum(s.fixed_s for s in stages)
+        if kept_s <= keep_full_share * training_s:
+            as_fixed = [StageRate(s.name, 0, 0.0, s.fixed_s + s.steps * s.step_s) if s.name in keep else s
+                        for s in stages]
+            try:
+                plan = _common_plan(as_fixed, budget_s, margin, elapsed_s)
+            except BudgetError:  # the kept stages whole do not fit: the common fraction for all
+                pass
+    if plan is None:
+        if refused is not None:
+            raise refused
         return whole
     train = [s for s in stages if s.steps > 0]
     plan["steps"] = {s.name: (s.steps if s.name in keep else plan["steps"][s.name]) for s in train}

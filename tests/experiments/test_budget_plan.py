@@ -15,6 +15,13 @@ STAGES = [StageRate("world_model", 1000, 0.010, 5.0, quantum=100),
           StageRate("data", fixed_s=10.0), StageRate("evaluation", fixed_s=20.0)]
 
 
+def _probe_rows(stages):
+    """A probe's rows that give back ``stages`` (rows_to_stages' inverse)."""
+    return {s.name: ({"steps": s.steps, "fixed_s": s.fixed_s, "seconds": s.fixed_s + s.steps * s.step_s,
+                      "quantum": s.quantum} if s.steps else {"trains": False, "fixed_s": s.fixed_s, "seconds": s.fixed_s})
+            for s in stages}
+
+
 def test_budget_exactly_fitting_the_preset_gives_the_preset():
     plan = plan_budget(STAGES, 61.0, margin=0.0)
     assert plan["fraction"] == pytest.approx(1.0)
@@ -78,9 +85,7 @@ def test_rows_of_a_probe_become_stages():
 def test_plan_is_kept_and_reused_and_scales_the_sizes(tmp_path):
     from experiments._dubins_pipeline import SIZES
 
-    rows = {s.name: ({"steps": s.steps, "fixed_s": s.fixed_s, "seconds": s.fixed_s + s.steps * s.step_s,
-                      "quantum": s.quantum} if s.steps else {"trains": False, "fixed_s": s.fixed_s, "seconds": s.fixed_s})
-            for s in STAGES}
+    rows = _probe_rows(STAGES)
     calls = []
 
     def probe():
@@ -157,9 +162,7 @@ def test_the_dubins_experiments_keep_the_ensemble_whole(tmp_path):
     from experiments._dubins_loop import KEEP_WHOLE
     from experiments._dubins_pipeline import SIZES
 
-    rows = {s.name: ({"steps": s.steps, "fixed_s": s.fixed_s, "seconds": s.fixed_s + s.steps * s.step_s,
-                      "quantum": s.quantum} if s.steps else {"trains": False, "fixed_s": s.fixed_s, "seconds": s.fixed_s})
-            for s in STAGES}
+    rows = _probe_rows(STAGES)
     rec = budget_plan(tmp_path, {"experiment": "x"}, 50.5 / 60, lambda: {"rows": rows, "device": "fake"},
                       margin=0.0, log=lambda m: None, keep_full=KEEP_WHOLE)
     sizes = scaled_sizes(SIZES["smoke"], rec["plan"])
