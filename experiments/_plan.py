@@ -67,6 +67,8 @@ def plan_budget(stages: Sequence[StageRate], budget_s: float, margin: float = DE
     preset length while others were cut; empty when none did or every stage runs whole),
     ``seconds`` {stage: planned seconds} and ``planned_s`` (their sum)."""
     names = [s.name for s in stages]
+    if isinstance(keep_full, str):   # one stage name, not its characters
+        keep_full = (keep_full,)
     unknown = sorted(set(keep_full) - set(names))
     if unknown:
         raise ValueError(f"keep_full names no stage of the plan: {unknown} (stages: {names})")

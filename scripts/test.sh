@@ -8,6 +8,13 @@ export XLA_FLAGS="${XLA_FLAGS:-} --xla_cpu_use_fusion_emitters=false"
 # Two pytest workers (pytest-xdist), whole files per worker: XLA compiles on one thread, so two
 # processes keep both cores busy through the compile-bound tests.
 XDIST=(-n 2 --dist loadfile)
+# One persistent XLA compilation cache for this invocation's processes (workers, the trainers the
+# killed-run tests spawn, the MJX and multi-device parts): many tests build the same smoke-size
+# stages anew, and a second compile of the same program is then read from disk. Fresh each run, so
+# nothing carries over between runs; removed at exit.
+JAX_COMPILATION_CACHE_DIR="$(mktemp -d)"
+export JAX_COMPILATION_CACHE_DIR JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=0.5
+trap 'rm -rf "$JAX_COMPILATION_CACHE_DIR"' EXIT
 # 1. Everything but MuJoCo MJX and the multi-device tests.
 python -m pytest "${XDIST[@]}" --ignore=tests/blocks --ignore=tests/blocks_render --ignore=tests/sharding "$@"
 # 2. Data parallelism on 4 host "devices" (the flag must be set before JAX starts, hence a process),

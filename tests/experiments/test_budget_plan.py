@@ -119,6 +119,8 @@ def test_keep_full_trains_the_named_stage_whole_and_scales_the_rest_by_hand():
     assert plan["planned_s"] == pytest.approx(41.0 + 400 * 0.010 + 940 * 0.005)
     assert "ensemble kept at its preset length" in departure_line(plan, {"uncertainty": "ensemble"})
     assert "uncertainty kept whole" in plan_table(plan)
+    # a bare stage name is that stage, not its characters
+    assert plan_budget(STAGES, 50.5, margin=0.0, keep_full="uncertainty")["steps"] == plan["steps"]
     # without keep_full the same budget halves the ensemble too (the common fraction)
     assert plan_budget(STAGES, 50.5, margin=0.0)["steps"]["uncertainty"] == 240
 
