@@ -32,14 +32,20 @@ def markdown(summary: dict, sizes, seeds, counts) -> str:
              "|---|" + "---|" * len(counts)]
     rows = [("safe_pct", "Safe (%)", 1), ("unsafe_pct", "Unsafe (%)", 1), ("failure_pct", "Failure (%)", 1),
             ("failure_classifier_acc", "Failure classifier (Acc.)", 2),
-            ("latentsafe_bacc", "B.Acc (LatentSafe)", 2), ("unisafe_bacc", "B.Acc (UNISafe)", 2)]
+            ("failure_classifier_bacc", "Failure classifier (B.Acc.)", 2),
+            ("held_failure_steps", "Held-out failure steps", 0),
+            ("latentsafe_bacc", "B.Acc (LatentSafe)", 2), ("unisafe_bacc", "B.Acc (UNISafe)", 2),
+            ("latentsafe_fpr", "FPR (LatentSafe)", 2), ("unisafe_fpr", "FPR (UNISafe)", 2)]
     paper_cols = PAPER_SIZES if len(counts) == len(PAPER_SIZES) else None
     for key, label, d in rows:
         lines.append(f"| {label} (ours) | " + " | ".join(T.fmt(summary[n], key, d) for n in counts) + " |")
-        if paper_cols:
+        if paper_cols and key in _paper_numbers.ABLATION[PAPER_SIZES[0]]:
             lines.append(f"| {label} (paper, N = {', '.join(map(str, PAPER_SIZES))}) | " +
                          " | ".join(T.paper_fmt(_paper_numbers.ABLATION[n][key]) for n in paper_cols) + " |")
-    lines += ["", "Quick/smoke presets scale the counts; the paper row is aligned by position."]
+    lines += ["", "Quick/smoke presets scale the counts; the paper row is aligned by position. The failure "
+              "classifier is scored on the ID trajectories held out of world-model training: where they hold no "
+              "failure step its accuracy only counts \"safe\" calls and its balanced accuracy is undefined (–). "
+              "Positive = safe; FPR = unsafe states called safe."]
     return "\n".join(lines) + "\n"
 
 
@@ -70,11 +76,16 @@ def main(argv=None) -> dict:
             data = pipe.dataset("obstacle", gt_rec, seed, num_random=n)
             stats = read_json(Path(data["dir"]) / "dataset.json")
             wm = pipe.world_model(data, seed)
+            head = wm["summary"].get("failure_head") or {}   # a world model recorded before the report: unknown
             uq = pipe.uncertainty(wm, data, args.uq_method, seed)
             row = {"seed": seed, "num_random": n,
                    "failure_pct": 100.0 * float(stats["per_split"]["train"]["fraction_failure"]),
                    "unsafe_pct": 100.0 * float(stats["per_split"]["train"]["fraction_gt_unsafe"]),
-                   "failure_classifier_acc": wm["summary"]["failure_accuracy"]}
+                   "failure_classifier_acc": wm["summary"]["failure_accuracy"],
+                   # undefined (NaN) where the held-out split has no failure step
+                   "failure_classifier_bacc": float("nan") if head.get("balanced_accuracy") is None
+                   else float(head["balanced_accuracy"]),
+                   "held_failure_steps": head.get("held_failure_steps", float("nan"))}
             row["safe_pct"] = 100.0 - row["unsafe_pct"]
             for v in VARIANTS:
                 reach = pipe.reachability(wm, data, v, seed, "obstacle", uq=uq if v == "unisafe" else None)

@@ -124,6 +124,12 @@ def test_ablation_smoke_reuses_cached_stages(obstacle_run):
         for k in ("safe_pct", "unsafe_pct", "failure_pct", "latentsafe_bacc", "unisafe_bacc"):
             assert k in row
         assert 0.0 <= row["failure_pct"] <= 100.0
+        # the head's balanced accuracy is reported exactly where the held-out split has a failure to score
+        assert (row["held_failure_steps"] == 0) == (not np.isfinite(row["failure_classifier_bacc"]))
+    md = (out / "results.md").read_text()
+    assert "Failure classifier (B.Acc.)" in md and "FPR (UNISafe)" in md
+    if res["per_seed"]["0"][0]["held_failure_steps"] == 0:     # no random trajectory, no failure step to score
+        assert "| Failure classifier (B.Acc.) (ours) | – |" in md
     # the N = 2 world model is the obstacle run's (same configuration, same stage directory)
     wm = [k for k in res["stage_seconds"] if k.startswith("world_model_") and k.endswith("_r2_s0")]
     assert wm, res["stage_seconds"]
