@@ -100,3 +100,32 @@ def plot_visitation(traj, gt, path: Path, theta: float = 0.0, theta_width: float
     fig.savefig(path, dpi=90)
     plt.close(fig)
     return path
+
+
+def plot_ablation(summary: dict, counts, paper: dict, path: Path) -> Path:
+    """The dataset-size ablation: B.Acc of LatentSafe and UNISafe (solid, mean ± std over seeds) against the
+    number of random trajectories, beside the paper's (dashed) aligned by position -- ``counts`` (ours) and
+    ``paper``'s sorted keys label the x axis. ``summary[n][key] = {"mean", "std", "n"}`` as written by
+    :func:`unisafe_jax.metrics.mean_std`."""
+    fig, ax = plt.subplots(figsize=(6.4, 3.8), constrained_layout=True)
+    x = np.arange(len(counts))
+    paper_counts = sorted(paper)
+    for key, label, colour in (("latentsafe_bacc", "LatentSafe", "tab:blue"), ("unisafe_bacc", "UNISafe", "tab:red")):
+        m = np.array([summary[n][key]["mean"] for n in counts])
+        sd = np.array([summary[n][key]["std"] for n in counts])
+        ax.errorbar(x, m, yerr=sd, color=colour, marker="o", capsize=3, label=f"{label} (ours)")
+        if len(paper_counts) == len(counts):
+            ax.plot(x, [paper[n][key] for n in paper_counts], color=colour, ls="--", marker="s", alpha=0.6,
+                    label=f"{label} (paper)")
+    ticks = [str(n) if len(paper_counts) != len(counts) else f"{n}\n({p})" for n, p in
+             zip(counts, paper_counts if len(paper_counts) == len(counts) else counts)]
+    ax.set_xticks(x, ticks)
+    ax.set_xlabel("random trajectories (paper's count in brackets)")
+    ax.set_ylabel("B.Acc of sign(max_a Q)")
+    ax.set_ylim(0.45, 1.0)
+    ax.axhline(0.5, color="0.6", lw=0.8)
+    ax.legend(fontsize=8, loc="lower right")
+    ax.set_title("Dubins dataset-size ablation")
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

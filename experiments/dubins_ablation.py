@@ -5,7 +5,8 @@ plus {0, 10, 50, 100, 500, 1000} random ones; LatentSafe vs UNISafe.
 
 Per size: safe / unsafe / failure percentages of the training states (ground truth), the
 failure classifier's held-out accuracy, and the B.Acc of sign(max_a Q) vs the ground truth for
-LatentSafe and UNISafe. The quick preset scales the counts by 1/10 (100 expert + {0, 1, 5, 10, 50,
+LatentSafe and UNISafe (results.md, and ablation.png: B.Acc against the count beside the paper's).
+The quick preset scales the counts by 1/10 (100 expert + {0, 1, 5, 10, 50,
 100} random); smoke uses two sizes.
 """
 
@@ -99,6 +100,9 @@ def main(argv=None) -> dict:
                   f"UNISafe {row['unisafe_bacc']:.3f}")
 
     summary = T.summarize(per_seed)
+    from experiments._plots_dubins import plot_ablation
+
+    plot_ablation(summary, counts, _paper_numbers.ABLATION, out / "ablation.png")
     return run.finish({"uq_method": args.uq_method, "random_counts": list(counts), "per_seed": {str(k): v for k, v in per_seed.items()},
                        "summary": {str(k): v for k, v in summary.items()}, "paper": _paper_numbers.ABLATION},
                       markdown(summary, sizes, seeds, counts))

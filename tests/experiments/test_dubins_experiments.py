@@ -127,6 +127,7 @@ def test_ablation_smoke_reuses_cached_stages(obstacle_run):
         # the head's balanced accuracy is reported exactly where the held-out split has a failure to score
         assert (row["held_failure_steps"] == 0) == (not np.isfinite(row["failure_classifier_bacc"]))
     md = (out / "results.md").read_text()
+    assert (out / "ablation.png").stat().st_size > 1000
     assert "Failure classifier (B.Acc.)" in md and "FPR (UNISafe)" in md
     if res["per_seed"]["0"][0]["held_failure_steps"] == 0:     # no random trajectory, no failure step to score
         assert "| Failure classifier (B.Acc.) (ours) | – |" in md
