@@ -110,17 +110,20 @@ def plot_ablation(summary: dict, counts, paper: dict, path: Path) -> Path:
     fig, ax = plt.subplots(figsize=(6.4, 3.8), constrained_layout=True)
     x = np.arange(len(counts))
     paper_counts = sorted(paper)
+    aligned = len(paper_counts) == len(counts)
     for key, label, colour in (("latentsafe_bacc", "LatentSafe", "tab:blue"), ("unisafe_bacc", "UNISafe", "tab:red")):
         m = np.array([summary[n][key]["mean"] for n in counts])
         sd = np.array([summary[n][key]["std"] for n in counts])
         ax.errorbar(x, m, yerr=sd, color=colour, marker="o", capsize=3, label=f"{label} (ours)")
-        if len(paper_counts) == len(counts):
+        if aligned:
             ax.plot(x, [paper[n][key] for n in paper_counts], color=colour, ls="--", marker="s", alpha=0.6,
                     label=f"{label} (paper)")
-    ticks = [str(n) if len(paper_counts) != len(counts) else f"{n}\n({p})" for n, p in
-             zip(counts, paper_counts if len(paper_counts) == len(counts) else counts)]
-    ax.set_xticks(x, ticks)
-    ax.set_xlabel("random trajectories (paper's count in brackets)")
+    if aligned:
+        ax.set_xticks(x, [f"{n}\n({p})" for n, p in zip(counts, paper_counts)])
+        ax.set_xlabel("random trajectories (paper's count in brackets)")
+    else:
+        ax.set_xticks(x, [str(n) for n in counts])
+        ax.set_xlabel("random trajectories")
     ax.set_ylabel("B.Acc of sign(max_a Q)")
     ax.set_ylim(0.45, 1.0)
     ax.axhline(0.5, color="0.6", lw=0.8)

@@ -77,15 +77,15 @@ def main(argv=None) -> dict:
             data = pipe.dataset("obstacle", gt_rec, seed, num_random=n)
             stats = read_json(Path(data["dir"]) / "dataset.json")
             wm = pipe.world_model(data, seed)
-            head = wm["summary"].get("failure_head") or {}   # a world model recorded before the report: unknown
+            head = wm["summary"].get("failure_head") or {}   # recorded before the head's report: count unknown
             uq = pipe.uncertainty(wm, data, args.uq_method, seed)
             row = {"seed": seed, "num_random": n,
                    "failure_pct": 100.0 * float(stats["per_split"]["train"]["fraction_failure"]),
                    "unsafe_pct": 100.0 * float(stats["per_split"]["train"]["fraction_gt_unsafe"]),
                    "failure_classifier_acc": wm["summary"]["failure_accuracy"],
                    # undefined (NaN) where the held-out split has no failure step
-                   "failure_classifier_bacc": float("nan") if head.get("balanced_accuracy") is None
-                   else float(head["balanced_accuracy"]),
+                   "failure_classifier_bacc": float("nan") if wm["summary"].get("failure_balanced_accuracy") is None
+                   else float(wm["summary"]["failure_balanced_accuracy"]),
                    "held_failure_steps": head.get("held_failure_steps", float("nan"))}
             row["safe_pct"] = 100.0 - row["unsafe_pct"]
             for v in VARIANTS:
