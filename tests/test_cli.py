@@ -105,6 +105,7 @@ def test_every_mjx_launcher_applies_the_cpu_settings_before_jax():
     call); a source check, since the settings cannot be observed once a backend runs."""
     root = Path(__file__).resolve().parents[1]
     for rel in ("experiments/blocks_dataset.py", "experiments/blocks_plucking.py", "experiments/block_foresight.py",
+                "experiments/block_recovery.py",
                 "experiments/blocks_replay.py",
                 "experiments/blocks_train_policy.py", "benchmarks/bench_blocks_env.py",
                 "benchmarks/bench_blocks_filter.py"):
