@@ -27,7 +27,7 @@ from unisafe_jax.envs.blocks.cpu import configure_mjx_cpu
 from unisafe_jax.io import device_line
 
 # preset -> (episodes, episode steps (the block pipeline's), switch steps, catch leads)
-PRESETS = {"smoke": (4, 70, (55, 56), (2,)),
+PRESETS = {"smoke": (4, 70, (55,), (2,)),
            "quick": (128, 100, (55, 56, 57, 58, 60, 62, 64, 66, 70), (1, 2, 3, 4, 6, 8, 10, 12)),
            "paper": (1000, 200, (55, 56, 57, 58, 59, 60, 61, 62, 64, 66, 68, 70, 75), (1, 2, 3, 4, 5, 6, 7, 8, 10, 12, 15))}
 
@@ -53,7 +53,7 @@ def run(args) -> dict:
 
     from unisafe_jax.envs.blocks.env import BlockPluckEnv, BlocksConfig
     from unisafe_jax.envs.blocks.policies import ScriptedRanges
-    from unisafe_jax.evaluation.recovery import recovery_outcomes, saved_by_lead, summarise
+    from unisafe_jax.evaluation.recovery import make_recovery_rollout, recovery_outcomes, saved_by_lead, summarise
     from unisafe_jax.io import device_info, write_json
 
     out = ensure_out_dir(args.out)
@@ -69,12 +69,13 @@ def run(args) -> dict:
     keys = jax.random.split(jax.random.PRNGKey(args.seed), episodes)
     bar = tqdm(total=episodes * (1 + len(switch) * len(modes)), desc="episodes", dynamic_ncols=True, leave=False)
     batch = min(args.batch, episodes * 4)
+    rollout = make_recovery_rollout(env, bound=args.bound)          # one compile for both sweeps
     res_raw = recovery_outcomes(env, keys, switch, modes, bound=args.bound, batch=batch,
-                                progress=lambda i, n: bar.update(i - bar.n))
+                                progress=lambda i, n: bar.update(i - bar.n), rollout=rollout)
     done = bar.n
     bar.total = done + int((res_raw["baseline"] < 0).sum()) * len(leads) * len(modes)
     by_lead = saved_by_lead(env, keys, leads, modes, bound=args.bound, batch=batch, baseline=res_raw,
-                            progress=lambda i, n: bar.update(done + i - bar.n))
+                            progress=lambda i, n: bar.update(done + i - bar.n), rollout=rollout)
     bar.close()
     base = res_raw["baseline"]
     speed = res_raw["pull_speed"]

@@ -113,9 +113,11 @@ def make_recovery_rollout(env: BlockPluckEnv, ranges: P.ScriptedRanges = P.Scrip
 
 def recovery_outcomes(env: BlockPluckEnv, keys, switch_steps: Sequence[int], modes: Sequence[str] = MODES,
                       ranges: P.ScriptedRanges = P.ScriptedRanges(), bound: float = 0.5, batch: int = 256,
-                      progress=None) -> dict:
+                      progress=None, rollout=None) -> dict:
     """Outcomes of the plain episodes of ``keys`` (B, 2) and of every (switch step, mode) intervention
-    on them (module docstring). ``batch`` episodes run per call of one compiled rollout."""
+    on them (module docstring). ``batch`` episodes run per call of one compiled rollout; ``rollout``:
+    a :func:`make_recovery_rollout` of the same env, ranges and bound to reuse (one compile for
+    several calls), else one is made."""
     unknown = [m for m in modes if m not in MODES]
     if unknown:
         raise ValueError(f"unknown interventions {unknown}; choose from {MODES}")
@@ -123,7 +125,7 @@ def recovery_outcomes(env: BlockPluckEnv, keys, switch_steps: Sequence[int], mod
         raise ValueError("switch_steps is empty")
     keys = jnp.asarray(keys)
     B, T = keys.shape[0], int(env.cfg.max_steps)
-    rollout = make_recovery_rollout(env, ranges, bound)
+    rollout = make_recovery_rollout(env, ranges, bound) if rollout is None else rollout
     jobs = [(T, 0)] + [(int(s), MODES.index(m)) for s in switch_steps for m in modes]
     outcome, speed, fail = _play(rollout, jnp.tile(keys, (len(jobs), 1)),
                                  np.repeat([j[0] for j in jobs], B), np.repeat([j[1] for j in jobs], B), batch, progress)
@@ -135,12 +137,12 @@ def recovery_outcomes(env: BlockPluckEnv, keys, switch_steps: Sequence[int], mod
 
 def saved_by_lead(env: BlockPluckEnv, keys, leads: Sequence[int], modes: Sequence[str] = MODES,
                   ranges: P.ScriptedRanges = P.ScriptedRanges(), bound: float = 0.5, batch: int = 256,
-                  baseline: dict | None = None, progress=None) -> dict:
+                  baseline: dict | None = None, progress=None, rollout=None) -> dict:
     """For the doomed episodes of ``keys``: the outcome when the intervention starts ``lead`` steps
     before the episode's own failure step (a filter that catches the failure ``lead`` steps ahead).
 
     ``baseline``: :func:`recovery_outcomes`' result on the same ``keys`` (its plain episodes are
-    reused), else they are played here. Returns ``outcome`` (L, M, D) for the D doomed episodes,
+    reused), else they are played here; ``rollout`` as in :func:`recovery_outcomes`. Returns ``outcome`` (L, M, D) for the D doomed episodes,
     ``fail_step`` (D,) and per (lead, mode) the share still failing / saved as success / incomplete."""
     unknown = [m for m in modes if m not in MODES]
     if unknown:
@@ -149,7 +151,7 @@ def saved_by_lead(env: BlockPluckEnv, keys, leads: Sequence[int], modes: Sequenc
         raise ValueError(f"leads must be a non-empty list of steps >= 1, got {list(leads)}")
     keys = jnp.asarray(keys)
     B, T = keys.shape[0], int(env.cfg.max_steps)
-    rollout = make_recovery_rollout(env, ranges, bound)
+    rollout = make_recovery_rollout(env, ranges, bound) if rollout is None else rollout
     if baseline is None:
         base, _, fail = _play(rollout, keys, np.full(B, T), np.zeros(B, int), batch, None)
     else:
