@@ -56,6 +56,10 @@ def run(args) -> dict:
     from unisafe_jax.evaluation.recovery import make_recovery_rollout, recovery_outcomes, saved_by_lead, summarise
     from unisafe_jax.io import device_info, write_json
 
+    if not 0.0 < args.bound <= 1.0:       # refused before anything is written
+        raise ValueError(f"--bound must be in (0, 1], got {args.bound}")
+    if (args.episodes is not None and args.episodes < 1) or args.batch < 1:
+        raise ValueError(f"--episodes and --batch must be >= 1, got {args.episodes} and {args.batch}")
     out = ensure_out_dir(args.out)
     t0 = time.perf_counter()
     episodes, steps, switch, leads = PRESETS[args.preset]

@@ -106,3 +106,12 @@ def test_smoke_run_plays_the_scripted_episodes_and_a_hold_before_the_pull_never_
     o = np.asarray(res["outcomes"]["intervened"])[0, 0]
     if doomed:
         assert res["rows"][0]["doomed_failed"] == pytest.approx(float(np.mean(o[base < 0] < 0)))
+
+
+@pytest.mark.parametrize("flag, value", [("--bound", "2"), ("--episodes", "0"), ("--batch", "0")])
+def test_bad_options_are_refused_before_anything_is_written(tmp_path, flag, value):
+    from experiments import block_recovery
+
+    with pytest.raises(ValueError, match=flag):
+        block_recovery.run(block_recovery.parser().parse_args(["--preset", "smoke", "--out", str(tmp_path / "o"), flag, value]))
+    assert not (tmp_path / "o").exists()
