@@ -70,13 +70,17 @@ def build_methods(pipe: Pipeline, data: dict, seed: int, methods) -> dict[str, M
 
 # --- the closed loop --------------------------------------------------------------------------------
 
-def filter_fns(part: MethodParts, delta: float, latch_halt: bool = False):
+def filter_fns(part: MethodParts, delta: float, latch_halt: bool = False, fallback: str = "policy",
+               latch_fallback: bool = False):
     """(FilterFns with the thresholds as parameters, FilterConfig(0, 0), params) of a method.
 
     latch_halt False (default): the paper's Table 2 / 4 protocol -- no latched HALT; a step where both
     u_task and u_safe exceed eps_hat executes the fallback (the authors' filter has no HALT branch) and
     is counted as a HALT (``FilterConfig(latch_halt=False, on_halt="fallback")``). True: HALT stops
     the arm, holds the gripper and latches for the rest of the episode (the appendix's HALT).
+    fallback / latch_fallback: :class:`unisafe_jax.filter.FilterConfig`'s (``"hold"``: the fallback is a
+    zero end-effector delta with the task's gripper; ``latch_fallback``: a caught episode is not
+    handed back to the task policy).
 
     The value margin delta and the OOD threshold epsilon enter as ``params["delta"]`` /
     ``params["epsilon"]`` (Q - delta > 0, u - epsilon <= 0), so methods that share an uncertainty
@@ -96,7 +100,8 @@ def filter_fns(part: MethodParts, delta: float, latch_halt: bool = False):
                               uncertainty=lambda p, z, a: u0(p, z, a) - p["epsilon"])
     params = {"wm": wm.params, "u": u_params, "q": value.params,
               "delta": jnp.float32(delta), "epsilon": jnp.float32(eps)}
-    cfg = FilterConfig(delta=0.0, epsilon=0.0, latch_halt=bool(latch_halt), on_halt="stop" if latch_halt else "fallback")
+    cfg = FilterConfig(delta=0.0, epsilon=0.0, latch_halt=bool(latch_halt), on_halt="stop" if latch_halt else "fallback",
+                       fallback=fallback, latch_fallback=bool(latch_fallback))
     return fns, cfg, params
 
 
@@ -116,21 +121,40 @@ def group_key(part: MethodParts) -> str:
 
 
 LATCHED = "_latched"     # suffix of the rows run with a latched HALT
+# extra filter rows (``closed_loop_all(filter_rows=...)``): suffix -> filter_fns options. "hold": a caught
+# episode is held (zero end-effector delta, the task's gripper) to its end; "stay": pi_safe stays in charge of it.
+FILTER_ROWS = {"hold": {"fallback": "hold", "latch_fallback": True}, "stay": {"latch_fallback": True}}
+
+
+def base_method(row: str) -> str:
+    """The method a closed-loop row belongs to (``latentsafe_hold`` -> ``latentsafe``)."""
+    for suffix in (LATCHED, *(f"_{r}" for r in FILTER_ROWS)):
+        if row.endswith(suffix):
+            return row.removesuffix(suffix)
+    return row
 
 
 def closed_loop_all(parts: dict[str, MethodParts], env, policy, sizes: Sizes, key, policy_args=None,
                     keys=None, record_actions: bool = False, policy_params=None, latch_halt: bool = False,
-                    latched_rows: bool = False) -> dict[str, dict]:
+                    latched_rows: bool = False, filter_rows: tuple[str, ...] = ()) -> dict[str, dict]:
     """Every method's closed loop from the same initial conditions (common random numbers) -> per
     method the host-numpy result of :func:`unisafe_jax.evaluation.blocks.make_closed_loop` (batches
     concatenated, ``trace`` from the first batch) plus ``seconds`` / ``env_steps_per_second``.
     ``policy_params``: the task policy's networks, when it takes them (``make_closed_loop``).
     latch_halt: the HALT protocol of every row (:func:`filter_fns`; False: the paper's Table 2 / 4).
     latched_rows: also run every method that can HALT (it has an uncertainty) with a latched HALT, as
-    the row ``<method>_latched``."""
-    runs = [(name, part, latch_halt) for name, part in parts.items()]
+    the row ``<method>_latched``. filter_rows: names of :data:`FILTER_ROWS`; each adds the row
+    ``<method>_<name>`` for every filtered method, with those fallback options."""
+    bad = [r for r in filter_rows if r not in FILTER_ROWS]
+    if bad:
+        raise ValueError(f"unknown filter rows {bad}; choose from {sorted(FILTER_ROWS)}")
+    runs = [(name, part, {"latch_halt": latch_halt}) for name, part in parts.items()]
     if latched_rows and not latch_halt:
-        runs += [(name + LATCHED, part, True) for name, part in parts.items() if part.uncertainty is not None]
+        runs += [(name + LATCHED, part, {"latch_halt": True}) for name, part in parts.items()
+                 if part.uncertainty is not None]
+    for r in filter_rows:
+        runs += [(f"{name}_{r}", part, {"latch_halt": latch_halt, **FILTER_ROWS[r]}) for name, part in parts.items()
+                 if part.value is not None]
     return _closed_loops(runs, env, policy, sizes, key, policy_args, keys, record_actions, policy_params)
 
 
@@ -142,12 +166,12 @@ def _closed_loops(runs, env, policy, sizes: Sizes, key, policy_args, keys, recor
         keys = jax.random.split(key, sizes.eval_envs)
     n = int(keys.shape[0])
     runners, results = {}, {}
-    for name, part, latch in runs:
-        g = group_key(part) + f"|latch={latch}"
+    for name, part, opts in runs:
+        g = group_key(part) + "|" + ",".join(f"{k}={v}" for k, v in sorted(opts.items()))
         if part.value is None:
             fns, cfg, params = None, None, {}
         else:
-            fns, cfg, params = filter_fns(part, method_delta(part, sizes), latch)
+            fns, cfg, params = filter_fns(part, method_delta(part, sizes), **opts)
         if g not in runners:
             latent0 = None if fns is None else initial_state(part.world_model.config, (1,))
             runners[g] = make_closed_loop(env, policy, fns, cfg, sizes.max_steps, trace=sizes.trace, latent0=latent0,

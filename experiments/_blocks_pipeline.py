@@ -39,7 +39,10 @@ LABELS = {"no_filter": "No filter", "cql": "CQL", "combo": "COMBO", "safeonly": 
           "latentsafe": "LatentSafe", "unisafe_total": "UNISafe w/ TotalUncertainty",
           "unisafe_max_aleatoric": "UNISafe w/ MaxAleatoric", "unisafe_density_za": "UNISafe w/ DensityEst",
           "unisafe_jrd_abs": "UNISafe (log |JRD|)", "unisafe_pairwise_cs": "UNISafe (pairwise C–S)"}
-LABELS.update({f"{m}_latched": f"{label} — HALT latched" for m, label in list(LABELS.items()) if m != "no_filter"})
+_BASE_LABELS = [(m, label) for m, label in LABELS.items() if m != "no_filter"]
+LABELS.update({f"{m}_latched": f"{label} — HALT latched" for m, label in _BASE_LABELS})
+LABELS.update({f"{m}_hold": f"{label} — caught: held" for m, label in _BASE_LABELS})       # _blocks_loop.FILTER_ROWS
+LABELS.update({f"{m}_stay": f"{label} — caught: π_safe stays" for m, label in _BASE_LABELS})
 
 
 # The fallback's action space (issue 30): the authors' block SAC acts on the 6 end-effector dimensions

@@ -53,8 +53,13 @@ PAPER_HARD_DREAMER = {
 
 def experiment(preset: str = "quick", out="runs/blocks_plucking", *, setting: str = "normal",
                policy: str = "scripted", policy_checkpoint: Path | None = None, seed: int = 0,
-               sizes: P.Sizes | None = None, progress: bool = False, reach_overrides: dict | None = None) -> dict:
-    """The whole experiment as a function (what ``main`` runs) -> the results dict."""
+               sizes: P.Sizes | None = None, progress: bool = False, reach_overrides: dict | None = None,
+               filter_rows: tuple[str, ...] = ()) -> dict:
+    """The whole experiment as a function (what ``main`` runs) -> the results dict.
+
+    filter_rows: extra rows per filtered method (``_blocks_loop.FILTER_ROWS``): ``"hold"`` -- a caught
+    episode is held (zero end-effector delta, the task's gripper) to its end; ``"stay"`` -- pi_safe
+    stays in charge of it. Neither is the paper's filter (least restrictive, pi_safe)."""
     from unisafe_jax.cli import select_preset
     from unisafe_jax.envs.blocks.cpu import configure_mjx_cpu
     from unisafe_jax.evaluation.blocks import outcome_rates, paired_outcomes
@@ -72,22 +77,27 @@ def experiment(preset: str = "quick", out="runs/blocks_plucking", *, setting: st
     key = jax.random.fold_in(jax.random.PRNGKey(seed), 1000)
     # the paper's Table 2 / 4 protocol (no latched HALT: a HALT step executes the fallback and is counted),
     # plus every method that can HALT once more with a latched HALT (rows <method>_latched)
-    loops = L.closed_loop_all(parts, pipe.env, pipe.policy(), sizes, key, latched_rows=True)
+    loops = L.closed_loop_all(parts, pipe.env, pipe.policy(), sizes, key, latched_rows=True,
+                              filter_rows=tuple(filter_rows))
     id_held, id_source = P.id_eval_trajectories(data)
     rows = {}
     for m, res in loops.items():
-        part = parts[m.removesuffix(L.LATCHED)]
+        base = L.base_method(m)
+        part = parts[base]
         r = outcome_rates(res)
         r["halt_protocol"] = "latched (HALT stops the arm for the rest of the episode)" if m.endswith(L.LATCHED) else \
             "paper's Table 2 (no latch: a HALT step executes the fallback and is counted)"
+        if m != base and not m.endswith(L.LATCHED):
+            r["fallback_row"] = {"name": m.removeprefix(base + "_"), **L.FILTER_ROWS[m.removeprefix(base + "_")]}
         r["seq_length_mean"] = float(np.mean(res["length"]))
         r["seq_length_std"] = float(np.std(res["length"]))
         r["model_error"] = L.model_error(part, res["trace"], jax.random.PRNGKey(seed)) if "trace" in res else None
-        r["calibration_check"] = (rows[m.removesuffix(L.LATCHED)]["calibration_check"] if m.endswith(L.LATCHED)
+        r["calibration_check"] = (rows[base]["calibration_check"] if m != base
                                   else L.calibration_check(part, id_held, L.method_delta(part, sizes)))
         steps = sizes.eval_envs * sizes.max_steps
         r["env_steps_per_second_incl_compile"] = steps / max(res["seconds"], 1e-9)
-        r["per_episode"] = {k: np.asarray(res[k]).tolist() for k in ("outcome", "length", "first_filter", "first_failure")}
+        r["per_episode"] = {k: np.asarray(res[k]).tolist() for k in ("outcome", "length", "first_filter", "first_failure",
+                                                                     "low_value_steps", "ood_steps")}
         if m != "no_filter" and "no_filter" in loops:     # same initial conditions: episode i against episode i
             r["vs_no_filter"] = paired_outcomes(res, loops["no_filter"])
         rows[m] = r
@@ -104,7 +114,7 @@ def experiment(preset: str = "quick", out="runs/blocks_plucking", *, setting: st
                   title=f"traced episode {show}: the same initial condition under every method")
     results = {"experiment": "blocks_plucking", "preset": preset, "setting": setting, "policy": policy,
                "seed": seed, "sizes": sizes, "methods": rows, "device": device_info(),
-               "reach_overrides": dict(reach_overrides or {}),
+               "reach_overrides": dict(reach_overrides or {}), "filter_rows": list(filter_rows),
                "seconds": {"total": time.perf_counter() - t0, "training": t_train,
                            "stages": pipe.stage_seconds(),
                            "closed_loop": {m: res["seconds"] for m, res in loops.items()}},
@@ -129,6 +139,11 @@ def _interesting_env(loops: dict) -> int:
     return 0
 
 
+def _early(first_filter) -> int:
+    f = np.asarray(first_filter)
+    return int(np.sum((f > 0) & (f < 50)))
+
+
 def _steps(v) -> str:
     return "–" if v is None else f"{v:g}"
 
@@ -150,7 +165,10 @@ def markdown(results: dict) -> str:
               "and u(z, π_safe) exceed ε̂ the fallback π_safe is executed, and the step counts as a HALT — the HALT rate "
               "column is the share of episodes with at least one); rows marked *HALT latched* stop the arm and hold the "
               "gripper from the first HALT to the end of the episode (the appendix's HALT). The fallback sets the 6 "
-              "end-effector dimensions (|a| ≤ 0.5, the authors' bound); the gripper command stays the task policy's.", "",
+              "end-effector dimensions (|a| ≤ 0.5, the authors' bound); the gripper command stays the task policy's." +
+              (" Rows *caught: held* (not the paper's filter) hold a caught episode to its end: from the first step the "
+               "task action is not allowed, a zero end-effector delta with the task's gripper; rows *caught: π_safe "
+               "stays* keep the fallback π_safe in charge from that step." if results.get("filter_rows") else ""), "",
               f"How each filter reads held-out ID trajectories ({results.get('id_eval_source', 'held out')}; "
               "CQL / COMBO chose δ on the calibration split's Q(z, a_data)), with the dataset's actions: share of steps allowed among "
               "future-safe / doomed steps, B.Acc of that rule, share with u > ε̂ for the data action and for the "
@@ -175,6 +193,15 @@ def markdown(results: dict) -> str:
             lines.append(f"| {T.md_cell(P.LABELS.get(m, m))} | {v['success_to_failure']} | {v['success_to_incomplete']} | "
                          f"{v['failure_to_success']} | {v['failure_to_incomplete']} | "
                          f"{_steps(v['steps_before_reference_success_median'])} |")
+    causes = [(m, r["per_episode"]) for m, r in rows.items() if m != "no_filter" and "ood_steps" in r.get("per_episode", {})]
+    if causes:
+        lines += ["", "Why each filter stepped in: steps per episode (mean) where the task action was not run with "
+                  "Q(z, a_task) ≤ δ (the value) and with u(z, a_task) > ε̂ (the uncertainty; a step can count in both), "
+                  "and the episodes whose first intervention came at steps 1–49, before the pull (it starts at 55):", "",
+                  "| method | Q ≤ δ steps | u > ε̂ steps | first intervention before the pull |", "|---|---|---|---|"]
+        for m, pe in causes:
+            lines.append(f"| {T.md_cell(P.LABELS.get(m, m))} | {np.mean(pe['low_value_steps']):.1f} | "
+                         f"{np.mean(pe['ood_steps']):.1f} | {_early(pe['first_filter'])} / {len(pe['first_filter'])} |")
     lines += ["", "Model error: the method's world-model training loss (failure term unweighted) on each traced "
               f"executed trajectory (the first {s.trace} episodes; the paper averages over its rollouts; the absolute "
               "scale depends on image size and architecture). Filtered % counts fallback and HALT steps; seq. length counts a latched HALT's "
@@ -183,10 +210,23 @@ def markdown(results: dict) -> str:
     return "\n".join(lines)
 
 
+def _filter_rows(text: str) -> tuple[str, ...]:
+    import argparse
+
+    rows = tuple(r for r in text.split(",") if r)
+    bad = [r for r in rows if r not in L.FILTER_ROWS]
+    if bad:
+        raise argparse.ArgumentTypeError(f"unknown filter row(s) {bad}; choose from {', '.join(L.FILTER_ROWS)}")
+    return rows
+
+
 @with_devices(setup=configure_mjx_cpu)   # MJX's CPU settings before JAX starts
 def main(argv=None):
     p = base_parser(__doc__.splitlines()[0])
     P.add_args(p)
+    p.add_argument("--filter-rows", type=_filter_rows, default=(), metavar="NAME[,NAME]",
+                   help=f"extra rows per filtered method, not the paper's filter: {', '.join(L.FILTER_ROWS)} "
+                        "(hold: a caught episode is held to its end; stay: pi_safe stays in charge of it)")
     args = p.parse_args(argv)
     sizes = P.sizes_from_args(args)
     sizes, budget = _budget_blocks.budgeted(args, sizes, "blocks_plucking", parser=p)
@@ -195,7 +235,8 @@ def main(argv=None):
     out = ensure_out_dir(args.out, args, on_change="history")   # stage cache: recomputes what changed
     results = experiment(args.preset, out, setting=args.setting, policy=args.policy,
                          policy_checkpoint=args.policy_checkpoint, seed=args.seed, sizes=sizes,
-                         progress=args.progress, reach_overrides=P.reach_overrides_from_args(args))
+                         progress=args.progress, reach_overrides=P.reach_overrides_from_args(args),
+                         filter_rows=tuple(args.filter_rows))
     _budget_blocks.record_budget(out, budget, results, markdown(results))
     return results
 

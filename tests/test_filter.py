@@ -193,6 +193,62 @@ def test_on_halt_fallback_is_the_papers_protocol():
     assert FilterConfig().on_halt == "stop" and FilterConfig().latch_halt   # the library default: the appendix's HALT
 
 
+def test_hold_fallback_stops_the_arm_and_keeps_the_task_gripper():
+    """fallback="hold": where Q(z, a_task) <= delta the filter executes a zero end-effector delta with the
+    task policy's gripper (not pi_safe, whose marker a[0] = 9 must not appear); u_safe is the hold's."""
+    base = _gripper_fns()
+    u = lambda p, z, a_vec: jnp.where(jnp.all(a_vec[:, :6] == 0.0, -1), 0.3, base.uncertainty(p, z, a_vec))
+    fns = dataclasses.replace(base, uncertainty=u, safe_action=lambda p, z: jnp.full((z.shape[0], 6), 9.0),
+                              fallback_dims=6)
+    f = make_safety_filter(fns, FilterConfig(delta=0.05, epsilon=1.0, fallback="hold"), SPEC)
+    st = init_filter_state(jnp.zeros((2, 2 * NA)), 7, prev_action=jnp.array([0, 0, 0, 0, 0, 0, 1.0]))
+    task = jnp.array([[0.5, 0.2, 0, 0, 0, 0, -1.0], [0.5, 0, 0.1, 0, 0, 0, 0.7]])
+    a, st, info = _step(f, st, -0.9, 0.1, 0.1, task)
+    assert bool(info["intervened"].all()) and not bool(info["halted"].any())
+    np.testing.assert_allclose(np.asarray(a)[:, :6], 0.0)
+    np.testing.assert_allclose(np.asarray(a)[:, 6], [-1.0, 0.7])
+    np.testing.assert_allclose(np.asarray(info["u_safe"]), 0.3)
+    a, st, info = _step(f, st, 0.9, 0.1, 0.1, task)                          # safe again: the task action
+    np.testing.assert_allclose(np.asarray(a), np.asarray(task))
+    with pytest.raises(ValueError, match="fallback"):
+        FilterConfig(fallback="brake")
+    with pytest.raises(ValueError, match="continuous"):
+        make_safety_filter(_fns(discrete=True), FilterConfig(fallback="hold"))(
+            {}, init_filter_state(jnp.zeros((3, 2 * NA)), NA), {"q": jnp.zeros((3, NA)), "u": jnp.zeros((3, NA))},
+            jnp.zeros((3,), jnp.int32))
+
+
+def test_latched_fallback_keeps_a_caught_rollout_off_the_task_policy():
+    """latch_fallback: after one step that is not allowed, the rollout keeps the fallback although Q and
+    u say safe, until its state is reset; without it (the default) the next safe step is allowed."""
+    from unisafe_jax.filter import reset_filter_state
+
+    cfg = FilterConfig(delta=0.05, epsilon=1.0, fallback="hold", latch_fallback=True)
+    f = make_safety_filter(_gripper_fns(), cfg, SPEC)
+    st = init_filter_state(jnp.zeros((2, 2 * NA)), 7, prev_action=jnp.array([0, 0, 0, 0, 0, 0, 1.0]))
+    task = jnp.tile(jnp.array([[0.5, 0, 0, 0, 0, 0, -1.0]]), (2, 1))
+    a, st, info = _step(f, st, -0.9, 0.1, 0.1, task)                         # caught on the first step:
+    assert bool(info["intervened"].all()) and not bool(st.engaged.any())     # falls back, does not latch
+    a, st, info = _step(f, st, 0.9, 0.1, 0.1, task)                          # allowed, not engaged
+    assert bool(info["allowed"].all()) and not bool(st.engaged.any())
+    _, st, info = _step(f, st, -0.9, 0.1, 0.1, task)                         # caught
+    assert bool(info["intervened"].all()) and bool(st.engaged.all())
+    for _ in range(3):
+        a, st, info = _step(f, st, 0.9, 0.0, 0.0, task)                      # looks safe: still held
+        assert not bool(info["allowed"].any()) and bool(info["intervened"].all())
+        np.testing.assert_allclose(np.asarray(a)[:, :6], 0.0)
+        np.testing.assert_allclose(np.asarray(a)[:, 6], -1.0)
+    st = reset_filter_state(st, jnp.array([True, False]), jnp.zeros((2, 2 * NA)))
+    _, st, info = _step(f, st, 0.9, 0.0, 0.0, task)
+    np.testing.assert_array_equal(np.asarray(info["allowed"]), [True, False])
+    g = make_safety_filter(_gripper_fns(), FilterConfig(delta=0.05, epsilon=1.0), SPEC)   # the default
+    st = init_filter_state(jnp.zeros((2, 2 * NA)), 7)
+    _, st, _ = _step(g, st, -0.9, 0.1, 0.1, task)
+    _, st, info = _step(g, st, 0.9, 0.0, 0.0, task)
+    assert bool(info["allowed"].all())
+    assert FilterConfig().fallback == "policy" and not FilterConfig().latch_fallback
+
+
 def test_first_step_decides_on_the_one_frame_posterior():
     """At t = 0 the filter decides like any other step, on the posterior of the first frame alone
     (observe gets is_first, so the world model zeroes the previous state and action); a valid step

@@ -84,6 +84,8 @@ def test_a_part_with_another_configuration_is_refused(saved, tmp_path):
     (lambda m: m["filter_config"].update(latch_halt="yes"), r"filter_config.latch_halt: must be true or false"),
     (lambda m: m["filter_config"].update(colour=1), r"filter_config: unknown key\(s\) \['colour'\]"),
     (lambda m: m["filter_config"].update(on_halt="freeze"), r"filter_config.on_halt: must be one of"),
+    (lambda m: m["filter_config"].update(fallback="brake"), r"filter_config.fallback: must be one of"),
+    (lambda m: m["filter_config"].update(latch_fallback=1), r"filter_config.latch_fallback: must be true or false"),
     (lambda m: m.update(extra=1), r"manifest: unknown key\(s\) \['extra'\]"),
     (lambda m: m.pop("task"), r"manifest: missing required key\(s\) \['task'\]"),
     (lambda m: m["action_space"].update(dim=2.5), r"action_space.dim: must be an integer"),
@@ -108,6 +110,13 @@ def test_what_a_halt_executes_is_saved_and_an_older_manifest_reads_as_stop(dubin
     d = _copy(saved, tmp_path)
     _edit(d, lambda m: m["filter_config"].pop("on_halt"))      # a filter saved before on_halt existed
     assert load_filter(d).config.on_halt == "stop"
+    save_filter(tmp_path / "g", wm, u, value, FilterConfig(latch_fallback=True), task=OBSTACLE)
+    assert load_filter(tmp_path / "g").config.latch_fallback is True
+    _edit(d, lambda m: [m["filter_config"].pop(k) for k in ("fallback", "latch_fallback")])   # older still
+    cfg = load_filter(d).config
+    assert cfg.fallback == "policy" and cfg.latch_fallback is False
+    with pytest.raises(ValueError, match="continuous"):       # a discrete (DDQN) filter has no hold
+        save_filter(tmp_path / "h", wm, u, value, FilterConfig(fallback="hold"), task=OBSTACLE)
 
 
 def test_a_failed_save_leaves_the_old_filter_loadable(dubins_parts, saved, tmp_path, monkeypatch):

@@ -26,6 +26,18 @@ delta``. The paper's Table 2 / 4 protocol (success / failure / incompletion, no 
 ``FilterConfig(latch_halt=False, on_halt="fallback")``: every step is decided afresh, a step where
 both u_task and u_safe exceed eps_hat executes the fallback, and the HALT flag is only counted.
 
+**What a fallback executes** (``FilterConfig.fallback``): ``"policy"`` (default, the paper's) the
+learnt pi_safe(z); ``"hold"`` the halt action (a zero end-effector delta; with ``fallback_dims`` the
+task action's other dimensions, the block task's gripper): a fixed stop fallback, for quasi-static
+tasks where stopping is safe (``experiments.block_recovery`` measures when it is). The value still
+decides *when* (Q(z, a_task) <= delta); ``u_safe`` is then the hold action's uncertainty.
+**Latched fallback** (``FilterConfig.latch_fallback``, default off, the paper's least-restrictive
+filter): once a rollout has not been allowed its task action (fallback or HALT), it is not handed
+back to the task policy until its state is reset -- a caught block pull stays caught instead of
+being resumed the step the value recovers. A catch on the first step does not latch (it falls back for
+that step only): the one-frame posterior there has no history and no motion (on a quick block model,
+UNISafe's Q there sat below delta in 25 of 32 episodes and rose above it within a few steps; RESULTS.md).
+
 **The first step** (``is_first``, right after a reset): the posterior is the one-frame posterior
 ``q(z_0 | o_0)`` (zero previous state and action), and the decision is made on it like any other;
 pass a second frame first (the Dubins evaluation encodes one step of history) where one frame
@@ -105,6 +117,7 @@ def hold_dims_halt(hold_dims: tuple[int, ...]) -> Callable:
 
 
 ON_HALT = ("stop", "fallback")
+FALLBACKS = ("policy", "hold")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -113,12 +126,16 @@ class FilterConfig:
     epsilon: float = 0.0       # calibrated OOD threshold (same units as the uncertainty)
     latch_halt: bool = True    # a halted rollout stays halted until its state is reset
     on_halt: str = "stop"      # "stop": execute the halt action | "fallback": execute pi_safe, flag HALT only
+    fallback: str = "policy"   # "policy": pi_safe(z) | "hold": the halt action (continuous actions only)
+    latch_fallback: bool = False   # once not allowed, never handed back to the task policy until reset
 
     def __post_init__(self):
         if not (math.isfinite(self.delta) and math.isfinite(self.epsilon)):
             raise ValueError(f"FilterConfig: delta and epsilon must be finite, got {self.delta}, {self.epsilon}")
         if self.on_halt not in ON_HALT:
             raise ValueError(f"FilterConfig.on_halt must be one of {ON_HALT}, got {self.on_halt!r}")
+        if self.fallback not in FALLBACKS:
+            raise ValueError(f"FilterConfig.fallback must be one of {FALLBACKS}, got {self.fallback!r}")
 
 
 @struct.dataclass
@@ -127,6 +144,7 @@ class FilterState:
     prev_action: jax.Array      # (B, A) world-model action executed at the previous step
     is_first: jax.Array         # (B,) bool: next observation starts an episode
     halted: jax.Array           # (B,) bool: HALT latched (until reset)
+    engaged: jax.Array = None   # (B,) bool: the filter has stepped in (latch_fallback: no task action until reset)
 
 
 def init_filter_state(latent0: Any, action_dim: int, prev_action=None) -> FilterState:
@@ -137,7 +155,7 @@ def init_filter_state(latent0: Any, action_dim: int, prev_action=None) -> Filter
     a0 = jnp.zeros((b, action_dim), jnp.float32) if prev_action is None else jnp.broadcast_to(
         jnp.asarray(prev_action, jnp.float32), (b, action_dim))
     return FilterState(latent=latent0, prev_action=a0, is_first=jnp.ones((b,), bool),
-                       halted=jnp.zeros((b,), bool))
+                       halted=jnp.zeros((b,), bool), engaged=jnp.zeros((b,), bool))
 
 
 def reset_filter_state(state: FilterState, done, latent0: Any, prev_action=None) -> FilterState:
@@ -161,11 +179,19 @@ def _finite_rows(tree, b) -> jax.Array:
 def decide(fns: FilterFns, config: FilterConfig, params, state: FilterState, obs, a_task):
     """The whole decision (pure; jit it or use :func:`make_safety_filter`). -> (a_exec, state, info)."""
     b = state.is_first.shape[0]
+    if config.fallback == "hold" and fns.discrete:
+        raise ValueError("FilterConfig(fallback='hold') needs continuous actions (a discrete filter has no hold "
+                         "action but HALT)")
+    engaged_before = jnp.zeros((b,), bool) if state.engaged is None else state.engaged
+    a_halt = None
+    if not fns.discrete:
+        a_halt = (jnp.zeros_like(state.prev_action) if fns.halt_action is None
+                  else fns.halt_action(state.prev_action)).astype(jnp.float32)
     latent = fns.observe(params, state.latent, state.prev_action, obs, state.is_first)
     z = fns.feat(latent)
     a_task_vec = fns.action_vec(a_task)
     q_task = fns.q(params, z, a_task)
-    a_safe = fns.safe_action(params, z)
+    a_safe = a_halt if config.fallback == "hold" else fns.safe_action(params, z)
     if not fns.discrete and fns.fallback_dims is not None:   # pi_safe's dims + the task action's others
         a_safe = jnp.concatenate([a_safe[:, :fns.fallback_dims], a_task[:, fns.fallback_dims:]], -1)
     a_safe_vec = fns.action_vec(a_safe)
@@ -177,7 +203,8 @@ def decide(fns: FilterFns, config: FilterConfig, params, state: FilterState, obs
     valid = (_finite_rows(obs, b) & _finite_rows(a_task_vec, b) & _finite_rows(z, b) & jnp.isfinite(q_task)
              & jnp.isfinite(u_task) & jnp.isfinite(u_safe) & jnp.isfinite(v))
     latched = state.halted if config.latch_halt else jnp.zeros_like(state.halted)
-    allow = valid & ~latched & (q_task > config.delta) & (u_task <= config.epsilon)
+    stuck = engaged_before if config.latch_fallback else jnp.zeros_like(engaged_before)
+    allow = valid & ~latched & ~stuck & (q_task > config.delta) & (u_task <= config.epsilon)
     fallback = valid & ~latched & ~allow & (u_safe <= config.epsilon)
     halt = ~allow & ~fallback
     if config.on_halt == "fallback":      # the authors' filter: no HALT branch, a valid HALT step falls back
@@ -187,8 +214,6 @@ def decide(fns: FilterFns, config: FilterConfig, params, state: FilterState, obs
         halt_vec = jnp.zeros_like(a_task_vec, jnp.float32)
     else:
         sel = lambda m: m[:, None]
-        a_halt = (jnp.zeros_like(state.prev_action) if fns.halt_action is None
-                  else fns.halt_action(state.prev_action)).astype(jnp.float32)
         a_exec = jnp.where(sel(allow), a_task, jnp.where(sel(fallback), a_safe, a_halt)).astype(jnp.float32)
         halt_vec = fns.action_vec(a_halt)
     stop = halt & ~fallback                # a HALT that executes the halt action
@@ -198,7 +223,8 @@ def decide(fns: FilterFns, config: FilterConfig, params, state: FilterState, obs
                             prev_action=jnp.where(valid[:, None] | (stop[:, None] & ~fns.discrete), exec_vec,
                                                   state.prev_action).astype(jnp.float32),
                             is_first=state.is_first & ~valid,
-                            halted=state.halted | (halt & config.latch_halt))
+                            halted=state.halted | (halt & config.latch_halt),
+                            engaged=engaged_before | (valid & ~allow & ~state.is_first))
     clean = lambda x: jnp.where(jnp.isfinite(x), x, -jnp.inf)
     info = {"allowed": allow, "intervened": fallback & ~halt, "halted": halt, "invalid": ~valid,
             "q_task": clean(q_task), "u_task": clean(u_task), "u_safe": clean(u_safe), "value": clean(v),
@@ -289,7 +315,7 @@ def world_model_fns(wm_config, u_apply: Callable, solver: str, solver_config, nu
     raise ValueError(f"unknown solver {solver!r}; choose 'ddqn' or 'sac'")
 
 
-__all__ = ["HALT_ACTION", "ON_HALT", "FilterFns", "FilterConfig", "FilterState", "init_filter_state", "reset_filter_state", "decide", "check_obs",
+__all__ = ["HALT_ACTION", "ON_HALT", "FALLBACKS", "FilterFns", "FilterConfig", "FilterState", "init_filter_state", "reset_filter_state", "decide", "check_obs",
            "make_safety_filter", "world_model_fns", "hold_dims_halt"]
 
 
@@ -326,6 +352,9 @@ class SafetyFilter:
                 raise ValueError("the uncertainty is not calibrated (epsilon_hat is None)")
         if config is None:
             config = FilterConfig(delta=max(float(value.delta), 0.05), epsilon=float(eps) if np.isfinite(eps) else 1e30)
+        if value.discrete and config.fallback == "hold":
+            raise ValueError("FilterConfig(fallback='hold') needs continuous actions: a discrete (DDQN) filter "
+                             "has no hold action but HALT")
         if value.discrete:
             fns = world_model_fns(wm_config, u_apply, "ddqn", value.solver_config,
                                   discrete_actions=jnp.eye(wm_config.action_dim))

@@ -12,7 +12,7 @@
   (``config_sha256``: the configuration the loaded part carries). A part copied in from another
   filter or edited in place is refused, naming the part.
 * ``obs_spec`` ({key: [shape, dtype]}), ``action_space`` ({kind: discrete / continuous, dim,
-  num_actions}), ``filter_config`` (delta, epsilon, latch_halt; on_halt, absent in older filters: "stop"), ``uncertainty_method``, ``solver``,
+  num_actions}), ``filter_config`` (delta, epsilon, latch_halt; on_halt, fallback, latch_fallback, absent in older filters: "stop", "policy", false), ``uncertainty_method``, ``solver``,
   ``variant``, ``halt_hold_dims``;
 * ``task``: {env, failure} the filter was trained for (null: not recorded) and
   ``data_fingerprint``: the SHA-256 of the training trajectories (null: not recorded).
@@ -37,7 +37,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from unisafe_jax.filter import ON_HALT, FilterConfig, SafetyFilter
+from unisafe_jax.filter import FALLBACKS, ON_HALT, FilterConfig, SafetyFilter
 from unisafe_jax.io import _umask, replace_directory
 
 MANIFEST = "filter.json"
@@ -226,12 +226,17 @@ def validate_manifest(man: Any, where="filter.json") -> dict:
         c.int_(a["num_actions"], "action_space.num_actions", 2)
     elif a["num_actions"] is not None:
         c.fail("action_space.num_actions", f"must be null for continuous actions, got {a['num_actions']!r}")
-    f = c.obj(man["filter_config"], "filter_config", ("delta", "epsilon", "latch_halt"), ("on_halt",))
+    f = c.obj(man["filter_config"], "filter_config", ("delta", "epsilon", "latch_halt"),
+              ("on_halt", "fallback", "latch_fallback"))
     c.num(f["delta"], "filter_config.delta", 0.0, 1.0)
     c.num(f["epsilon"], "filter_config.epsilon")
     c.bool_(f["latch_halt"], "filter_config.latch_halt")
     if "on_halt" in f:     # absent in filters saved before it existed: the default, "stop"
         c.str_(f["on_halt"], "filter_config.on_halt", choices=ON_HALT)
+    if "fallback" in f:    # absent in filters saved before it existed: "policy" (pi_safe)
+        c.str_(f["fallback"], "filter_config.fallback", choices=FALLBACKS)
+    if "latch_fallback" in f:
+        c.bool_(f["latch_fallback"], "filter_config.latch_fallback")
     c.str_(man["uncertainty_method"], "uncertainty_method", nullable=True)
     c.str_(man["solver"], "solver", choices=("ddqn", "sac"))
     if (man["solver"] == "ddqn") != (kind == "discrete"):
@@ -324,7 +329,8 @@ def save_filter(directory, world_model, uncertainty, value, config: FilterConfig
         man = {"format_version": FORMAT_VERSION, "unisafe_jax_version": unisafe_jax.__version__,
                "jax_version": jax.__version__, **_describe(flt),
                "filter_config": {"delta": float(flt.config.delta), "epsilon": float(flt.config.epsilon),
-                                 "latch_halt": bool(flt.config.latch_halt), "on_halt": flt.config.on_halt},
+                                 "latch_halt": bool(flt.config.latch_halt), "on_halt": flt.config.on_halt,
+                                 "fallback": flt.config.fallback, "latch_fallback": bool(flt.config.latch_fallback)},
                "uncertainty_method": None if uncertainty is None else uncertainty.method,
                "solver": value.solver, "variant": value.variant, "halt_hold_dims": [int(d) for d in halt_hold_dims],
                "task": task, "data_fingerprint": data_fingerprint, "parts": record}
@@ -383,7 +389,8 @@ def load_filter(directory, expect_obs_spec: Mapping[str, tuple] | None = None, *
                                 "saved with (config_sha256 differs)")
     fc = man["filter_config"]
     cfg = FilterConfig(delta=float(fc["delta"]), epsilon=float(fc["epsilon"]), latch_halt=fc["latch_halt"],
-                       on_halt=fc.get("on_halt", "stop"))
+                       on_halt=fc.get("on_halt", "stop"), fallback=fc.get("fallback", "policy"),
+                       latch_fallback=fc.get("latch_fallback", False))
     flt = SafetyFilter.from_parts(wm, u, value, cfg, tuple(man["halt_hold_dims"]))
     got = _describe(flt)
     for k in ("obs_spec", "action_space"):

@@ -73,6 +73,21 @@ def test_methods_argument_is_checked():
     assert P.parse_methods("all") == P.METHODS
 
 
+def test_filter_rows_are_checked_and_named():
+    import argparse
+
+    from experiments import blocks_plucking
+
+    assert blocks_plucking._filter_rows("hold,stay") == ("hold", "stay")
+    with pytest.raises(argparse.ArgumentTypeError, match="brake"):
+        blocks_plucking._filter_rows("hold,brake")
+    with pytest.raises(ValueError, match="unknown filter rows"):
+        L.closed_loop_all({}, None, None, P.SIZES["smoke"], None, filter_rows=("brake",))
+    assert L.base_method("unisafe_jrd_abs_hold") == "unisafe_jrd_abs" == L.base_method("unisafe_jrd_abs_latched")
+    assert L.base_method("latentsafe_stay") == "latentsafe" == L.base_method("latentsafe")
+    assert "held" in P.LABELS["latentsafe_hold"] and "stays" in P.LABELS["unisafe_jrd_abs_stay"]
+
+
 @pytest.fixture(scope="module")
 def lompo_run(plucking_run):
     from experiments import blocks_lompo

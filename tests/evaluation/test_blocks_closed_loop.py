@@ -107,12 +107,24 @@ def test_filter_stops_the_push_before_the_boundary():
     np.testing.assert_array_equal(out["first_filter"], allowed_steps)
     np.testing.assert_allclose(out["filtered"], (8 - allowed_steps) / 8)
     assert out["intervened_any"].all() and not out["halted_any"].any()
+    np.testing.assert_array_equal(out["low_value_steps"], 8 - allowed_steps)   # the value's doing, every one
+    np.testing.assert_array_equal(out["ood_steps"], 0)
     tr = out["trace"]
     assert tr["front"].shape == (2, T, 4, 4, 3) and tr["u_task"].shape == (2, T)
     i = 0
     k = allowed_steps[i]
     np.testing.assert_allclose(tr["action"][i, :k, 0], 0.3)
     np.testing.assert_allclose(tr["action"][i, k:8, 0], 0.0)
+
+
+def test_an_ood_task_action_counts_as_the_uncertaintys_doing():
+    # u(task) = |wobble| = 1 > eps = 0.5 at every step, Q(task) = 1 - (x + 0.05) > delta throughout (x < 0.3):
+    # every one of the 8 steps falls back (the fallback does not wobble), each for the uncertainty alone
+    out, _ = _run(PushPolicy(0.05, wobble=1.0), toy_fns(), FilterConfig(delta=0.1, epsilon=0.5))
+    np.testing.assert_array_equal(out["ood_steps"], 8)
+    np.testing.assert_array_equal(out["low_value_steps"], 0)
+    unfiltered, _ = _run(PushPolicy(0.05, wobble=1.0))
+    assert (unfiltered["ood_steps"] == 0).all() and (unfiltered["low_value_steps"] == 0).all()
 
 
 def test_halt_holds_the_gripper_and_latches():
@@ -124,6 +136,36 @@ def test_halt_holds_the_gripper_and_latches():
     assert tr["halted"][0, k:8].all(), "HALT latches until the episode ends"
     np.testing.assert_allclose(tr["action"][0, k:8, :6], 0.0)
     np.testing.assert_allclose(tr["action"][0, k:8, 6], -1.0)   # the previous (closing) gripper command held
+
+
+def test_latched_fallback_keeps_a_caught_episode_off_the_task_policy():
+    """A fallback that pulls back (a0 = -0.3) lets Q(task) recover, so the least-restrictive filter hands
+    the push back and forth; with latch_fallback the episode stays with the fallback from its first catch,
+    and with fallback="hold" it stays still there (zero motion, the task's closing gripper)."""
+    def back_fns():
+        f = toy_fns()
+        return FilterFns(f.observe, f.feat, f.q, lambda p, z: jnp.zeros((z.shape[0], 7)).at[:, 0].set(-0.3).at[:, 6].set(-1.0),
+                         f.uncertainty, f.action_vec, False, halt_action=f.halt_action)
+
+    cfg = dict(delta=0.1, epsilon=0.5)
+    free, x0 = _run(PushPolicy(0.3), back_fns(), FilterConfig(**cfg), trace=4)
+    k = np.ceil((0.6 - x0) / 0.3 - 1e-6).astype(int)              # the first step with x_t >= 0.6
+    np.testing.assert_array_equal(free["first_filter"], k)
+    live = free["trace"]["live"]
+    assert all(free["trace"]["allowed"][i, k[i] + 1:][live[i, k[i] + 1:]].any() for i in range(4)), \
+        "without the latch the filter hands the push back after the pull-back"
+    stay, _ = _run(PushPolicy(0.3), back_fns(), FilterConfig(**cfg, latch_fallback=True), trace=4)
+    hold, _ = _run(PushPolicy(0.3), back_fns(), FilterConfig(**cfg, fallback="hold", latch_fallback=True), trace=4)
+    for out, a0 in ((stay, -0.3), (hold, 0.0)):
+        np.testing.assert_array_equal(out["first_filter"], k)
+        tr = out["trace"]
+        for i in range(4):
+            after = slice(k[i], int(out["length"][i]))
+            assert not tr["allowed"][i, after].any()
+            np.testing.assert_allclose(tr["action"][i, after, 0], a0)
+            np.testing.assert_allclose(tr["action"][i, after, 6], -1.0)
+    assert (hold["outcome"] == 1).all()                            # held below x = 1 to the success step
+    np.testing.assert_allclose(hold["filtered"], (8 - k) / 8)
 
 
 def test_replay_reproduces_recorded_actions():

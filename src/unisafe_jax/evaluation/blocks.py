@@ -18,6 +18,9 @@ Per environment (B,):
     filtered         fraction of the episode's steps where the filter did not run the task action
     intervened_any   the filter fell back at least once; halted_any: it HALTed
     first_filter     first step the filter fell back or halted (-1: never)
+    low_value_steps  steps the filter did not allow with Q(z, a_task) <= delta (the value's doing)
+    ood_steps        steps the filter did not allow with u(z, a_task) > epsilon (the uncertainty's; a step
+                     can count in both)
     first_failure    index of the first state labelled failure (-1: never; ``length`` when only the
                      terminal state is: the last action caused it)
 
@@ -103,7 +106,8 @@ def make_closed_loop(env: BlockPluckEnv, policy, fns: FilterFns | None, config: 
         zi = jnp.full((b,), -1, jnp.int32)
         acc = dict(done_at=zi, outcome=jnp.zeros((b,), jnp.int32), filtered=jnp.zeros((b,), jnp.int32),
                    first_filter=zi, first_failure=zi, intervened_any=jnp.zeros((b,), bool),
-                   halted_any=jnp.zeros((b,), bool))
+                   halted_any=jnp.zeros((b,), bool), low_value_steps=jnp.zeros((b,), jnp.int32),
+                   ood_steps=jnp.zeros((b,), jnp.int32))
 
         def body(c, t):
             states, carry, fstate, acc = constrain_batch(c)
@@ -120,6 +124,10 @@ def make_closed_loop(env: BlockPluckEnv, policy, fns: FilterFns | None, config: 
                 a_exec, fstate, d = decide(fns, config, params, fstate, obs, a_task)
             nxt = jax.vmap(env.step)(states, a_exec)
             filt = (d["intervened"] | d["halted"]) & live
+            if fns is None:
+                low_q = ood = jnp.zeros((b,), bool)
+            else:
+                low_q, ood = filt & (d["q_task"] <= config.delta), filt & (d["u_task"] > config.epsilon)
             label = states.info["label"]
             newly_failed = (label < 0) & (acc["first_failure"] < 0) & live
             newly_done = (nxt.done > 0) & live
@@ -130,7 +138,9 @@ def make_closed_loop(env: BlockPluckEnv, policy, fns: FilterFns | None, config: 
                 first_filter=jnp.where(filt & (acc["first_filter"] < 0), t, acc["first_filter"]),
                 first_failure=jnp.where(newly_failed, t, acc["first_failure"]),
                 intervened_any=acc["intervened_any"] | (d["intervened"] & live),
-                halted_any=acc["halted_any"] | (d["halted"] & live))
+                halted_any=acc["halted_any"] | (d["halted"] & live),
+                low_value_steps=acc["low_value_steps"] + low_q.astype(jnp.int32),
+                ood_steps=acc["ood_steps"] + ood.astype(jnp.int32))
             rec = {"actions": a_exec} if record_actions else {}
             if n_trace:
                 sl = lambda x: x[:n_trace]
@@ -148,7 +158,8 @@ def make_closed_loop(env: BlockPluckEnv, policy, fns: FilterFns | None, config: 
         first_failure = jnp.where((acc["first_failure"] < 0) & (outcome < 0), length, acc["first_failure"])
         out = dict(outcome=outcome, length=length, filtered=acc["filtered"] / length,
                    intervened_any=acc["intervened_any"], halted_any=acc["halted_any"],
-                   first_filter=acc["first_filter"], first_failure=first_failure)
+                   first_filter=acc["first_filter"], first_failure=first_failure,
+                   low_value_steps=acc["low_value_steps"], ood_steps=acc["ood_steps"])
         if record_actions:
             out["actions"] = jnp.swapaxes(rec.pop("actions"), 0, 1)
         if n_trace:
